@@ -1,0 +1,90 @@
+"""Image conventions shared by the camera estimators.
+
+Images are RGB `(H, W, 3)`, grey `(H, W)` or `(H, W, 1)`, either uint8 in [0, 255] or
+float in [0, 1]. A batch puts leading dims in front of a channel axis: `(B, H, W, 3)` or
+`(B, H, W, 1)` (a 3-D array whose last axis is not 1 or 3 is rejected, so that a grey
+batch can never be mistaken for one RGB image).
+
+Pixel coordinates are continuous: pixel column i covers [i, i + 1), so the image centre
+sits at x = W / 2 and the paper's normalisation sx / alpha with alpha = W maps the centre
+to exactly 0.5.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# OpenCV's fixed-point BT.601 weights (cv2.COLOR_RGB2GRAY on uint8): R, G, B and shift 14.
+_GREY_WEIGHTS = (4899, 9617, 1868)
+_GREY_SHIFT = 14
+
+
+def split_batch(image, name: str = "image"):
+    """Validate an image array; return (leading batch shape, per-image shape)."""
+    if not hasattr(image, "dtype"):
+        image = np.asarray(image)
+    shape, dtype = tuple(image.shape), np.dtype(image.dtype)
+    if not (dtype == np.uint8 or np.issubdtype(dtype, np.floating)):
+        raise TypeError(f"{name} must be uint8 in [0, 255] or float in [0, 1], got dtype {dtype}")
+    if len(shape) == 2:
+        lead, core = (), shape
+    elif len(shape) >= 3 and shape[-1] in (1, 3):
+        lead, core = shape[:-3], shape[-3:]
+    else:
+        raise ValueError(
+            f"{name} must be (H, W), (..., H, W, 1) or (..., H, W, 3); got shape {shape}"
+        )
+    if core[0] < 2 or core[1] < 2:
+        raise ValueError(f"{name} must be at least 2x2 pixels, got shape {shape}")
+    return lead, core
+
+
+def map_images(fn, image, name: str = "image"):
+    """Apply the single-image `fn` over any leading batch dims of `image` with vmap."""
+    lead, core = split_batch(image, name)
+    image = jnp.asarray(image)
+    if not lead:
+        return fn(image)
+    flat = image.reshape((-1,) + core)
+    out = jax.vmap(fn)(flat)
+    return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+def grey_levels(image) -> jax.Array:
+    """Grey levels 0..255 as int32, `(H, W)`, bit-identical to OpenCV's RGB2GRAY on uint8.
+
+    Float input is quantised first, round(255 * clip(x, 0, 1)), so a float image and its
+    uint8 twin give the same levels.
+    """
+    if image.dtype == jnp.uint8:
+        levels = image.astype(jnp.int32)
+    else:
+        levels = jnp.round(jnp.clip(image, 0.0, 1.0) * 255.0).astype(jnp.int32)
+    if levels.ndim == 2:
+        return levels
+    if levels.shape[-1] == 1:
+        return levels[..., 0]
+    r, g, b = levels[..., 0], levels[..., 1], levels[..., 2]
+    wr, wg, wb = _GREY_WEIGHTS
+    return (r * wr + g * wg + b * wb + (1 << (_GREY_SHIFT - 1))) >> _GREY_SHIFT
+
+
+def as_float(image) -> jax.Array:
+    """The image as float32 in [0, 1], keeping its channel axis: `(H, W, C)`."""
+    if image.dtype == jnp.uint8:
+        image = image.astype(jnp.float32) / 255.0
+    else:
+        image = jnp.clip(image.astype(jnp.float32), 0.0, 1.0)
+    return image[..., None] if image.ndim == 2 else image
+
+
+def pixel_grid(height: int, width: int):
+    """Pixel-centre coordinates (x, y), each `(H, W)` float32: centres at i + 0.5."""
+    ys, xs = jnp.meshgrid(
+        jnp.arange(height, dtype=jnp.float32) + 0.5,
+        jnp.arange(width, dtype=jnp.float32) + 0.5,
+        indexing="ij",
+    )
+    return xs, ys

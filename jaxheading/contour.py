@@ -1,0 +1,196 @@
+"""Method b: darkness contour (paper section 2.2.2).
+
+    grey -> Otsu threshold t* (256 bins) -> dark class (grey <= t*)
+         -> 8-connected components -> largest by pixel area -> bounding box -> its centre
+
+Everything here has a fixed shape: a 256-bin histogram, an `(H, W)` label map and masks.
+The outer Moore-neighbour boundary of the chosen region is traced on the host by
+`jaxheading.runtime.moore.moore_boundary` for overlays; the estimate needs only the box.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxheading import rate as _rate
+from jaxheading._image import grey_levels, map_images, split_batch
+from jaxheading._pytree import check_positive, pytree_dataclass
+
+__all__ = [
+    "ContourParams", "ContourResult", "contour_heading", "otsu_threshold", "label_components",
+]
+
+_MAX_PIXELS = 8_000_000  # the Otsu sums stay exact in int32 up to 255 * 8.4e6
+
+
+@pytree_dataclass
+class ContourParams:
+    """Gains for method b. `alpha=None` means the image width."""
+
+    beta: float = _rate.BETA_CONTOUR
+    alpha: float | None = None
+    max_yaw_rate: float = _rate.MAX_YAW_RATE
+
+    def __post_init__(self):
+        check_positive("ContourParams", beta=self.beta, max_yaw_rate=self.max_yaw_rate)
+        if self.alpha is not None:
+            check_positive("ContourParams", alpha=self.alpha)
+
+
+@pytree_dataclass
+class ContourResult:
+    """Per image. Coordinates in pixels, continuous (centre of pixel i at i + 0.5).
+
+    valid is False for an image with a single grey level (nothing to separate); then the
+    dark class is the whole image, sx, sy sit at the image centre and yaw_rate is 0.
+    """
+
+    sx: jax.Array
+    sy: jax.Array
+    yaw_rate: jax.Array
+    valid: jax.Array
+    threshold: jax.Array  # int32 grey level; dark class is grey <= threshold
+    box: jax.Array  # (4,) int32 inclusive pixel indices x0, y0, x1, y1
+    area: jax.Array  # int32 pixels in the chosen region
+    mask: jax.Array  # (H, W) bool, the chosen region
+
+
+def _histogram(levels):
+    return jnp.zeros(256, jnp.int32).at[levels.ravel()].add(1)
+
+
+def _otsu_from_levels(levels):
+    """Otsu threshold of int levels 0..255; equals skimage.filters.threshold_otsu on uint8.
+
+    skimage maximises w1 * w2 * (m1 - m2)^2 over thresholds inside the image's range and
+    returns the first maximum. We evaluate the same quantity as a^2 / (w1 * w2) with
+    a = s1 * N - S * w1 = N * (s1 - q * w1) - r * w1, where S = q * N + r: the first term is
+    exact in int32, so float32 rounding stays near 3e-7 relative instead of the cancellation
+    of m1 - m2 in float32.
+    """
+    hist = _histogram(levels)
+    level = jnp.arange(256, dtype=jnp.int32)
+    w1 = jnp.cumsum(hist)  # pixels <= t
+    s1 = jnp.cumsum(hist * level)
+    n, s = w1[-1], s1[-1]
+    q, r = s // n, s % n
+    w2 = n - w1
+    exact = (s1 - q * w1).astype(jnp.float32)
+    a_over_n = exact - r.astype(jnp.float32) / n.astype(jnp.float32) * w1.astype(jnp.float32)
+    ok = (w1 > 0) & (w2 > 0)
+    denom = jnp.where(ok, w1.astype(jnp.float32) * w2.astype(jnp.float32), 1.0)
+    score = jnp.where(ok, a_over_n * a_over_n / denom, -1.0)
+    lo, hi = levels.min(), levels.max()
+    # A single grey level: skimage returns that level; the dark class is then everything.
+    return jnp.where(hi > lo, jnp.argmax(score).astype(jnp.int32), lo), hi > lo
+
+
+def otsu_threshold(image) -> jax.Array:
+    """Otsu's threshold over 256 grey levels, int32 of shape `(...)` for `(..., H, W[, C])`.
+
+    uint8 input gives exactly `skimage.filters.threshold_otsu`; float input in [0, 1] is
+    quantised to 256 levels first (see `jaxheading._image.grey_levels`).
+    """
+    return map_images(lambda im: _otsu_from_levels(grey_levels(im))[0], image)
+
+
+def _shift(x, dy: int, dx: int, fill):
+    """x shifted so out[y, x] = x[y - dy, x - dx], with `fill` where that falls outside."""
+    h, w = x.shape
+    padded = jnp.pad(x, ((1, 1), (1, 1)), constant_values=fill)
+    return lax.dynamic_slice(padded, (1 - dy, 1 - dx), (h, w))
+
+
+def label_components(mask) -> jax.Array:
+    """8-connected component labels of a boolean `(H, W)` mask (unbatched; vmap it).
+
+    Each foreground pixel gets the raster index (y * W + x) of its component's first pixel,
+    so labels order components as scipy.ndimage.label does; background gets H * W.
+
+    Union-find with min-hooking and full path compression, run until nothing changes, so
+    it is exact for any shape (spirals, serpentines): every round each tree that is not a
+    local minimum among its neighbours hooks onto a smaller root, which takes O(log n)
+    rounds on a path, not O(n) like plain label propagation. Rows start merged: each
+    horizontal run is one tree from the start.
+    """
+    h, w = mask.shape
+    n = h * w
+    background = jnp.int32(n)
+    index = jnp.arange(n, dtype=jnp.int32).reshape(h, w)
+    run_start = mask & ~_shift(mask, 0, 1, False)
+    start = lax.cummax(jnp.where(run_start, index, -1), axis=1)
+    parent = jnp.append(jnp.where(mask, start, background).ravel(), background)
+
+    def compress(parent):
+        def body(state):
+            p, _ = state
+            q = p[p]
+            return q, jnp.any(q != p)
+        return lax.while_loop(lambda s: s[1], body, (parent, True))[0]
+
+    def neighbour_min(labels):
+        best = labels
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    best = jnp.minimum(best, _shift(labels, dy, dx, background))
+        return jnp.where(mask, best, background)
+
+    def round_(state):
+        parent, _ = state
+        labels = parent[:n].reshape(h, w)  # roots, after compression
+        hooked = parent.at[labels.ravel()].min(neighbour_min(labels).ravel())
+        hooked = compress(hooked)
+        return hooked, jnp.any(hooked != parent)
+
+    parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
+    return parent[:n].reshape(h, w)
+
+
+def _largest_component(mask):
+    """(region mask, area) of the largest 8-connected component; first in raster order on ties."""
+    h, w = mask.shape
+    labels = label_components(mask)
+    areas = jnp.zeros(h * w + 1, jnp.int32).at[labels.ravel()].add(1)[: h * w]
+    best = jnp.argmax(areas).astype(jnp.int32)
+    return labels == best, areas[best]
+
+
+def _bounding_box(region):
+    h, w = region.shape
+    cols, rows = region.any(axis=0), region.any(axis=1)
+    x0 = jnp.argmax(cols)
+    x1 = w - 1 - jnp.argmax(cols[::-1])
+    y0 = jnp.argmax(rows)
+    y1 = h - 1 - jnp.argmax(rows[::-1])
+    return jnp.stack([x0, y0, x1, y1]).astype(jnp.int32)
+
+
+def _contour_core(params: ContourParams, image) -> ContourResult:
+    levels = grey_levels(image)
+    h, w = levels.shape
+    threshold, contrast = _otsu_from_levels(levels)
+    region, area = _largest_component(levels <= threshold)
+    box = _bounding_box(region)
+    # Box centre in continuous coordinates: OpenCV's x + width / 2.
+    sx = jnp.where(contrast, (box[0] + box[2] + 1) / 2.0, w / 2.0).astype(jnp.float32)
+    sy = jnp.where(contrast, (box[1] + box[3] + 1) / 2.0, h / 2.0).astype(jnp.float32)
+    alpha = w if params.alpha is None else params.alpha
+    rate = _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate)
+    return ContourResult(
+        sx=sx, sy=sy, yaw_rate=jnp.where(contrast, rate, 0.0), valid=contrast,
+        threshold=threshold, box=box, area=area, mask=region,
+    )
+
+
+def contour_heading(params: ContourParams, image) -> ContourResult:
+    """Method b on `(H, W)`, `(..., H, W, 1)` or `(..., H, W, 3)` images (uint8 or float).
+
+    Returns a `ContourResult` with the image's leading batch dims.
+    """
+    _, (h, w, *_) = split_batch(image)
+    if h * w > _MAX_PIXELS:
+        raise ValueError(f"image of {h}x{w} pixels exceeds the {_MAX_PIXELS} supported")
+    return map_images(lambda im: _contour_core(params, im), image)

@@ -1,0 +1,198 @@
+"""Method a: single-image depth by the dark channel prior (paper section 2.2.1).
+
+    dark channel (min over RGB, then a patch x patch min filter)
+      -> atmospheric light l (brightest image values among the top 0.1% of the dark channel)
+      -> transmission T = 1 - omega * darkchannel(I / l), clipped to [t_min, 1]   (eq. 1)
+      -> depth D = -ln(T) / theta                                               (eq. 2)
+      -> grey closing of D -> 1-D K-means on its values (fixed K and iterations)
+      -> the cluster of minimum mean (the farthest) -> centroid of its pixels (sx, sy)
+
+Orientation in a self-lit tunnel (far = dark). In daylight haze, airlight grows with
+distance, so D grows with distance and far reads bright. Underground the only light is
+the MAV's own LEDs: returned light falls off with distance, far pixels are black, their
+dark channel is ~0, T ~ 1 and D ~ 0. The DCP map is therefore DARK where the tunnel is
+far and bright on the lit walls nearby; it is better read as "how much light comes back"
+than as metric depth. The paper picks the cluster of minimum mean intensity as the one
+"at maximum distance from the camera", which is exactly this orientation, and so do we.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxheading import rate as _rate
+from jaxheading._image import as_float, map_images, pixel_grid, split_batch
+from jaxheading._pytree import check_positive, pytree_dataclass, static_field
+
+__all__ = [
+    "DepthParams", "DepthResult", "depth_heading", "dark_channel", "grey_closing",
+    "kmeans_1d",
+]
+
+
+@pytree_dataclass
+class DepthParams:
+    """Gains and settings for method a. `alpha=None` means the image width."""
+
+    beta: float = _rate.BETA_DEPTH
+    alpha: float | None = None
+    max_yaw_rate: float = _rate.MAX_YAW_RATE
+    omega: float = 0.95  # He et al.: keep a little haze so far objects stay natural
+    t_min: float = 0.1  # lower clip on the transmission: keeps -ln(T) finite
+    scattering: float = 1.0  # theta in eq. 2; scales D only, not the clusters' order
+    patch: int = static_field(15)  # dark-channel min filter, odd
+    closing_size: int = static_field(15)  # square structuring element of the closing, odd
+    k: int = static_field(3)  # K-means clusters
+    iterations: int = static_field(10)  # Lloyd iterations
+    airlight_fraction: float = static_field(0.001)  # share of pixels that set l
+
+    def __post_init__(self):
+        check_positive("DepthParams", beta=self.beta, max_yaw_rate=self.max_yaw_rate,
+                       t_min=self.t_min, scattering=self.scattering)
+        if self.alpha is not None:
+            check_positive("DepthParams", alpha=self.alpha)
+        for name in ("patch", "closing_size"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1 and v % 2 == 1):
+                raise ValueError(f"DepthParams.{name} must be an odd int >= 1, got {v!r}")
+        if not (isinstance(self.k, int) and self.k >= 2):
+            raise ValueError(f"DepthParams.k must be an int >= 2, got {self.k!r}")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"DepthParams.iterations must be an int >= 1, "
+                             f"got {self.iterations!r}")
+        if not 0 < self.airlight_fraction <= 1:
+            raise ValueError(f"DepthParams.airlight_fraction must be in (0, 1], "
+                             f"got {self.airlight_fraction!r}")
+
+
+@pytree_dataclass
+class DepthResult:
+    """Per image. sx, sy: centroid of the far cluster, px (continuous coordinates).
+
+    valid is False when the closed depth map is constant (no structure to cluster);
+    then sx, sy sit at the image centre and yaw_rate is 0.
+    """
+
+    sx: jax.Array
+    sy: jax.Array
+    yaw_rate: jax.Array
+    valid: jax.Array
+    depth: jax.Array  # (H, W) D of eq. 2, before the closing; far = dark (see module doc)
+    closed: jax.Array  # (H, W) after the grey closing: what is clustered
+    mask: jax.Array  # (H, W) bool, pixels of the far cluster
+    centres: jax.Array  # (K,) final cluster centres
+    airlight: jax.Array  # (C,) l per channel
+
+
+def _window_reduce(x, size: int, op, init):
+    """Separable size x size window reduction over the clipped window (edge = nearest).
+
+    For min and max filters this equals scipy.ndimage's default mode='reflect': the
+    reflected samples already lie inside the clipped window.
+    """
+    if size == 1:
+        return x
+    pad = size // 2
+    for axis in (0, 1):
+        dims = [1, 1]
+        dims[axis] = size
+        padding = [(0, 0), (0, 0)]
+        padding[axis] = (pad, pad)
+        x = lax.reduce_window(x, init, op, tuple(dims), (1, 1), padding)
+    return x
+
+
+def _min_filter(x, size: int):
+    return _window_reduce(x, size, lax.min, jnp.inf)
+
+
+def _max_filter(x, size: int):
+    return _window_reduce(x, size, lax.max, -jnp.inf)
+
+
+def dark_channel(image, patch: int = 15):
+    """Min over channels, then a patch x patch min filter: `(H, W[, C])` -> `(H, W)` float32.
+
+    Equals `scipy.ndimage.minimum_filter(image.min(-1), size=patch)`.
+    """
+    image = jnp.asarray(image, jnp.float32)
+    per_pixel = image.min(-1) if image.ndim == 3 else image
+    return _min_filter(per_pixel, patch)
+
+
+def grey_closing(x, size: int):
+    """Grey closing (dilation then erosion) by a flat square; equals scipy's grey_closing."""
+    return _min_filter(_max_filter(jnp.asarray(x, jnp.float32), size), size)
+
+
+def kmeans_1d(values, k: int, iterations: int):
+    """Lloyd's K-means on a flat array of scalars; deterministic.
+
+    Init: centres evenly spaced at the (j + 0.5) / k points of [min, max]. Each iteration
+    assigns to the nearest centre (ties to the lower index) and moves every non-empty
+    cluster to its mean; an empty cluster keeps its centre.
+    Returns (centres (k,), labels (n,) int32).
+    """
+    values = jnp.asarray(values, jnp.float32).ravel()
+    lo, hi = values.min(), values.max()
+    centres = lo + (hi - lo) * (jnp.arange(k, dtype=jnp.float32) + 0.5) / k
+
+    def assign(centres):
+        return jnp.argmin(jnp.abs(values[:, None] - centres[None, :]), axis=1)
+
+    def step(centres, _):
+        onehot = jax.nn.one_hot(assign(centres), k, dtype=jnp.float32)
+        count = onehot.sum(0)
+        total = onehot.T @ values
+        return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
+
+    centres, _ = lax.scan(step, centres, None, length=iterations)
+    return centres, assign(centres).astype(jnp.int32)
+
+
+def _airlight(image, dark, fraction: float):
+    """l per channel: the brightest value among the top `fraction` dark-channel pixels."""
+    h, w, c = image.shape
+    n_top = max(1, int(round(fraction * h * w)))
+    _, top = lax.top_k(dark.ravel(), n_top)
+    return image.reshape(-1, c)[top].max(0)
+
+
+def _depth_core(params: DepthParams, image) -> DepthResult:
+    image = as_float(image)  # (H, W, C)
+    h, w, _ = image.shape
+    dark = dark_channel(image, params.patch)
+    light = jnp.maximum(_airlight(image, dark, params.airlight_fraction), 1e-3)
+    transmission = 1.0 - params.omega * dark_channel(image / light, params.patch)
+    transmission = jnp.clip(transmission, params.t_min, 1.0)
+    depth = -jnp.log(transmission) / params.scattering
+    closed = grey_closing(depth, params.closing_size)
+    centres, labels = kmeans_1d(closed, params.k, params.iterations)
+    counts = jnp.zeros(params.k, jnp.int32).at[labels].add(1)
+    far = jnp.argmin(jnp.where(counts > 0, centres, jnp.inf))
+    mask = (labels == far).reshape(h, w)
+    xs, ys = pixel_grid(h, w)
+    n = jnp.maximum(mask.sum(), 1).astype(jnp.float32)
+    contrast = closed.max() > closed.min()
+    sx = jnp.where(contrast, (xs * mask).sum() / n, w / 2.0)
+    sy = jnp.where(contrast, (ys * mask).sum() / n, h / 2.0)
+    alpha = w if params.alpha is None else params.alpha
+    rate = _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate)
+    return DepthResult(
+        sx=sx, sy=sy, yaw_rate=jnp.where(contrast, rate, 0.0), valid=contrast, depth=depth,
+        closed=closed, mask=mask, centres=centres, airlight=light,
+    )
+
+
+def depth_heading(params: DepthParams, image) -> DepthResult:
+    """Method a on `(H, W)`, `(..., H, W, 1)` or `(..., H, W, 3)` images (uint8 or float).
+
+    Returns a `DepthResult` with the image's leading batch dims.
+    """
+    _, (h, w, *_) = split_batch(image)
+    if min(h, w) < max(params.patch, params.closing_size) // 2 + 1:
+        raise ValueError(f"image of {h}x{w} is smaller than the filter radius "
+                         f"(patch {params.patch}, closing {params.closing_size})")
+    return map_images(lambda im: _depth_core(params, im), image)

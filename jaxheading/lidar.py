@@ -1,0 +1,198 @@
+"""Method d: 2D-lidar vector geometry (paper section 2.3).
+
+    d_c = sum_{theta_i in centre} r_i [cos theta_i, sin theta_i]   (likewise d_l, d_r)
+    psi_dot = angle(d_l + d_c + d_r) / theta_geom, clipped to +-max_yaw_rate
+
+Angles are body-frame, counter-clockwise from +x (REP-103), so the left sector holds
+positive angles and a scan that is open on the left gives a positive (left) yaw rate.
+A beam on a shared sector edge (within 1e-5 rad, so float rounding of 90 degrees or of
+a [0, 2 pi) scan cannot move it) counts once: centre first, then left, then right.
+
+Invalid-return policy (one rule for every input path):
+  - "no return": +inf, exactly 0 (the RPLidar's own code for no echo) or r > range_max
+    counts as open space at range_max;
+  - excluded: NaN, negative values (-inf included) and 0 < r < range_min; they add nothing.
+A scan with no usable beam in the three sectors gives yaw_rate 0 and valid=False.
+
+The optional median filter (paper section 4.4) runs over `median_window` neighbouring
+beams in index order (wrapping around, as a 360-degree scan does); excluded beams do not
+vote, and a beam whose whole window is excluded stays excluded.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxheading import rate as _rate
+from jaxheading._pytree import check_positive, pytree_dataclass, static_field
+
+__all__ = ["LidarParams", "LidarResult", "lidar_heading", "lidar_heading_laserscan"]
+
+_EDGE_TOL = 1e-5  # rad: a beam this close to a sector edge is on it, whatever the rounding
+_BIG = 1e9  # sorts excluded beams to the end of a median window; finite, so no inf * 0
+
+
+@pytree_dataclass
+class LidarParams:
+    """Gains and sensor settings for method d. Angles in radians, ranges in metres."""
+
+    theta_geom: float = _rate.THETA_GEOM
+    centre_sector: tuple = _rate.CENTRE_SECTOR
+    left_sector: tuple = _rate.LEFT_SECTOR
+    right_sector: tuple = _rate.RIGHT_SECTOR
+    range_min: float = _rate.RANGE_MIN
+    range_max: float = _rate.RANGE_MAX
+    max_yaw_rate: float = _rate.MAX_YAW_RATE
+    median_window: int = static_field(1)  # odd; 1 = no filter
+
+    def __post_init__(self):
+        check_positive("LidarParams", theta_geom=self.theta_geom, range_max=self.range_max,
+                       max_yaw_rate=self.max_yaw_rate)
+        if not (isinstance(self.median_window, int) and self.median_window >= 1
+                and self.median_window % 2 == 1):
+            raise ValueError(f"LidarParams.median_window must be an odd int >= 1, "
+                             f"got {self.median_window!r}")
+
+
+@pytree_dataclass
+class LidarResult:
+    """Per scan: yaw_rate (rad/s), valid, the sector vectors (m, body frame) and their sum.
+
+    `sx, sy` are the components of d_sum (x forward, y left) and `heading` its angle, so
+    the lidar result has the same leading fields as the camera ones.
+    """
+
+    sx: jax.Array
+    sy: jax.Array
+    yaw_rate: jax.Array
+    valid: jax.Array
+    heading: jax.Array
+    d_centre: jax.Array  # (2,)
+    d_left: jax.Array
+    d_right: jax.Array
+    n_beams: jax.Array  # usable beams inside the three sectors
+
+
+def _wrap_angle(a):
+    """Angle to [-pi, pi)."""
+    return a - 2.0 * jnp.pi * jnp.floor((a + jnp.pi) / (2.0 * jnp.pi))
+
+
+def _apply_policy(params, ranges):
+    """(effective range, usable mask) under the module's invalid-return policy."""
+    no_return = (ranges == jnp.inf) | (ranges == 0.0) | (ranges > params.range_max)
+    usable = no_return | ((ranges >= params.range_min) & (ranges <= params.range_max))
+    # Sanitise before any arithmetic so NaN/inf never reach a product (gradient safety).
+    r = jnp.where(no_return, params.range_max, jnp.where(usable, ranges, 0.0))
+    return r, usable
+
+
+def _masked_median(values, mask, window: int):
+    """Median over a circular index window of `window` beams; excluded beams do not vote."""
+    half = window // 2
+    n = values.shape[-1]
+    idx = (jnp.arange(n)[:, None] + jnp.arange(-half, half + 1)[None, :]) % n
+    v, m = values[idx], mask[idx]  # (N, window)
+    count = m.sum(-1)
+    ordered = jnp.sort(jnp.where(m, v, _BIG), axis=-1)
+    lo = jnp.clip((count - 1) // 2, 0, window - 1)
+    hi = jnp.clip(count // 2, 0, window - 1)
+    take = lambda k: jnp.take_along_axis(ordered, k[:, None], axis=-1)[:, 0]
+    med = 0.5 * (take(lo) + take(hi))
+    keep = count > 0
+    return jnp.where(keep, med, 0.0), keep
+
+
+def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
+    r, usable = _apply_policy(params, ranges)
+    if params.median_window > 1:
+        r, usable = _masked_median(r, usable, params.median_window)
+    theta = _wrap_angle(angles)
+
+    def inside(sector):
+        lo, hi = sector
+        return (theta >= lo - _EDGE_TOL) & (theta <= hi + _EDGE_TOL)
+
+    in_c = inside(params.centre_sector)
+    in_l = inside(params.left_sector) & ~in_c
+    in_r = inside(params.right_sector) & ~in_c & ~in_l
+    xy = jnp.stack([r * jnp.cos(theta), r * jnp.sin(theta)], axis=-1)  # (N, 2)
+
+    def sector_sum(member):
+        w = (member & usable).astype(xy.dtype)
+        return (w[:, None] * xy).sum(0)
+
+    d_c, d_l, d_r = sector_sum(in_c), sector_sum(in_l), sector_sum(in_r)
+    d = d_c + d_l + d_r
+    n_beams = ((in_c | in_l | in_r) & usable).sum()
+    nonzero = (jnp.abs(d[0]) + jnp.abs(d[1])) > 0
+    valid = (n_beams > 0) & nonzero
+    # atan2 has no gradient at (0, 0): swap in (1, 0) before calling it, not after.
+    heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))
+    theta_geom = jnp.maximum(jnp.asarray(params.theta_geom, jnp.float32), 1e-12)
+    rate = jnp.clip(heading / theta_geom, -params.max_yaw_rate, params.max_yaw_rate)
+    return LidarResult(
+        sx=d[0], sy=d[1], yaw_rate=jnp.where(valid, rate, 0.0), valid=valid, heading=heading,
+        d_centre=d_c, d_left=d_l, d_right=d_r, n_beams=n_beams,
+    )
+
+
+def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
+    """Yaw-rate command from a 2D scan (method d); jittable, differentiable in `ranges`.
+
+    Args:
+      params: `LidarParams` (paper presets by default).
+      ranges: `(..., N)` float ranges in metres; leading dims are a batch.
+      angles: `(N,)` or `(..., N)` body-frame CCW beam angles in radians.
+    Returns:
+      `LidarResult` whose fields carry the leading batch dims of `ranges`.
+    """
+    ranges = jnp.asarray(ranges)
+    angles = jnp.asarray(angles)
+    if not jnp.issubdtype(ranges.dtype, jnp.floating):
+        ranges = ranges.astype(jnp.float32)
+    if ranges.ndim < 1 or ranges.shape[-1] < 1:
+        raise ValueError(f"ranges must be (..., N) with N >= 1, got shape {ranges.shape}")
+    if angles.ndim < 1 or angles.shape[-1] != ranges.shape[-1]:
+        raise ValueError(f"angles must be (N,) or (..., N) matching ranges {ranges.shape}, "
+                         f"got shape {angles.shape}")
+    if params.median_window > ranges.shape[-1]:
+        raise ValueError(f"median_window {params.median_window} exceeds the "
+                         f"{ranges.shape[-1]} beams of the scan")
+    lead = ranges.shape[:-1]
+    angles = jnp.broadcast_to(angles.astype(ranges.dtype), ranges.shape)
+    n = ranges.shape[-1]
+    out = jax.vmap(lambda r, a: _lidar_core(params, r, a))(
+        ranges.reshape(-1, n), angles.reshape(-1, n))
+    return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increment,
+                            range_min=None, range_max=None) -> LidarResult:
+    """`lidar_heading` from `sensor_msgs/LaserScan` fields.
+
+    The beam angles are angle_min + i * angle_increment (CCW, REP-103: a clockwise RPLidar
+    must be converted by its adapter first). `range_min`/`range_max`, when given, replace
+    the params' limits, as the message's own limits describe its sensor.
+    """
+    ranges = jnp.asarray(ranges)
+    if ranges.ndim < 1:
+        raise ValueError(f"ranges must be (..., N), got shape {ranges.shape}")
+    if isinstance(angle_increment, (int, float)) and angle_increment == 0:
+        raise ValueError("angle_increment must be non-zero")
+    n = ranges.shape[-1]
+    angles = angle_min + angle_increment * jnp.arange(n, dtype=jnp.float32)
+    if range_min is not None:
+        params = params.replace(range_min=range_min)
+    if range_max is not None:
+        params = params.replace(range_max=range_max)
+    return lidar_heading(params, ranges, angles)
+
+
+def beam_angles(n: int = 360, start: float = -math.pi) -> np.ndarray:
+    """`n` evenly spaced CCW beam angles covering a full turn from `start` (radians)."""
+    return (start + 2 * math.pi * np.arange(n) / n).astype(np.float32)
