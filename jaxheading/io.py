@@ -1,0 +1,143 @@
+"""Reading the CLI's inputs: images (PNG/JPEG) and scans (.npz, .csv, .json).
+
+Every failure is an `InputError` whose message names the problem in one line; the CLI
+prefixes the file name. NumPy and imageio only.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["InputError", "load_image", "load_scan"]
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
+SCAN_SUFFIXES = {".npz", ".csv", ".json"}
+
+
+class InputError(ValueError):
+    """An input file that cannot be used, with a one-line reason."""
+
+
+def load_image(path) -> np.ndarray:
+    """RGB uint8 `(H, W, 3)` from a PNG or JPEG of any size (grey and RGBA are converted)."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise InputError(f"not a PNG or JPEG image (suffix {path.suffix or 'none'!r})")
+    try:
+        image = np.asarray(iio.imread(path, plugin="pillow"))
+    except FileNotFoundError:
+        raise InputError("no such file") from None
+    except Exception:  # imageio/Pillow raise many types for a corrupt file
+        raise InputError(f"cannot decode as {path.suffix.lstrip('.').upper()}: the file is "
+                         "corrupt or not an image") from None
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    if image.dtype == bool:
+        image = image.astype(np.uint8) * 255
+    if image.dtype != np.uint8:
+        raise InputError(f"unsupported pixel type {image.dtype}")
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=-1)
+    if image.ndim != 3 or image.shape[-1] not in (1, 3, 4):
+        raise InputError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
+    if image.shape[-1] == 1:
+        image = np.repeat(image, 3, axis=-1)
+    image = image[..., :3]
+    if min(image.shape[:2]) < 16:
+        raise InputError(f"image of {image.shape[1]}x{image.shape[0]} px is too small "
+                         f"(need at least 16x16)")
+    return np.ascontiguousarray(image)
+
+
+def _scan_from_mapping(data) -> dict:
+    """ranges + angles, or LaserScan fields, from a dict-like object."""
+    keys = set(data.keys())
+    if "ranges" not in keys:
+        raise InputError(f"scan needs 'ranges'; found keys {sorted(keys)}")
+    ranges = np.asarray(data["ranges"], dtype=np.float32).ravel()
+    scan = {}
+    if "angles" in keys:
+        angles = np.asarray(data["angles"], dtype=np.float32).ravel()
+    elif {"angle_min", "angle_increment"} <= keys:
+        angle_min = float(np.asarray(data["angle_min"]))
+        increment = float(np.asarray(data["angle_increment"]))
+        if increment == 0:
+            raise InputError("angle_increment is 0")
+        angles = (angle_min + increment * np.arange(ranges.size)).astype(np.float32)
+    else:
+        raise InputError("scan needs 'angles', or 'angle_min' and 'angle_increment' "
+                         f"(LaserScan fields); found keys {sorted(keys)}")
+    for key in ("range_min", "range_max"):
+        if key in keys:
+            scan[key] = float(np.asarray(data[key]))
+    if ranges.size == 0:
+        raise InputError("scan has no beams")
+    if angles.shape != ranges.shape:
+        raise InputError(f"{angles.size} angles for {ranges.size} ranges")
+    if not np.all(np.isfinite(angles)):
+        raise InputError("angles must be finite")
+    scan.update(ranges=ranges, angles=angles)
+    return scan
+
+
+def _read_csv(path: Path) -> dict:
+    """Two columns, angle (rad) and range (m); a header row naming them is optional."""
+    with path.open(newline="") as handle:
+        rows = [row for row in csv.reader(handle) if row and not row[0].startswith("#")]
+    if not rows:
+        raise InputError("empty CSV")
+    header = [cell.strip().lower() for cell in rows[0]]
+    try:
+        float(header[0])
+        names = ["angle", "range"]
+    except ValueError:
+        names, rows = header, rows[1:]
+    aliases = {"angles": "angle", "ranges": "range", "theta": "angle", "r": "range"}
+    names = [aliases.get(n, n) for n in names]
+    if "angle" not in names or "range" not in names:
+        raise InputError(f"CSV needs columns 'angle' and 'range', got {names}")
+    ia, ir = names.index("angle"), names.index("range")
+    try:
+        values = np.array([[float(r[ia]), float(r[ir])] for r in rows], dtype=np.float32)
+    except (ValueError, IndexError) as err:
+        raise InputError(f"bad CSV row: {err}") from None
+    return _scan_from_mapping({"angles": values[:, 0], "ranges": values[:, 1]})
+
+
+def load_scan(path) -> dict:
+    """A scan as {'ranges', 'angles'[, 'range_min', 'range_max']}, float32 arrays.
+
+    `.npz` and `.json` hold `ranges` with `angles` (body-frame CCW, rad) or the LaserScan
+    fields `angle_min`, `angle_increment` (and optionally `range_min`, `range_max`). JSON
+    has no inf or NaN: write no-returns as "inf" (or Python's Infinity) and use null for an
+    erroneous beam (read as NaN, which the estimator excludes). `.csv` holds angle, range
+    columns.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in SCAN_SUFFIXES:
+        raise InputError(f"not a scan file (.npz, .csv, .json), suffix {suffix or 'none'!r}")
+    if not path.exists():
+        raise InputError("no such file")
+    try:
+        if suffix == ".npz":
+            with np.load(path, allow_pickle=False) as data:
+                return _scan_from_mapping({k: data[k] for k in data.files})
+        if suffix == ".csv":
+            return _read_csv(path)
+        data = json.loads(path.read_text())
+        if not isinstance(data, dict):
+            raise InputError("JSON scan must be an object")
+        if isinstance(data.get("ranges"), list):
+            data["ranges"] = [np.nan if v is None else float(v) for v in data["ranges"]]
+        return _scan_from_mapping(data)
+    except InputError:
+        raise
+    except (ValueError, OSError, TypeError) as err:
+        raise InputError(f"cannot read scan: {err}".splitlines()[0]) from None
