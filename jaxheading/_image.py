@@ -16,9 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# OpenCV's fixed-point BT.601 weights (cv2.COLOR_RGB2GRAY on uint8): R, G, B and shift 14.
-_GREY_WEIGHTS = (4899, 9617, 1868)
-_GREY_SHIFT = 14
+# BT.601 luma in 15-bit fixed point, as OpenCV >= 5 computes cv2.COLOR_RGB2GRAY on uint8
+# (0.299, 0.587, 0.114) * 2^15. OpenCV 4 used 14 bits and differs by +-1 on ~0.3% of colours.
+_GREY_WEIGHTS = (9798, 19235, 3735)
+_GREY_SHIFT = 15
 
 
 def split_batch(image, name: str = "image"):
@@ -53,7 +54,7 @@ def map_images(fn, image, name: str = "image"):
 
 
 def grey_levels(image) -> jax.Array:
-    """Grey levels 0..255 as int32, `(H, W)`, bit-identical to OpenCV's RGB2GRAY on uint8.
+    """Grey levels 0..255 as int32 `(H, W)`, bit-identical to OpenCV (>= 5) RGB2GRAY on uint8.
 
     Float input is quantised first, round(255 * clip(x, 0, 1)), so a float image and its
     uint8 twin give the same levels.

@@ -97,7 +97,8 @@ def _estimate_one(args, params, estimate, path: Path):
     image = io.load_image(path)
     result = estimate(params, image)
     if args.overlay:
-        save = overlay.save_depth_overlay if args.method == "depth" else overlay.save_contour_overlay
+        depth = args.method == "depth"
+        save = overlay.save_depth_overlay if depth else overlay.save_contour_overlay
         save(Path(args.overlay) / f"{path.stem}_{args.method}.png", image, result)
     return _image_record(path, image, result, args.method)
 

@@ -75,7 +75,7 @@ def save_lidar_overlay(path, ranges, angles, result, range_max: float):
     d = {k: np.asarray(getattr(result, k)) for k in ("d_centre", "d_left", "d_right")}
     total = sum(d.values())
     scale = range_max / max(np.linalg.norm(total), 1e-9)
-    for (name, vec), colour in zip(d.items(), ("tab:green", "tab:blue", "tab:orange")):
+    for (name, vec), colour in zip(d.items(), ("tab:green", "tab:blue", "tab:orange"), strict=True):
         ax.arrow(0, 0, -vec[1] * scale, vec[0] * scale, color=colour, width=0.05,
                  length_includes_head=True, label=name)
     ax.arrow(0, 0, -total[1] * scale, total[0] * scale, color="red", width=0.1,

@@ -25,7 +25,7 @@ def files(tmp_path_factory):
              angle_increment=2 * math.pi / 360, range_min=0.15, range_max=12.0)
     with (d / "scan.csv").open("w") as f:
         f.write("angle,range\n")
-        f.writelines(f"{x},{y}\n" for x, y in zip(a, r))
+        f.writelines(f"{x},{y}\n" for x, y in zip(a, r, strict=True))
     (d / "scan.json").write_text(json.dumps(
         {"ranges": ["inf" if not np.isfinite(v) else float(v) for v in r],
          "angle_min": -math.pi, "angle_increment": 2 * math.pi / 360}))

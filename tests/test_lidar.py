@@ -93,7 +93,7 @@ def test_matches_numpy_reference_on_random_and_tunnel_scans():
 
 def test_mirrored_scan_negates_rate():
     rng = np.random.default_rng(1)
-    for seed in range(10):
+    for _ in range(10):
         r = rng.uniform(0.5, 11.0, 360).astype(np.float32)
         mirrored = np.empty_like(r)
         # beam at angle a goes to -a: index i (a = -pi + i deg) -> (360 - i) % 360
