@@ -1,0 +1,85 @@
+"""Geometry for the crash test and the flight metrics: where the MAV is along the tunnel.
+
+All from `TunnelMeta` arrays, never from MJX contacts, so the clearance is a smooth
+function of the MAV's position almost everywhere (and its gradient is clean).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jaxheading._pytree import pytree_dataclass
+
+__all__ = ["TunnelArrays", "tunnel_arrays", "locate", "WINDOW"]
+
+WINDOW = 12  # centreline samples searched each side of the last match (1.2 m)
+
+
+@pytree_dataclass
+class TunnelArrays:
+    """`TunnelMeta` on the device (float32)."""
+
+    s: jnp.ndarray
+    centre: jnp.ndarray
+    tangent: jnp.ndarray
+    normal: jnp.ndarray
+    half_width: jnp.ndarray
+    floor_z: jnp.ndarray
+    height: jnp.ndarray
+    capsule_ends: jnp.ndarray
+    capsule_radius: jnp.ndarray
+    box_centre: jnp.ndarray
+    box_rot: jnp.ndarray
+    box_half: jnp.ndarray
+
+
+def tunnel_arrays(meta) -> TunnelArrays:
+    return TunnelArrays(
+        s=jnp.asarray(meta.s), centre=jnp.asarray(meta.centre),
+        tangent=jnp.asarray(meta.tangent), normal=jnp.asarray(meta.normal),
+        half_width=jnp.asarray(meta.half_width), floor_z=jnp.asarray(meta.floor_z),
+        height=jnp.float32(meta.height), capsule_ends=jnp.asarray(meta.capsule_ends),
+        capsule_radius=jnp.asarray(meta.capsule_radius),
+        box_centre=jnp.asarray(meta.box_centre), box_rot=jnp.asarray(meta.box_rot),
+        box_half=jnp.asarray(meta.box_half),
+    )
+
+
+def _clutter_clearance(t: TunnelArrays, pos):
+    """Distance from pos to the nearest clutter surface (inf when there is none)."""
+    best = jnp.inf
+    if t.capsule_radius.shape[0]:
+        a, b = t.capsule_ends[:, 0], t.capsule_ends[:, 1]
+        ab = b - a
+        u = jnp.clip(((pos - a) * ab).sum(-1) / jnp.maximum((ab * ab).sum(-1), 1e-9), 0, 1)
+        gap = pos - (a + u[:, None] * ab)
+        dist = jnp.sqrt((gap * gap).sum(-1) + 1e-12) - t.capsule_radius
+        best = jnp.minimum(best, dist.min())
+    if t.box_half.shape[0]:
+        local = jnp.einsum("nji,nj->ni", t.box_rot, pos - t.box_centre)
+        q = jnp.abs(local) - t.box_half
+        outside = jnp.sqrt((jnp.maximum(q, 0.0) ** 2).sum(-1) + 1e-12)
+        dist = outside + jnp.minimum(q.max(-1), 0.0)
+        best = jnp.minimum(best, dist.min())
+    return best
+
+
+def locate(t: TunnelArrays, pos, index):
+    """Where `pos` (3,) is in the tunnel, searching near the previous sample `index`.
+
+    Returns (index, s, lateral, clearance, tangent): arc length along the centreline (m),
+    signed lateral offset (m, + = left of the centreline), distance from pos to the
+    nearest wall, floor, ceiling or clutter surface (m), and the local unit tangent.
+    """
+    n = t.s.shape[0]
+    window = jnp.clip(index + jnp.arange(-WINDOW, WINDOW + 1), 0, n - 1)
+    offsets = pos[:2] - t.centre[window, :2]
+    index = window[jnp.argmin((offsets * offsets).sum(-1))]
+    rel = pos - t.centre[index]
+    tangent = t.tangent[index]
+    s = t.s[index] + (rel * tangent).sum()
+    lateral = (rel * t.normal[index]).sum()
+    height = pos[2] - t.floor_z[index]
+    walls = jnp.minimum(t.half_width[index] - jnp.abs(lateral),
+                        jnp.minimum(height, t.height - height))
+    return index, s, lateral, jnp.minimum(walls, _clutter_clearance(t, pos)), tangent

@@ -1,0 +1,260 @@
+"""The closed loop, pure and jittable: sensor -> estimator -> controller -> mjx.step.
+
+    rollout(world, config, gains, key) -> (Metrics, Trace | None)     one drone
+    fly(world, config, gains, keys)                                     vmapped over drones
+
+Time is two nested `lax.scan`s: an outer one over sensor ticks (10 Hz lidar, 20 Hz
+camera: the method's own sensor rate) and an inner one over the physics steps between
+ticks (100 Hz). The heading method is static; the gains (beta, theta_geom) are a pytree,
+one per drone, so a population of candidates is one `vmap`.
+
+Randomisation by PRNG key: initial lateral offset and yaw, sensor noise and dropouts.
+Candidates that share a key share all of it (common random numbers).
+After a crash or the end of the tunnel the physics runs on but the metrics freeze, so
+shapes stay fixed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from mujoco import mjx
+
+import jaxheading as jh
+from jaxheading import rate as _rate
+from jaxheading._pytree import pytree_dataclass, static_field
+from sim import world as _world
+from sim.controller import Command, ControllerParams, control, euler_zyx
+from sim.lidar import LidarSensor, beam_angles, lidar_scan
+from sim.metrics import locate, tunnel_arrays
+from sim.tunnel import MAV_RADIUS
+
+__all__ = ["Gains", "FlightConfig", "Metrics", "Trace", "rollout", "fly", "METHODS",
+           "paper_gains"]
+
+METHODS = ("lidar", "depth", "contour", "cnn")
+_FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
+
+
+@pytree_dataclass
+class Gains:
+    """What the tuners vary; one per drone. beta is used by camera methods, theta_geom by lidar."""
+
+    beta: float = _rate.BETA_CONTOUR
+    theta_geom: float = _rate.THETA_GEOM
+
+
+def paper_gains(method: str) -> Gains:
+    """The paper's settings (section 4) for a method."""
+    beta = _rate.BETA_DEPTH if method == "depth" else _rate.BETA_CONTOUR
+    return Gains(beta=beta, theta_geom=_rate.THETA_GEOM)
+
+
+@pytree_dataclass
+class FlightConfig:
+    """Everything about an episode but the gains. Sizes and the method are static."""
+
+    method: str = static_field("lidar")
+    duration: float = static_field(70.0)  # s
+    trace: bool = static_field(False)  # also return per-tick traces for plots
+    median_window: int = static_field(5)  # lidar estimator median filter (paper 4.4)
+    vx: float = 0.5  # m/s forward (paper)
+    altitude: float = 1.0  # m above the floor (paper)
+    start_s: float = 1.0  # m along the centreline
+    max_offset: float = 0.5  # m, initial lateral offset drawn in +-max_offset
+    max_yaw: float = 0.3  # rad, initial yaw error drawn in +-max_yaw
+    yaw_sign: float = 1.0  # -1 flips the estimator's sign (the convention test)
+    avoid_walls: bool = static_field(False)  # potential-field lateral push from the lidar
+    field_gain: float = 0.5  # m/s per (1/m^2) of the potential field
+    max_yaw_rate: float = _rate.MAX_YAW_RATE
+    lidar: LidarSensor = LidarSensor()
+    controller: ControllerParams = ControllerParams()
+    camera: object = None  # sim.camera.CameraParams for camera methods (None -> default)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose from {METHODS}")
+        if self.method == "cnn":
+            raise ValueError("the cnn method needs trained weights, which do not exist yet")
+        if not (isinstance(self.duration, (int, float)) and self.duration > 0):
+            raise ValueError(f"duration must be > 0 s, got {self.duration!r}")
+
+
+@pytree_dataclass
+class Metrics:
+    """Per drone. Times in s, lengths in m, rates in rad/s."""
+
+    crashed: jax.Array
+    reached_end: jax.Array
+    success: jax.Array  # reached the end without crashing
+    progress: jax.Array  # m along the centreline from the start
+    progress_frac: jax.Array  # of the distance from the start to the finish
+    time: jax.Array  # until crash or finish (else the duration)
+    rms_lateral: jax.Array
+    min_clearance: jax.Array
+    rms_yaw_rate: jax.Array  # of the commanded rate
+    sign_flips_per_s: jax.Array  # commanded yaw-rate sign changes per second
+    rms_heading_error: jax.Array  # body heading vs the centreline tangent
+    soft_wall: jax.Array  # integral of softplus(margin - clearance): smooth crash proxy
+
+
+@pytree_dataclass
+class Trace:
+    """Per sensor tick: position, yaw, commanded rate, arc length, lateral offset, clearance."""
+
+    pos: jax.Array
+    yaw: jax.Array
+    yaw_rate: jax.Array
+    s: jax.Array
+    lateral: jax.Array
+    clearance: jax.Array
+    alive: jax.Array
+
+
+def _sensor_hz(config: FlightConfig) -> float:
+    return config.lidar.rate_hz if config.method == "lidar" else 20.0
+
+
+def _camera_params(config: FlightConfig):
+    from sim.camera import CameraParams
+
+    return config.camera if config.camera is not None else CameraParams()
+
+
+def _heading_command(world, config, gains, d, qpos, key):
+    """(yaw rate, lateral velocity) commands from this tick's sensor reading."""
+    k_lidar, k_cam = jax.random.split(key)
+    vy = jnp.float32(0.0)
+    if config.method == "lidar" or config.avoid_walls:
+        ranges, _ = lidar_scan(world, config.lidar, d, qpos, k_lidar)
+        angles = beam_angles(config.lidar.n_beams)
+        if config.avoid_walls:
+            vy = _potential_field(config, ranges, angles)
+    if config.method == "lidar":
+        params = jh.LidarParams(theta_geom=gains.theta_geom, range_min=config.lidar.range_min,
+                                range_max=config.lidar.range_max,
+                                max_yaw_rate=config.max_yaw_rate,
+                                median_window=config.median_window)
+        rate = jh.lidar_heading(params, ranges, angles).yaw_rate
+    else:
+        from sim.camera import render
+
+        image, _ = render(world, _camera_params(config), d, qpos, k_cam)
+        if config.method == "depth":
+            est = jh.depth_heading(jh.DepthParams(beta=gains.beta,
+                                                  max_yaw_rate=config.max_yaw_rate), image)
+        else:
+            est = jh.contour_heading(jh.ContourParams(beta=gains.beta,
+                                                      max_yaw_rate=config.max_yaw_rate), image)
+        rate = est.yaw_rate
+    return config.yaw_sign * rate, vy
+
+
+def _potential_field(config, ranges, angles):
+    """Lateral velocity away from close side returns (paper section 4's potential field)."""
+    r = jnp.where(ranges > 0, ranges, config.lidar.range_max)
+    side = jnp.abs(jnp.sin(angles)) > math.sin(math.pi / 6)  # beams 30-150 deg off the nose
+    push = jnp.where(side, -jnp.sin(angles) / (r * r), 0.0).sum() / side.sum()
+    return jnp.clip(config.field_gain * push, -0.3, 0.3)
+
+
+def rollout(world, config: FlightConfig, gains: Gains, key):
+    """One drone's episode: (Metrics, Trace or None). Pure; jit and vmap it."""
+    tunnel = tunnel_arrays(world.meta)
+    dt = world.model.opt.timestep
+    sensor_hz = _sensor_hz(config)
+    steps_per_tick = max(1, int(round(1.0 / (sensor_hz * dt))))
+    n_ticks = int(math.ceil(config.duration * sensor_hz))
+    tick_dt = steps_per_tick * dt
+    finish_s = float(world.meta.length) - _FINISH_MARGIN
+
+    k_off, k_yaw, k_run = jax.random.split(key, 3)
+    offset = config.max_offset * jax.random.uniform(k_off, (), minval=-1.0, maxval=1.0)
+    yaw_err = config.max_yaw * jax.random.uniform(k_yaw, (), minval=-1.0, maxval=1.0)
+    i0 = int(round(config.start_s / float(world.meta.s[1] - world.meta.s[0])))
+    start = tunnel.centre[i0] + offset * tunnel.normal[i0] + jnp.array([0, 0, config.altitude])
+    heading0 = jnp.arctan2(tunnel.tangent[i0, 1], tunnel.tangent[i0, 0])
+    d = mjx.forward(world.mx, _world.initial_data(world, start, heading0 + yaw_err))
+    _, s0, *_ = locate(tunnel, start, jnp.int32(i0))
+
+    zero = jnp.float32(0.0)
+    acc0 = dict(
+        alive=jnp.bool_(True), crashed=jnp.bool_(False), reached=jnp.bool_(False),
+        time=zero, s_max=s0, lat2=zero, n=zero, min_clear=jnp.float32(jnp.inf),
+        rate2=zero, flips=zero, ticks=zero, head2=zero, soft=zero, last_rate=zero,
+        index=jnp.int32(i0),
+    )
+
+    def physics_step(carry, _):
+        d, acc, cmd = carry
+        qpos, qvel = d.qpos, d.qvel
+        index, s, lateral, clear, tangent = locate(tunnel, qpos[:3], acc["index"])
+        floor = tunnel.floor_z[index]
+        ctrl = control(config.controller, qpos[:7], qvel[:6], floor, cmd)
+        d = mjx.step(world.mx, d.replace(ctrl=ctrl))
+        alive = acc["alive"]
+        crashed = alive & (clear < MAV_RADIUS)
+        reached = alive & ~crashed & (s >= finish_s)
+        live = alive.astype(jnp.float32)
+        _, _, yaw = euler_zyx(qpos[3:7])
+        head_err = jnp.arctan2(jnp.sin(yaw - jnp.arctan2(tangent[1], tangent[0])),
+                               jnp.cos(yaw - jnp.arctan2(tangent[1], tangent[0])))
+        acc = dict(
+            acc, alive=alive & ~crashed & ~reached, crashed=acc["crashed"] | crashed,
+            reached=acc["reached"] | reached, time=acc["time"] + live * dt,
+            s_max=jnp.where(alive, jnp.maximum(acc["s_max"], s), acc["s_max"]),
+            lat2=acc["lat2"] + live * lateral**2, n=acc["n"] + live,
+            min_clear=jnp.where(alive, jnp.minimum(acc["min_clear"], clear),
+                                acc["min_clear"]),
+            head2=acc["head2"] + live * head_err**2,
+            soft=acc["soft"] + live * dt * jax.nn.softplus(10.0 * (MAV_RADIUS + 0.2 - clear))
+            / 10.0,
+            index=index,
+        )
+        return (d, acc, cmd), None
+
+    def tick(carry, tick_key):
+        d, acc = carry
+        rate, vy = _heading_command(world, config, gains, d, d.qpos[:7], tick_key)
+        cmd = Command(vx=config.vx, vy=vy, altitude=config.altitude, yaw_rate=rate)
+        live = acc["alive"].astype(jnp.float32)
+        flip = (rate * acc["last_rate"] < 0).astype(jnp.float32)
+        acc = dict(acc, rate2=acc["rate2"] + live * rate**2, ticks=acc["ticks"] + live,
+                   flips=acc["flips"] + live * flip,
+                   last_rate=jnp.where(rate != 0, rate, acc["last_rate"]))
+        trace_row = None
+        if config.trace:
+            _, s, lateral, clear, _ = locate(tunnel, d.qpos[:3], acc["index"])
+            trace_row = Trace(pos=d.qpos[:3], yaw=euler_zyx(d.qpos[3:7])[2], yaw_rate=rate,
+                              s=s, lateral=lateral, clearance=clear, alive=acc["alive"])
+        (d, acc, _), _ = lax.scan(physics_step, (d, acc, cmd), None, length=steps_per_tick)
+        return (d, acc), trace_row
+
+    keys = jax.random.split(k_run, n_ticks)
+    (d, acc), trace = lax.scan(tick, (d, acc0), keys)
+    n = jnp.maximum(acc["n"], 1.0)
+    ticks = jnp.maximum(acc["ticks"], 1.0)
+    progress = acc["s_max"] - s0
+    reached, crashed = acc["reached"], acc["crashed"]
+    metrics = Metrics(
+        crashed=crashed, reached_end=reached, success=reached & ~crashed, progress=progress,
+        progress_frac=jnp.clip(progress / (finish_s - s0), 0.0, 1.0), time=acc["time"],
+        rms_lateral=jnp.sqrt(acc["lat2"] / n), min_clearance=acc["min_clear"],
+        rms_yaw_rate=jnp.sqrt(acc["rate2"] / ticks),
+        sign_flips_per_s=acc["flips"] / jnp.maximum(ticks * tick_dt, tick_dt),
+        rms_heading_error=jnp.sqrt(acc["head2"] / n), soft_wall=acc["soft"],
+    )
+    return metrics, trace
+
+
+def fly(world, config: FlightConfig, gains: Gains, keys):
+    """`rollout` vmapped over drones: gains leaves and keys carry a leading (N,) axis.
+
+    Scalar gains are broadcast to every drone.
+    """
+    n = keys.shape[0]
+    gains = jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), gains)
+    return jax.vmap(lambda g, k: rollout(world, config, g, k))(gains, keys)
