@@ -3,6 +3,16 @@
     grey -> Otsu threshold t* (256 bins) -> dark class (grey <= t*)
          -> 8-connected components -> largest by pixel area -> bounding box -> its centre
 
+That is `mode="paper"`, the method as the paper states it. In a self-lit tunnel the dark
+class often joins the unlit ceiling (or floor) to the far end, the largest region then
+spans the frame and its box centre sticks near the image centre. Variants that fix it:
+
+  - "moments": the region's moment centroid (mean pixel position) instead of its box;
+  - "otsu2": a second Otsu level inside the dark class (grey <= t2 <= t*), so only the
+    darkest pixels, the far end, form the region; then its box centre;
+  - "band": only the horizontal band of `band` x image height around the centre row,
+    where the far end of a level tunnel appears, then the box centre.
+
 Everything here has a fixed shape: a 256-bin histogram, an `(H, W)` label map and masks.
 The outer Moore-neighbour boundary of the chosen region is traced on the host by
 `jaxheading.runtime.moore.moore_boundary` for overlays; the estimate needs only the box.
@@ -15,14 +25,15 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxheading import rate as _rate
-from jaxheading._image import grey_levels, map_images, split_batch
-from jaxheading._pytree import check_positive, pytree_dataclass
+from jaxheading._image import grey_levels, map_images, pixel_grid, split_batch
+from jaxheading._pytree import check_positive, pytree_dataclass, static_field
 
 __all__ = [
     "ContourParams", "ContourResult", "contour_heading", "otsu_threshold", "label_components",
 ]
 
 _MAX_PIXELS = 8_000_000  # the Otsu sums stay exact in int32 up to 255 * 8.4e6
+MODES = ("paper", "moments", "otsu2", "band")
 
 
 @pytree_dataclass
@@ -32,11 +43,17 @@ class ContourParams:
     beta: float = _rate.BETA_CONTOUR
     alpha: float | None = None
     max_yaw_rate: float = _rate.MAX_YAW_RATE
+    mode: str = static_field("paper")  # one of MODES (module docstring)
+    band: float = static_field(1 / 3)  # "band" mode: band height as a fraction of H
 
     def __post_init__(self):
         check_positive("ContourParams", beta=self.beta, max_yaw_rate=self.max_yaw_rate)
         if self.alpha is not None:
             check_positive("ContourParams", alpha=self.alpha)
+        if self.mode not in MODES:
+            raise ValueError(f"ContourParams.mode must be one of {MODES}, got {self.mode!r}")
+        if not 0 < self.band <= 1:
+            raise ValueError(f"ContourParams.band must be in (0, 1], got {self.band!r}")
 
 
 @pytree_dataclass
@@ -51,7 +68,7 @@ class ContourResult:
     sy: jax.Array
     yaw_rate: jax.Array
     valid: jax.Array
-    threshold: jax.Array  # int32 grey level; dark class is grey <= threshold
+    threshold: jax.Array  # int32 grey level; dark class is grey <= threshold (t2 in otsu2)
     box: jax.Array  # (4,) int32 inclusive pixel indices x0, y0, x1, y1
     area: jax.Array  # int32 pixels in the chosen region
     mask: jax.Array  # (H, W) bool, the chosen region
@@ -61,8 +78,8 @@ def _histogram(levels):
     return jnp.zeros(256, jnp.int32).at[levels.ravel()].add(1)
 
 
-def _otsu_from_levels(levels):
-    """Otsu threshold of int levels 0..255; equals skimage.filters.threshold_otsu on uint8.
+def _otsu_from_hist(hist):
+    """(threshold, has_two_levels) of a 256-bin histogram; equals skimage's threshold_otsu.
 
     skimage maximises w1 * w2 * (m1 - m2)^2 over thresholds inside the image's range and
     returns the first maximum. We evaluate the same quantity as a^2 / (w1 * w2) with
@@ -70,21 +87,26 @@ def _otsu_from_levels(levels):
     exact in int32, so float32 rounding stays near 3e-7 relative instead of the cancellation
     of m1 - m2 in float32.
     """
-    hist = _histogram(levels)
     level = jnp.arange(256, dtype=jnp.int32)
     w1 = jnp.cumsum(hist)  # pixels <= t
     s1 = jnp.cumsum(hist * level)
-    n, s = w1[-1], s1[-1]
+    n, s = jnp.maximum(w1[-1], 1), s1[-1]
     q, r = s // n, s % n
-    w2 = n - w1
+    w2 = w1[-1] - w1
     exact = (s1 - q * w1).astype(jnp.float32)
     a_over_n = exact - r.astype(jnp.float32) / n.astype(jnp.float32) * w1.astype(jnp.float32)
     ok = (w1 > 0) & (w2 > 0)
     denom = jnp.where(ok, w1.astype(jnp.float32) * w2.astype(jnp.float32), 1.0)
     score = jnp.where(ok, a_over_n * a_over_n / denom, -1.0)
-    lo, hi = levels.min(), levels.max()
+    occupied = hist > 0
+    lo = jnp.argmax(occupied).astype(jnp.int32)
+    two_levels = occupied.sum() > 1
     # A single grey level: skimage returns that level; the dark class is then everything.
-    return jnp.where(hi > lo, jnp.argmax(score).astype(jnp.int32), lo), hi > lo
+    return jnp.where(two_levels, jnp.argmax(score).astype(jnp.int32), lo), two_levels
+
+
+def _otsu_from_levels(levels):
+    return _otsu_from_hist(_histogram(levels))
 
 
 def otsu_threshold(image) -> jax.Array:
@@ -168,15 +190,36 @@ def _bounding_box(region):
     return jnp.stack([x0, y0, x1, y1]).astype(jnp.int32)
 
 
+def _dark_class(params: ContourParams, levels):
+    """(dark mask, threshold used, has contrast) for the params' mode."""
+    hist = _histogram(levels)
+    threshold, contrast = _otsu_from_hist(hist)
+    if params.mode == "otsu2":
+        inner, split = _otsu_from_hist(jnp.where(jnp.arange(256) <= threshold, hist, 0))
+        threshold = jnp.where(split, inner, threshold)
+    dark = levels <= threshold
+    if params.mode == "band":
+        h = levels.shape[0]
+        rows = jnp.arange(h) + 0.5
+        dark &= (jnp.abs(rows - h / 2) <= params.band * h / 2)[:, None]
+    return dark, threshold, contrast
+
+
 def _contour_core(params: ContourParams, image) -> ContourResult:
     levels = grey_levels(image)
     h, w = levels.shape
-    threshold, contrast = _otsu_from_levels(levels)
-    region, area = _largest_component(levels <= threshold)
+    dark, threshold, contrast = _dark_class(params, levels)
+    region, area = _largest_component(dark)
     box = _bounding_box(region)
-    # Box centre in continuous coordinates: OpenCV's x + width / 2.
-    sx = jnp.where(contrast, (box[0] + box[2] + 1) / 2.0, w / 2.0).astype(jnp.float32)
-    sy = jnp.where(contrast, (box[1] + box[3] + 1) / 2.0, h / 2.0).astype(jnp.float32)
+    if params.mode == "moments":
+        xs, ys = pixel_grid(h, w)
+        n = jnp.maximum(area, 1).astype(jnp.float32)
+        cx, cy = (xs * region).sum() / n, (ys * region).sum() / n
+    else:  # box centre in continuous coordinates: OpenCV's x + width / 2
+        cx, cy = (box[0] + box[2] + 1) / 2.0, (box[1] + box[3] + 1) / 2.0
+    contrast &= area > 0
+    sx = jnp.where(contrast, cx, w / 2.0).astype(jnp.float32)
+    sy = jnp.where(contrast, cy, h / 2.0).astype(jnp.float32)
     alpha = w if params.alpha is None else params.alpha
     rate = _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate)
     return ContourResult(

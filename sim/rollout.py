@@ -20,6 +20,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from mujoco import mjx
 
@@ -32,8 +33,8 @@ from sim.lidar import LidarSensor, beam_angles, lidar_scan
 from sim.metrics import locate, tunnel_arrays
 from sim.tunnel import MAV_RADIUS
 
-__all__ = ["Gains", "FlightConfig", "Metrics", "Trace", "rollout", "fly", "METHODS",
-           "paper_gains"]
+__all__ = ["Gains", "FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly",
+           "fly_chunked", "init_state", "advance", "finish", "METHODS", "paper_gains"]
 
 METHODS = ("lidar", "depth", "contour", "cnn")
 _FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
@@ -106,6 +107,7 @@ class Trace:
     """Per sensor tick: position, yaw, commanded rate, arc length, lateral offset, clearance."""
 
     pos: jax.Array
+    quat: jax.Array
     yaw: jax.Array
     yaw_rate: jax.Array
     s: jax.Array
@@ -161,16 +163,30 @@ def _potential_field(config, ranges, angles):
     return jnp.clip(config.field_gain * push, -0.3, 0.3)
 
 
-def rollout(world, config: FlightConfig, gains: Gains, key):
-    """One drone's episode: (Metrics, Trace or None). Pure; jit and vmap it."""
-    tunnel = tunnel_arrays(world.meta)
-    dt = world.model.opt.timestep
+@pytree_dataclass
+class FlightState:
+    """One drone between sensor ticks: MJX data, tick count, PRNG key and running sums."""
+
+    d: mjx.Data
+    tick: jax.Array
+    key: jax.Array
+    s0: jax.Array
+    acc: dict
+
+
+def _timing(world, config: FlightConfig):
+    """(physics dt, physics steps per tick, ticks per episode, tick dt, finish arc length)."""
+    dt = float(world.model.opt.timestep)
     sensor_hz = _sensor_hz(config)
     steps_per_tick = max(1, int(round(1.0 / (sensor_hz * dt))))
     n_ticks = int(math.ceil(config.duration * sensor_hz))
-    tick_dt = steps_per_tick * dt
     finish_s = float(world.meta.length) - _FINISH_MARGIN
+    return dt, steps_per_tick, n_ticks, steps_per_tick * dt, finish_s
 
+
+def init_state(world, config: FlightConfig, key) -> FlightState:
+    """The MAV at the start with a random lateral offset and yaw error drawn from `key`."""
+    tunnel = tunnel_arrays(world.meta)
     k_off, k_yaw, k_run = jax.random.split(key, 3)
     offset = config.max_offset * jax.random.uniform(k_off, (), minval=-1.0, maxval=1.0)
     yaw_err = config.max_yaw * jax.random.uniform(k_yaw, (), minval=-1.0, maxval=1.0)
@@ -179,14 +195,20 @@ def rollout(world, config: FlightConfig, gains: Gains, key):
     heading0 = jnp.arctan2(tunnel.tangent[i0, 1], tunnel.tangent[i0, 0])
     d = mjx.forward(world.mx, _world.initial_data(world, start, heading0 + yaw_err))
     _, s0, *_ = locate(tunnel, start, jnp.int32(i0))
-
     zero = jnp.float32(0.0)
-    acc0 = dict(
+    acc = dict(
         alive=jnp.bool_(True), crashed=jnp.bool_(False), reached=jnp.bool_(False),
         time=zero, s_max=s0, lat2=zero, n=zero, min_clear=jnp.float32(jnp.inf),
         rate2=zero, flips=zero, ticks=zero, head2=zero, soft=zero, last_rate=zero,
         index=jnp.int32(i0),
     )
+    return FlightState(d=d, tick=jnp.int32(0), key=k_run, s0=s0, acc=acc)
+
+
+def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_ticks: int):
+    """Fly `n_ticks` sensor ticks: (state, Trace of n_ticks rows or None)."""
+    tunnel = tunnel_arrays(world.meta)
+    dt, steps_per_tick, _, _, finish_s = _timing(world, config)
 
     def physics_step(carry, _):
         d, acc, cmd = carry
@@ -200,8 +222,8 @@ def rollout(world, config: FlightConfig, gains: Gains, key):
         reached = alive & ~crashed & (s >= finish_s)
         live = alive.astype(jnp.float32)
         _, _, yaw = euler_zyx(qpos[3:7])
-        head_err = jnp.arctan2(jnp.sin(yaw - jnp.arctan2(tangent[1], tangent[0])),
-                               jnp.cos(yaw - jnp.arctan2(tangent[1], tangent[0])))
+        delta = yaw - jnp.arctan2(tangent[1], tangent[0])
+        head_err = jnp.arctan2(jnp.sin(delta), jnp.cos(delta))
         acc = dict(
             acc, alive=alive & ~crashed & ~reached, crashed=acc["crashed"] | crashed,
             reached=acc["reached"] | reached, time=acc["time"] + live * dt,
@@ -210,14 +232,16 @@ def rollout(world, config: FlightConfig, gains: Gains, key):
             min_clear=jnp.where(alive, jnp.minimum(acc["min_clear"], clear),
                                 acc["min_clear"]),
             head2=acc["head2"] + live * head_err**2,
+            # smooth crash proxy for gradients: softplus of the intrusion past a 0.2 m margin
             soft=acc["soft"] + live * dt * jax.nn.softplus(10.0 * (MAV_RADIUS + 0.2 - clear))
             / 10.0,
             index=index,
         )
         return (d, acc, cmd), None
 
-    def tick(carry, tick_key):
-        d, acc = carry
+    def tick(state: FlightState, _):
+        d, acc = state.d, state.acc
+        tick_key = jax.random.fold_in(state.key, state.tick)
         rate, vy = _heading_command(world, config, gains, d, d.qpos[:7], tick_key)
         cmd = Command(vx=config.vx, vy=vy, altitude=config.altitude, yaw_rate=rate)
         live = acc["alive"].astype(jnp.float32)
@@ -225,29 +249,45 @@ def rollout(world, config: FlightConfig, gains: Gains, key):
         acc = dict(acc, rate2=acc["rate2"] + live * rate**2, ticks=acc["ticks"] + live,
                    flips=acc["flips"] + live * flip,
                    last_rate=jnp.where(rate != 0, rate, acc["last_rate"]))
-        trace_row = None
+        row = None
         if config.trace:
             _, s, lateral, clear, _ = locate(tunnel, d.qpos[:3], acc["index"])
-            trace_row = Trace(pos=d.qpos[:3], yaw=euler_zyx(d.qpos[3:7])[2], yaw_rate=rate,
-                              s=s, lateral=lateral, clearance=clear, alive=acc["alive"])
+            row = Trace(pos=d.qpos[:3], quat=d.qpos[3:7], yaw=euler_zyx(d.qpos[3:7])[2],
+                        yaw_rate=rate, s=s, lateral=lateral, clearance=clear,
+                        alive=acc["alive"])
         (d, acc, _), _ = lax.scan(physics_step, (d, acc, cmd), None, length=steps_per_tick)
-        return (d, acc), trace_row
+        return state.replace(d=d, acc=acc, tick=state.tick + 1), row
 
-    keys = jax.random.split(k_run, n_ticks)
-    (d, acc), trace = lax.scan(tick, (d, acc0), keys)
+    return lax.scan(tick, state, None, length=n_ticks)
+
+
+def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
+    """The episode's metrics from the running sums."""
+    _, _, _, tick_dt, finish_s = _timing(world, config)
+    acc, s0 = state.acc, state.s0
     n = jnp.maximum(acc["n"], 1.0)
     ticks = jnp.maximum(acc["ticks"], 1.0)
     progress = acc["s_max"] - s0
     reached, crashed = acc["reached"], acc["crashed"]
-    metrics = Metrics(
+    return Metrics(
         crashed=crashed, reached_end=reached, success=reached & ~crashed, progress=progress,
         progress_frac=jnp.clip(progress / (finish_s - s0), 0.0, 1.0), time=acc["time"],
         rms_lateral=jnp.sqrt(acc["lat2"] / n), min_clearance=acc["min_clear"],
         rms_yaw_rate=jnp.sqrt(acc["rate2"] / ticks),
-        sign_flips_per_s=acc["flips"] / jnp.maximum(ticks * tick_dt, tick_dt),
+        sign_flips_per_s=acc["flips"] / (ticks * tick_dt),
         rms_heading_error=jnp.sqrt(acc["head2"] / n), soft_wall=acc["soft"],
     )
-    return metrics, trace
+
+
+def rollout(world, config: FlightConfig, gains: Gains, key):
+    """One drone's episode: (Metrics, Trace or None). Pure; jit and vmap it."""
+    n_ticks = _timing(world, config)[2]
+    state, trace = advance(world, config, gains, init_state(world, config, key), n_ticks)
+    return finish(world, config, state), trace
+
+
+def _broadcast_gains(gains: Gains, n: int) -> Gains:
+    return jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), gains)
 
 
 def fly(world, config: FlightConfig, gains: Gains, keys):
@@ -255,6 +295,39 @@ def fly(world, config: FlightConfig, gains: Gains, keys):
 
     Scalar gains are broadcast to every drone.
     """
-    n = keys.shape[0]
-    gains = jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), gains)
+    gains = _broadcast_gains(gains, keys.shape[0])
     return jax.vmap(lambda g, k: rollout(world, config, g, k))(gains, keys)
+
+
+def fly_chunked(world, config: FlightConfig, gains: Gains, keys, chunk_s: float = 5.0,
+                progress=None):
+    """`fly` run as jitted chunks of `chunk_s` seconds, calling `progress(ticks)` after each.
+
+    Same numbers as `fly` (per-tick keys are folded from the tick count); this is what the
+    CLI uses to show a progress bar. Returns (Metrics, Trace or None) on the host.
+    """
+    gains = _broadcast_gains(gains, keys.shape[0])
+    n_ticks = _timing(world, config)[2]
+    chunk = max(1, min(n_ticks, int(round(chunk_s * _sensor_hz(config)))))
+    runners = {}  # ticks per call -> jitted vmapped advance (at most two sizes)
+
+    def runner(size):
+        if size not in runners:
+            runners[size] = jax.jit(jax.vmap(
+                lambda g, st: advance(world, config, g, st, size)))
+        return runners[size]
+
+    state = jax.jit(jax.vmap(lambda k: init_state(world, config, k)))(keys)
+    rows, done = [], 0
+    while done < n_ticks:
+        size = min(chunk, n_ticks - done)
+        state, row = runner(size)(gains, state)
+        rows.append(row)
+        done += size
+        if progress is not None:
+            progress(size)
+    metrics = jax.jit(jax.vmap(lambda st: finish(world, config, st)))(state)
+    trace = None
+    if config.trace:
+        trace = jax.tree.map(lambda *parts: np.concatenate(parts, axis=1), *rows)
+    return jax.device_get(metrics), trace

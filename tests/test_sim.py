@@ -1,0 +1,283 @@
+"""The MJX tunnel world: geometry, MAV, lidar against MuJoCo's C API, and the closed loop."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from sim import tunnel as tn
+from sim.lidar import LidarSensor, beam_angles, lidar_scan
+from sim.rollout import FlightConfig, fly, paper_gains, rollout
+from sim.world import check_materials, initial_data, make_world
+
+_forward = jax.jit(mjx.forward)
+
+
+@pytest.fixture(scope="module")
+def mjolkudd():
+    return make_world(tn.PRESETS["mjolkudd"])
+
+
+@pytest.fixture(scope="module")
+def straight():
+    return make_world(tn.PRESETS["straight"])
+
+
+# ---------------------------------------------------------------- tunnels
+
+
+def test_presets_match_the_paper():
+    m = tn.PRESETS["mjolkudd"]
+    assert (m.width, m.height, m.length) == (3.5, 3.0, 30.0)
+    big = tn.PRESETS["mine790"]
+    assert (big.width, big.height, big.length) == (6.0, 4.0, 150.0)
+    assert 0 < big.inclination < 0.1
+    for spec in (m, big):  # S-shaped: one full sine period over the length
+        meta = tn.tunnel_meta(spec)
+        lateral = meta.centre[:, 1]
+        assert lateral.max() > 0.5 and lateral.min() < -0.5
+        assert abs(meta.length - spec.length) < 0.1
+
+
+def test_meta_arrays_are_consistent():
+    spec = tn.TunnelSpec(length=25.0, s_amplitude=2.0, s_wavelength=25.0, inclination=0.05)
+    meta = tn.tunnel_meta(spec)
+    steps = np.linalg.norm(np.diff(meta.centre, axis=0), axis=1)
+    np.testing.assert_allclose(steps, 0.1, rtol=2e-3)  # arc-length samples every 0.1 m
+    np.testing.assert_allclose(np.linalg.norm(meta.tangent, axis=1), 1.0, rtol=1e-5)
+    # tangents are the centreline's direction (finite differences, 2nd order)
+    fd = (meta.centre[2:] - meta.centre[:-2]) / np.linalg.norm(
+        meta.centre[2:] - meta.centre[:-2], axis=1, keepdims=True)
+    np.testing.assert_allclose(meta.tangent[1:-1], fd, atol=1e-3)
+    assert np.allclose((meta.normal * meta.tangent).sum(1), 0, atol=1e-5)
+    assert meta.floor_z[-1] == pytest.approx(25.0 * math.sin(0.05), rel=1e-3)
+
+
+def test_every_tunnel_geom_has_a_material_and_no_collisions(mjolkudd):
+    model = mjolkudd.model
+    walls = model.geom_bodyid == 0
+    assert walls.sum() >= 4 * 30
+    assert np.all(model.geom_matid[walls] >= 0)
+    assert np.all(model.geom_contype == 0) and np.all(model.geom_conaffinity == 0)
+    # albedo variation lives in the geoms' rgba
+    assert model.geom_rgba[walls, 0].std() > 0.01
+
+
+def test_mjx_ray_fails_without_materials_and_we_check_first():
+    # The failure we guard against: mjx.ray indexes mat_rgba[geom_matid] even with nmat = 0.
+    mj = mujoco.MjSpec()
+    mj.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[1, 1, 1], pos=[3, 0, 0])
+    body = mj.worldbody.add_body(pos=[0, 0, 0])
+    body.add_freejoint()
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.1, 0, 0])
+    model = mj.compile()
+    mx = mjx.put_model(model)
+    d = jax.jit(mjx.forward)(mx, mjx.make_data(mx))
+    with pytest.raises(TypeError, match="gather"):  # a gather from the empty mat_rgba
+        jax.block_until_ready(mjx.ray(mx, d, jnp.zeros(3), jnp.array([1.0, 0, 0])))
+    with pytest.raises(ValueError, match="material"):
+        check_materials(model)
+
+
+def test_clutter_and_seeded_random_tunnels():
+    a, b = tn.parse_tunnel("random:7"), tn.parse_tunnel("random:7")
+    assert a == b and a != tn.parse_tunnel("random:8")
+    spec = tn.TunnelSpec(clutter=6, seed=3)
+    meta = tn.tunnel_meta(spec)
+    assert len(meta.capsule_radius) == 3 and len(meta.box_half) == 3
+    model = tn.build_tunnel(spec).compile()
+    names = [model.geom(i).name for i in range(model.ngeom)]
+    assert sum(n.startswith("pipe") for n in names) == 3
+    # clutter stays inside the tunnel, against the walls
+    lateral = np.abs(meta.capsule_ends[..., 1] - np.interp(
+        meta.capsule_ends[..., 0], meta.centre[:, 0], meta.centre[:, 1]))
+    assert np.all(lateral <= spec.width / 2 + 1e-3)
+
+
+def test_parse_tunnel_json_and_errors(tmp_path):
+    good = tmp_path / "t.json"
+    good.write_text(json.dumps({"length": 40, "width": 4.0, "clutter": 2, "seed": 5}))
+    spec = tn.parse_tunnel(str(good))
+    assert (spec.length, spec.width, spec.clutter, spec.height) == (40, 4.0, 2, 3.0)
+    cases = {
+        "unknown keys": {"lenght": 30},
+        "no room for the MAV": {"width": 0.5},
+        "length must be": {"length": -3},
+        "bends too sharp": {"s_amplitude": 5.0, "s_wavelength": 6.0},
+    }
+    for message, data in cases.items():
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps(data))
+        with pytest.raises(ValueError, match=message):
+            tn.parse_tunnel(str(bad))
+    for text in ("nowhere", "random:x", str(tmp_path / "missing.json")):
+        with pytest.raises(ValueError):
+            tn.parse_tunnel(text)
+
+
+def test_export_xml_loads_back_in_mujoco(tmp_path):
+    path = tn.export_xml(tn.PRESETS["mjolkudd"], tmp_path / "mjolkudd.xml")
+    model = mujoco.MjModel.from_xml_path(str(path))
+    original = make_world(tn.PRESETS["mjolkudd"]).model
+    assert (model.ngeom, model.nbody, model.nu, model.nmat) == (
+        original.ngeom, original.nbody, original.nu, original.nmat)
+    # MJCF stores 6 significant digits
+    np.testing.assert_allclose(model.geom_pos, original.geom_pos, atol=1e-4)
+    assert model.body_mass.sum() == pytest.approx(1.5)
+
+
+# ---------------------------------------------------------------- lidar vs mj_ray
+
+
+def _mj_ray_scan(world, qpos):
+    model = world.model
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.asarray(qpos)
+    mujoco.mj_forward(model, data)
+    origin = data.site_xpos[world.lidar_site].copy()
+    rot = data.site_xmat[world.lidar_site].reshape(3, 3)
+    groups = np.zeros(6, np.uint8)
+    groups[tn.WALL_GROUP] = 1
+    geom = np.zeros(1, np.int32)
+    out = []
+    for a in np.asarray(beam_angles(360), np.float64):
+        dist = mujoco.mj_ray(model, data, origin, rot @ [math.cos(a), math.sin(a), 0.0],
+                             groups, 1, world.mav_body, geom)
+        out.append(np.inf if dist < 0 else dist)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("pose", [(2.0, 0.3, 1.0, 0.1), (14.0, -0.6, 1.2, -0.5),
+                                  (27.5, 0.0, 0.8, 0.3)])
+def test_lidar_equals_mj_ray(mjolkudd, pose):
+    x, y, z, yaw = pose
+    d = _forward(mjolkudd.mx, initial_data(mjolkudd, jnp.array([x, y, z]), yaw))
+    exact = LidarSensor(noise=0.0, dropout=0.0)
+    scan = jax.jit(lambda d, k: lidar_scan(mjolkudd, exact, d, d.qpos, k))
+    reported, truth = scan(d, jax.random.key(0))
+    want = _mj_ray_scan(mjolkudd, d.qpos)
+    truth = np.asarray(truth)
+    assert np.array_equal(np.isfinite(truth), np.isfinite(want))
+    hit = np.isfinite(want)
+    # float32 ray-box intersections at up to ~15 m: 1e-4 m is ~7 float32 ulps of range
+    np.testing.assert_allclose(truth[hit], want[hit], atol=1e-4)
+    # the device report: 0 for no echo or beyond 12 m, the range otherwise
+    reported = np.asarray(reported)
+    far = ~hit | (want > 12.0)
+    assert np.all(reported[far] == 0)
+    np.testing.assert_allclose(reported[~far], want[~far], atol=1e-4)
+
+
+def test_lidar_noise_and_dropouts(mjolkudd):
+    d = _forward(mjolkudd.mx, initial_data(mjolkudd, jnp.array([5.0, 0.0, 1.0]), 0.0))
+    sensor = LidarSensor(noise=0.01, dropout=0.05)
+    scan = jax.jit(lambda k: lidar_scan(mjolkudd, sensor, d, d.qpos, k))
+    keys = jax.random.split(jax.random.key(1), 40)
+    reported, truth = jax.vmap(scan)(keys)
+    reported, truth = np.asarray(reported), np.asarray(truth)
+    valid = np.isfinite(truth) & (truth < 11.0)
+    dropped = (reported == 0) & valid
+    assert 0.03 < dropped.mean() / valid.mean() < 0.07  # 5% dropouts, 40 scans x 360 beams
+    ok = valid & (reported > 0)
+    rel = reported[ok] / truth[ok] - 1
+    assert abs(rel.mean()) < 1e-3 and rel.std() == pytest.approx(0.01, rel=0.1)
+
+
+# ---------------------------------------------------------------- flight
+
+
+def _one(world, config, gains, seed=0):
+    return jax.jit(lambda g, k: rollout(world, config, g, k))(gains, jax.random.key(seed))
+
+
+def test_hover_holds_altitude(straight):
+    # vx = 0 and no yaw command: the MAV must hold 1 m within +-5 cm for 10 s.
+    config = FlightConfig(method="lidar", duration=10.0, vx=0.0, max_offset=0.0, max_yaw=0.0,
+                          trace=True, lidar=LidarSensor(noise=0.0, dropout=0.0))
+    _, trace = _one(straight, config, paper_gains("lidar").replace(theta_geom=1e6))
+    z = np.asarray(trace.pos[:, 2])
+    assert np.abs(z - 1.0).max() < 0.05
+    drift = np.linalg.norm(np.asarray(trace.pos[-1, :2] - trace.pos[0, :2]))
+    assert drift < 0.2
+
+
+def test_lidar_method_flies_mjolkudd_and_the_flipped_sign_crashes(mjolkudd):
+    centred = FlightConfig(method="lidar", duration=70.0, max_offset=0.0, max_yaw=0.0)
+    good, _ = _one(mjolkudd, centred, paper_gains("lidar"))
+    assert bool(good.success) and not bool(good.crashed)
+    assert float(good.progress) > 27.0 and float(good.min_clearance) > 0.5
+    flipped, _ = _one(mjolkudd, centred.replace(yaw_sign=-1.0), paper_gains("lidar"))
+    assert bool(flipped.crashed) and not bool(flipped.success)
+    assert float(flipped.progress) < 10.0
+
+
+def test_same_key_same_metrics_and_batch_equals_loop(mjolkudd):
+    config = FlightConfig(method="lidar", duration=8.0)
+    keys = jax.random.split(jax.random.key(3), 3)
+    gains = paper_gains("lidar")
+    run = jax.jit(lambda k: fly(mjolkudd, config, gains, k))
+    batch, _ = run(keys)
+    again, _ = run(keys)
+    for a, b in zip(jax.tree.leaves(batch), jax.tree.leaves(again), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    single = jax.jit(lambda k: rollout(mjolkudd, config, gains, k))
+    for i in range(3):
+        m, _ = single(keys[i])
+        # vmapped and single-drone XLA programs may fuse float ops differently
+        np.testing.assert_allclose(float(m.rms_lateral), float(batch.rms_lateral[i]),
+                                   rtol=1e-3, atol=1e-4)
+    # different keys: different initial conditions
+    assert len(set(np.round(np.asarray(batch.rms_lateral), 5))) == 3
+
+
+def test_straight_tunnel_mean_yaw_rate_near_zero(straight):
+    config = FlightConfig(method="lidar", duration=42.0, max_offset=0.0, max_yaw=0.0,
+                          trace=True)
+    metrics, trace = _one(straight, config, paper_gains("lidar"))
+    rates = np.asarray(trace.yaw_rate)[np.asarray(trace.alive)]
+    assert abs(rates.mean()) < 0.01 and bool(metrics.success)
+    assert float(metrics.rms_lateral) < 0.1
+
+
+def test_gains_vmap_and_no_retrace(mjolkudd):
+    config = FlightConfig(method="lidar", duration=3.0)
+    traces = []
+
+    @jax.jit
+    def run(theta):
+        traces.append(1)
+        gains = paper_gains("lidar").replace(theta_geom=theta)
+        return fly(mjolkudd, config, gains, jax.random.split(jax.random.key(0), 4))[0]
+
+    m = run(jnp.linspace(0.5, 2.0, 4))
+    assert m.progress.shape == (4,)
+    run(jnp.linspace(0.7, 2.5, 4))
+    assert len(traces) == 1
+
+
+def test_bad_flight_config():
+    with pytest.raises(ValueError, match="unknown method"):
+        FlightConfig(method="sonar")
+    with pytest.raises(ValueError, match="duration"):
+        FlightConfig(duration=0.0)
+
+
+def test_chunked_flight_equals_one_shot(mjolkudd):
+    from sim.rollout import fly_chunked
+
+    config = FlightConfig(method="lidar", duration=3.0, trace=True)
+    keys = jax.random.split(jax.random.key(5), 2)
+    gains = paper_gains("lidar")
+    whole, whole_trace = jax.jit(lambda k: fly(mjolkudd, config, gains, k))(keys)
+    ticks = []
+    parts, part_trace = fly_chunked(mjolkudd, config, gains, keys, chunk_s=1.3,
+                                    progress=ticks.append)
+    assert sum(ticks) == 30 and len(ticks) == 3  # 13 + 13 + 4 ticks at 10 Hz
+    # the same program split in three: XLA may fuse float ops differently across chunks
+    np.testing.assert_allclose(part_trace.pos, np.asarray(whole_trace.pos), atol=1e-4)
+    np.testing.assert_allclose(parts.progress, np.asarray(whole.progress), atol=1e-4)
