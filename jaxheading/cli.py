@@ -3,6 +3,9 @@
     jaxheading estimate {depth,contour,lidar} INPUT... [--json] [--overlay DIR]
                         [--beta B] [--theta-geom T] [--median-window N]
     jaxheading demo [--yaw DEG] [--offset M] [--out DIR]
+    jaxheading fly --tunnel T --method M --drones N [--beta B] [--theta-geom G] [--seed S]
+                   [--duration S] [--json] [--out DIR] [--video FILE.mp4]
+    jaxheading tunnel T [--xml FILE]
 
 The top floor: it may import everything; nothing imports it. JAX loads only inside the
 commands, so `jaxheading --help` is instant.
@@ -174,6 +177,110 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def _flight_setup(args):
+    """(world, config, gains) for `fly`: paper gains unless --beta/--theta-geom override."""
+    from sim.rollout import FlightConfig, paper_gains
+    from sim.world import make_world
+
+    world = make_world(args.tunnel)
+    # Long enough to fly the tunnel at 0.5 m/s with 30% to spare.
+    duration = args.duration or math.ceil(1.3 * world.meta.length / 0.5)
+    config = FlightConfig(method=args.method, duration=float(duration),
+                          trace=bool(args.out or args.video), avoid_walls=args.avoid_walls)
+    gains = paper_gains(args.method)
+    if args.beta is not None:
+        gains = gains.replace(beta=args.beta)
+    if args.theta_geom is not None:
+        gains = gains.replace(theta_geom=args.theta_geom)
+    return world, config, gains
+
+
+def cmd_fly(args) -> int:
+    """Fly N MAVs down a tunnel in closed loop and report the metrics."""
+    import jax
+    from tqdm import tqdm
+
+    from sim import report
+    from sim.rollout import _timing, fly_chunked
+
+    world, config, gains = _flight_setup(args)
+    n_ticks = _timing(world, config)[2]
+    keys = jax.random.split(jax.random.key(args.seed), args.drones)
+    with tqdm(total=n_ticks, desc=f"fly {args.method} x{args.drones}", unit="tick",
+              disable=args.json, leave=False) as bar:
+        metrics, trace = fly_chunked(world, config, gains, keys, progress=bar.update)
+    summary = report.aggregate(metrics)
+    drones = report.per_drone(metrics)
+    if args.json:
+        print(json.dumps({"tunnel": args.tunnel_text, "method": args.method,
+                          "drones": args.drones, "seed": args.seed,
+                          "beta": float(gains.beta), "theta_geom": float(gains.theta_geom),
+                          "duration": config.duration, **summary, "per_drone": drones}))
+    else:
+        print(f"tunnel {args.tunnel_text}, method {args.method}, {args.drones} drones, "
+              f"beta {float(gains.beta):.3g}, theta_geom {float(gains.theta_geom):.3g}")
+        for key, value in summary.items():
+            print(f"  {key:<20} {value:10.4f}")
+    if args.out:
+        out = Path(args.out)
+        tick_dt = _timing(world, config)[3]
+        report.save_topdown(out / "topdown.png", world, trace, metrics)
+        report.save_yaw_rates(out / "yaw_rate.png", trace, tick_dt, args.method)
+        report.save_camera_strip(out / "frames.png", world, config, gains, trace)
+        if not args.json:
+            print(f"plots written to {out}/")
+    if args.video:
+        with tqdm(total=n_ticks, desc="video", unit="frame", disable=args.json,
+                  leave=False) as bar:
+            report.write_video(args.video, world, config, gains, trace, progress=bar.update)
+        if not args.json:
+            print(f"video written to {args.video}")
+    return 0
+
+
+def cmd_tunnel(args) -> int:
+    """Describe a tunnel and optionally write it as MJCF for MuJoCo's viewer."""
+    from sim.tunnel import export_xml, tunnel_meta
+
+    meta = tunnel_meta(args.tunnel)
+    print(json.dumps(args.tunnel.to_dict()))
+    print(f"centreline {meta.length:.1f} m, {len(meta.capsule_radius)} pipes, "
+          f"{len(meta.box_half)} crates")
+    if args.xml:
+        path = export_xml(args.tunnel, args.xml)
+        print(f"MJCF written to {path} (open with: python -m mujoco.viewer --mjcf={path})")
+    return 0
+
+
+def _add_tunnel(parser, positional=False):
+    names = ["tunnel"] if positional else ["--tunnel"]
+    kwargs = {} if positional else {"default": "mjolkudd"}
+    parser.add_argument(*names, metavar="T", **kwargs,
+                        help="preset (mjolkudd, mine790, straight), random:SEED, or a "
+                             "JSON file of generator parameters (see README)")
+
+
+def _parse_tunnel(parser, args):
+    """Turn args.tunnel into a TunnelSpec (keeping the text); a bad one is a usage error."""
+    from sim.tunnel import parse_tunnel
+
+    args.tunnel_text = args.tunnel
+    try:
+        args.tunnel = parse_tunnel(args.tunnel)
+    except ValueError as err:
+        parser.error(f"argument --tunnel: {err}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxheading", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -196,11 +303,35 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--out", default="out/demo", help="folder for the overlay PNGs")
     demo.set_defaults(func=cmd_demo)
+
+    fly = sub.add_parser("fly", help="fly MAVs down a simulated tunnel in closed loop")
+    _add_tunnel(fly)
+    fly.add_argument("--method", choices=("lidar", "depth", "contour"), default="lidar")
+    fly.add_argument("--drones", type=_count, default=16)
+    fly.add_argument("--beta", type=_positive, help="camera gain divisor (paper 1.25 / 2.5)")
+    fly.add_argument("--theta-geom", type=_positive, help="lidar divisor, rad (paper pi/3)")
+    fly.add_argument("--seed", type=int, default=0)
+    fly.add_argument("--duration", type=_positive, help="s (default: the tunnel at 0.5 m/s "
+                     "plus 30%%)")
+    fly.add_argument("--avoid-walls", action="store_true",
+                     help="add the paper's potential-field lateral avoidance from the lidar")
+    fly.add_argument("--json", action="store_true", help="one JSON object with the metrics")
+    fly.add_argument("--out", metavar="DIR", help="write top-down, yaw-rate and frame plots")
+    fly.add_argument("--video", metavar="FILE.mp4", help="drone 0's camera and top-down view")
+    fly.set_defaults(func=cmd_fly)
+
+    tunnel = sub.add_parser("tunnel", help="describe a tunnel; export it as MJCF")
+    _add_tunnel(tunnel, positional=True)
+    tunnel.add_argument("--xml", metavar="FILE", help="write the tunnel and MAV as MJCF")
+    tunnel.set_defaults(func=cmd_tunnel)
     return parser
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if hasattr(args, "tunnel"):
+        _parse_tunnel(parser, args)
     return args.func(args)
 
 
