@@ -1,5 +1,8 @@
 """The RPLidar A2 on top of the MAV, cast with `mjx.ray` against the tunnel's geoms.
 
+Ranges come from `sim.rays.trace_rays`, so they are differentiable in the MAV's pose
+(the gradient path of the tuners) also in tunnels with pipes.
+
 360 beams, body-frame CCW angles from -pi (REP-103), 0.15-12 m, 10 Hz. The device's
 range noise grows with distance; a beam with no echo within 12 m, one closer than
 0.15 m, or a random dropout is reported as 0, the RPLidar's own "invalid" code, which
@@ -14,9 +17,9 @@ from mujoco import mjx
 
 from jaxheading import rate as _rate
 from jaxheading._pytree import pytree_dataclass, static_field
-from sim.tunnel import WALL_GROUP
+from sim.rays import trace_rays
 
-__all__ = ["LidarSensor", "beam_angles", "cast_rays", "lidar_scan", "sensor_pose"]
+__all__ = ["LidarSensor", "beam_angles", "lidar_scan", "sensor_pose"]
 
 
 @pytree_dataclass
@@ -51,18 +54,6 @@ def sensor_pose(qpos, offset):
     return qpos[:3] + rot @ jnp.asarray(offset, jnp.float32), rot
 
 
-def cast_rays(world, d: mjx.Data, origin, directions):
-    """Distances (m, inf for no hit) and geom ids of rays from `origin` along `directions`.
-
-    Only the tunnel's geoms (group WALL_GROUP) are hit; the MAV never sees itself.
-    """
-    groups = tuple(i == WALL_GROUP for i in range(6))
-    dist, geom = jax.vmap(
-        lambda v: mjx.ray(world.mx, d, origin, v, geomgroup=groups,
-                          bodyexclude=world.mav_body))(directions)
-    return jnp.where(dist < 0, jnp.inf, dist), geom
-
-
 def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
     """One scan: ranges (n_beams,) as the device reports them (0 = invalid), and the truth.
 
@@ -73,11 +64,12 @@ def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
     origin, rot = sensor_pose(qpos, LIDAR_OFFSET)
     angles = beam_angles(sensor.n_beams)
     body_dirs = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros_like(angles)], -1)
-    truth, _ = cast_rays(world, d, origin, body_dirs @ rot.T)
+    rng, _, hit = trace_rays(world, d, origin, body_dirs @ rot.T)
+    truth = jnp.where(hit, rng, jnp.inf)
     k_noise, k_drop = jax.random.split(key)
-    finite = jnp.where(jnp.isfinite(truth), truth, 0.0)
+    finite = jnp.where(hit, rng, 0.0)
     noisy = finite * (1.0 + sensor.noise * jax.random.normal(k_noise, truth.shape))
     dropped = jax.random.uniform(k_drop, truth.shape) < sensor.dropout
-    invalid = (~jnp.isfinite(truth) | (noisy > sensor.range_max) | (noisy < sensor.range_min)
+    invalid = (~hit | (noisy > sensor.range_max) | (noisy < sensor.range_min)
                | dropped)
     return jnp.where(invalid, 0.0, noisy), truth

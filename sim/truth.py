@@ -14,8 +14,9 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from sim.lidar import cast_rays, sensor_pose
+from sim.lidar import sensor_pose
 from sim.metrics import tunnel_arrays
+from sim.rays import cast_rays
 from sim.world import CAMERA_OFFSET
 
 __all__ = ["farthest_visible_x", "random_pose", "LOOKAHEAD", "STEP"]

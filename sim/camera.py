@@ -1,0 +1,194 @@
+"""The forward camera (PlayStation Eye, FoV 75 deg), rendered by ray casting the MJX geoms.
+
+One ray per pixel is cast with `mjx.ray` (`sim.rays.trace_rays`: the tunnel's geom group
+only, the MAV excluded) from the camera at body offset `sim.world.CAMERA_OFFSET`, looking
+along body +x. Pixel rays follow `jaxheading.synthetic`: body x forward, y left, z up;
+image x grows right (= -y), image y grows down (= -z); pixel centres at i + 0.5;
+focal length f = (W / 2) / tan(fov / 2) px, fov horizontal.
+
+The scene is lit only by the MAV's two LED bars (`sim.world.LED_OFFSETS`, each pointing
+along body +x, paper section 3.1). For a ray that hits a wall at range D, point p, unit
+normal n (turned to face the camera):
+
+    E(p)  = sum_i P * cone(a_i . (p - L_i) / r_i) * max(n . (L_i - p) / r_i, 0) / r_i^2
+            with L_i the LED position, a_i its axis, r_i = |L_i - p|,
+            cone(c) = smoothstep((c - cos(led_cone)) / (1 - cos(led_cone))),
+            1 on the LED axis, falling smoothly to 0 at the cone half-angle;
+    rho   = geom_rgba[g] * mat_rgba[geom_matid[g]] * tex(p)           (RGB albedo)
+    L(p)  = rho / pi * E(p) * tint                                   (Lambertian radiance)
+    I     = exposure * L(p) * T + airlight * tint * (1 - T),  T = exp(-dust * D)
+                                                               (paper eqs. 1-2)
+
+P = `led_power` (W per bar; the constant that turns watts into W/sr on the beam axis is
+folded into `exposure`). tex is a deterministic procedural albedo texture of the world
+point (sums of sines over five octaves, mean 1, relative std `texture`, coarsest
+wavelength `texture_size` m), so the rock pattern is fixed to the wall, not to the frame.
+Rays that hit nothing (down the open end) have T = 0: pure airlight (black but for l and
+the sensor noise). No shadow rays are cast: the LEDs sit 0.15 m beside the camera, so
+their shadows are slivers. The airlight `l` is in image units (a fraction of full scale)
+so it does not move with the exposure; `tint` is the LEDs' warm white. Keep l small
+(default 0.001, 11 DN after gamma): with a constant l, eq. 1 makes a far wall darker than
+the open end (l (1 - T) + reflection < l) wherever its reflection is below l T, and in a
+tunnel lit only by the MAV the walls 20 m away reflect ~1e-4 of full scale.
+
+Exposure: a rock wall (material albedo 0.55, geom factor 1, texture 1) 1.5 m straight
+ahead at normal incidence gets E = 8.53 W/m^2 from the two 10 W bars, L = 1.49, and
+reads exposure * L = 0.75 of full scale (red channel, tint 1) before dust and gamma
+(0.70 with dust 0.05), 225 DN after gamma: near walls bright, the far end black.
+
+Sensor (`expose`): I + shot_noise * sqrt(I) * N1 + read_noise * N2 (N1, N2 ~ N(0, 1) per
+pixel and channel, drawn from `key`), clip to [0, 1], gamma 1 / `gamma`, round to uint8.
+
+Gradients: `mjx.ray` is called on stop-gradient rays; the range is given its gradient by
+the implicit-function theorem on the hit surface's tangent plane,
+D = n . (p - o) / (n . v) with p and n held fixed, which has exactly the value `mjx.ray`
+returned and the true first-order derivative in the ray origin o and direction v. Every
+divisor is made safe before dividing, so `jax.grad` never meets a NaN, also for rays that
+escape the tunnel (their range is inf in `depth` and never enters a formula).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from jaxheading._pytree import pytree_dataclass, static_field
+from sim.lidar import sensor_pose
+from sim.rays import surface_normals, trace_rays
+from sim.world import CAMERA_OFFSET, LED_OFFSETS
+
+__all__ = ["CameraParams", "pixel_rays", "render_linear", "expose", "render"]
+
+_EPS = 1e-12
+
+@pytree_dataclass
+class CameraParams:
+    """Camera, LED and sensor model. SI units, angles in radians.
+
+    Traced (tunable, vmappable): led_power (W per bar), led_cone (beam half-angle),
+    dust (theta of eq. 2, 1/m), airlight (l of eq. 1, fraction of full scale), exposure
+    (linear gain, see the module docstring), gamma, shot_noise (std of a unit signal,
+    scaled by sqrt of the signal), read_noise (std, fraction of full scale), texture
+    (relative std of the albedo texture, 0 = flat), texture_size (m, coarsest texture
+    wavelength), tint (RGB of the LEDs' white, linear).
+    Static: width, height (px; the PS Eye is 640x480 natively), fov (horizontal).
+    """
+
+    led_power: float = 10.0
+    led_cone: float = math.radians(60.0)
+    dust: float = 0.05
+    airlight: float = 0.001
+    exposure: float = 0.5
+    gamma: float = 2.2
+    shot_noise: float = 0.01
+    read_noise: float = 0.004
+    texture: float = 0.15
+    texture_size: float = 1.0
+    tint: tuple = (1.0, 0.96, 0.88)
+    width: int = static_field(160)
+    height: int = static_field(120)
+    fov: float = static_field(math.radians(75.0))
+
+
+def pixel_rays(params: CameraParams):
+    """Unit body-frame ray directions `(H, W, 3)` float32 (x fwd, y left, z up)."""
+    w, h = params.width, params.height
+    f = (w / 2) / math.tan(params.fov / 2)
+    uu, vv = np.meshgrid(np.arange(w) + 0.5 - w / 2, np.arange(h) + 0.5 - h / 2)
+    rays = np.stack([np.full_like(uu, f), -uu, -vv], axis=-1)
+    return jnp.asarray(rays / np.linalg.norm(rays, axis=-1, keepdims=True), jnp.float32)
+
+
+def _texture_waves():
+    """Fixed wave vectors (unit, per octave) and phases of the albedo texture."""
+    rng = np.random.default_rng(20190503)
+    octaves, per_octave = 5, 4
+    dirs = rng.standard_normal((octaves * per_octave, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    jitter = rng.uniform(0.8, 1.25, octaves * per_octave)
+    freq = np.repeat(2.0 ** np.arange(octaves), per_octave) * jitter  # x 2 pi / size
+    amp = np.repeat(0.6 ** np.arange(octaves), per_octave)
+    amp /= np.sqrt(0.5 * np.sum(amp**2))  # unit std for independent phases
+    phase = rng.uniform(0, 2 * np.pi, octaves * per_octave)
+    return [np.asarray(a, np.float32) for a in (dirs * freq[:, None], amp, phase)]
+
+
+_WAVES = _texture_waves()
+
+
+def _albedo_texture(params: CameraParams, points):
+    """Relative albedo (N,) at world points (N, 3): mean 1, std `texture`, >= 0.05."""
+    vecs, amp, phase = _WAVES
+    k = 2 * jnp.pi / jnp.maximum(params.texture_size, 1e-3)
+    waves = jnp.sin(k * (points @ vecs.T) + phase) @ amp
+    return jnp.maximum(1.0 + params.texture * waves, 0.05)
+
+
+def _smoothstep(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _irradiance(params: CameraParams, leds, axis, points, normals):
+    """E (N,) in W/m^2 at surface points (N, 3) with normals (N, 3) from LEDs (K, 3)."""
+    w = leds[None, :, :] - points[:, None, :]  # (N, K, 3) point -> LED
+    r2 = jnp.maximum(jnp.sum(w * w, -1), 1e-6)
+    to_led = w / jnp.sqrt(r2)[..., None]
+    cos_inc = jnp.maximum(jnp.sum(normals[:, None, :] * to_led, -1), 0.0)
+    cos_edge = jnp.cos(params.led_cone)
+    cone = _smoothstep((-to_led @ axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
+    return jnp.sum(params.led_power * cone * cos_inc / r2, axis=-1)
+
+
+def render_linear(world, params: CameraParams, d: mjx.Data, qpos):
+    """Noise-free linear image `(H, W, 3)` float32 (eq. 1, before noise, clip and gamma)
+    and the true range along each pixel ray, depth `(H, W)` float32 (m, inf: no hit).
+
+    `d` carries the static geoms' poses (`mjx.forward` once); the MAV pose is `qpos`.
+    """
+    shape = (params.height, params.width)
+    origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
+    dirs = pixel_rays(params).reshape(-1, 3) @ rot.T
+    t, g, hit = trace_rays(world, d, origin, dirs)
+    points = origin + t[:, None] * dirs
+    normals = surface_normals(world, d, g, points, dirs)
+
+    leds = jnp.stack([sensor_pose(qpos, off)[0] for off in LED_OFFSETS])
+    irradiance = _irradiance(params, leds, rot[:, 0], points, normals)
+    matid = jnp.asarray(world.mx.geom_matid)[g]
+    material = jnp.where((matid >= 0)[:, None],
+                         world.mx.mat_rgba[jnp.maximum(matid, 0), :3], 1.0)
+    albedo = (world.mx.geom_rgba[g, :3] * material
+              * _albedo_texture(params, points)[:, None])
+    tint = jnp.asarray(params.tint, jnp.float32)
+    radiance = albedo / jnp.pi * irradiance[:, None] * tint
+    transmission = jnp.where(hit, jnp.exp(-params.dust * jnp.where(hit, t, 0.0)), 0.0)
+    linear = (params.exposure * radiance * transmission[:, None]
+              + params.airlight * tint * (1.0 - transmission[:, None]))
+    depth = jnp.where(hit, t, jnp.inf)
+    return linear.reshape(*shape, 3), depth.reshape(shape)
+
+
+def expose(params: CameraParams, linear, key):
+    """The sensor: shot + read noise from `key`, clip, gamma, round -> uint8 `(H, W, 3)`."""
+    k_shot, k_read = jax.random.split(key)
+    signal = jnp.maximum(linear, 0.0)
+    noisy = (signal
+             + params.shot_noise * jnp.sqrt(signal + _EPS)
+             * jax.random.normal(k_shot, signal.shape)
+             + params.read_noise * jax.random.normal(k_read, signal.shape))
+    level = jnp.clip(noisy, 0.0, 1.0)
+    encoded = jnp.power(jnp.maximum(level, 1e-8), 1.0 / params.gamma)
+    return jnp.round(255.0 * encoded).astype(jnp.uint8)
+
+
+def render(world, params: CameraParams, d: mjx.Data, qpos, key):
+    """One camera frame: image `(H, W, 3)` uint8 RGB and depth `(H, W)` float32 (m, inf:
+    the ray hits nothing). Pure and unbatched: `jax.vmap` it over drones (qpos, key).
+    """
+    linear, depth = render_linear(world, params, d, qpos)
+    return expose(params, linear, key), depth
