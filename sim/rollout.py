@@ -42,16 +42,18 @@ _FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
 
 @pytree_dataclass
 class Gains:
-    """What the tuners vary; one per drone. beta is used by camera methods, theta_geom by lidar."""
+    """What the tuners vary; one per drone. beta is used by camera methods, theta_geom by
+    lidar, and every method clips its command to +-max_yaw_rate (the paper's psi_dot limits)."""
 
     beta: float = _rate.BETA_CONTOUR
     theta_geom: float = _rate.THETA_GEOM
+    max_yaw_rate: float = _rate.MAX_YAW_RATE
 
 
 def paper_gains(method: str) -> Gains:
     """The paper's settings (section 4) for a method."""
     beta = _rate.BETA_DEPTH if method == "depth" else _rate.BETA_CONTOUR
-    return Gains(beta=beta, theta_geom=_rate.THETA_GEOM)
+    return Gains(beta=beta, theta_geom=_rate.THETA_GEOM, max_yaw_rate=_rate.MAX_YAW_RATE)
 
 
 @pytree_dataclass
@@ -61,16 +63,19 @@ class FlightConfig:
     method: str = static_field("lidar")
     duration: float = static_field(70.0)  # s
     trace: bool = static_field(False)  # also return per-tick traces for plots
+    remat: bool = static_field(False)  # recompute each tick in the backward pass (grad)
+    surrogate: bool = static_field(False)  # camera methods: soft-centroid gradient path
+    contour_mode: str = static_field("paper")  # method b variant, jaxheading.contour.MODES
     median_window: int = static_field(5)  # lidar estimator median filter (paper 4.4)
     vx: float = 0.5  # m/s forward (paper)
     altitude: float = 1.0  # m above the floor (paper)
     start_s: float = 1.0  # m along the centreline
+    start_spread: float = 0.0  # m: the start is drawn in [start_s, start_s + start_spread]
     max_offset: float = 0.5  # m, initial lateral offset drawn in +-max_offset
     max_yaw: float = 0.3  # rad, initial yaw error drawn in +-max_yaw
     yaw_sign: float = 1.0  # -1 flips the estimator's sign (the convention test)
     avoid_walls: bool = static_field(False)  # potential-field lateral push from the lidar
     field_gain: float = 0.5  # m/s per (1/m^2) of the potential field
-    max_yaw_rate: float = _rate.MAX_YAW_RATE
     lidar: LidarSensor = LidarSensor()
     controller: ControllerParams = ControllerParams()
     camera: object = None  # sim.camera.CameraParams for camera methods (None -> default)
@@ -99,7 +104,12 @@ class Metrics:
     rms_yaw_rate: jax.Array  # of the commanded rate
     sign_flips_per_s: jax.Array  # commanded yaw-rate sign changes per second
     rms_heading_error: jax.Array  # body heading vs the centreline tangent
-    soft_wall: jax.Array  # integral of softplus(margin - clearance): smooth crash proxy
+    # Smooth twins for gradients: accumulated over the whole horizon, never frozen by a
+    # crash, so no hard termination sits on the gradient path.
+    soft_wall: jax.Array  # integral of softplus(margin - clearance) dt (m s)
+    smooth_progress: jax.Array  # arc length at the end of the horizon, fraction
+    smooth_lateral: jax.Array  # RMS lateral offset over the horizon
+    smooth_oscillation: jax.Array  # RMS change of the yaw-rate command per tick (rad/s)
 
 
 @pytree_dataclass
@@ -138,21 +148,43 @@ def _heading_command(world, config, gains, d, qpos, key):
     if config.method == "lidar":
         params = jh.LidarParams(theta_geom=gains.theta_geom, range_min=config.lidar.range_min,
                                 range_max=config.lidar.range_max,
-                                max_yaw_rate=config.max_yaw_rate,
+                                max_yaw_rate=gains.max_yaw_rate,
                                 median_window=config.median_window)
         rate = jh.lidar_heading(params, ranges, angles).yaw_rate
     else:
-        from sim.camera import render
+        from sim.camera import expose, render_linear
 
-        image, _ = render(world, _camera_params(config), d, qpos, k_cam)
+        camera = _camera_params(config)
+        linear, _ = render_linear(world, camera, d, qpos)
+        image = expose(camera, lax.stop_gradient(linear), k_cam)
         if config.method == "depth":
             est = jh.depth_heading(jh.DepthParams(beta=gains.beta,
-                                                  max_yaw_rate=config.max_yaw_rate), image)
+                                                  max_yaw_rate=gains.max_yaw_rate), image)
         else:
             est = jh.contour_heading(jh.ContourParams(beta=gains.beta,
-                                                      max_yaw_rate=config.max_yaw_rate), image)
+                                                      max_yaw_rate=gains.max_yaw_rate,
+                                                      mode=config.contour_mode), image)
         rate = est.yaw_rate
+        if config.surrogate:
+            soft = _soft_dark_rate(camera, gains, linear, image)
+            rate = rate + soft - lax.stop_gradient(soft)
     return config.yaw_sign * rate, vy
+
+
+def _soft_dark_rate(camera, gains: Gains, linear, image):
+    """Differentiable surrogate of the camera methods, used only for the gradient.
+
+    The soft centroid of the dark class: each pixel weighs sigmoid((t - I) / tau), with I
+    the noise-free linear grey level, t the frame's Otsu threshold taken back to linear
+    units (held constant) and tau = t / 4; its x maps to a rate like the real estimate.
+    """
+    grey = linear.mean(-1)
+    threshold = jh.otsu_threshold(image).astype(jnp.float32) / 255.0
+    t = lax.stop_gradient(jnp.maximum(threshold, 1e-3) ** camera.gamma)
+    weight = jax.nn.sigmoid((t - grey) / (0.25 * t))
+    xs = jnp.arange(camera.width, dtype=jnp.float32) + 0.5
+    sx = (weight * xs[None, :]).sum() / jnp.maximum(weight.sum(), 1e-6)
+    return _rate.centroid_to_yaw_rate(sx, camera.width, gains.beta, gains.max_yaw_rate)
 
 
 def _potential_field(config, ranges, angles):
@@ -187,20 +219,22 @@ def _timing(world, config: FlightConfig):
 def init_state(world, config: FlightConfig, key) -> FlightState:
     """The MAV at the start with a random lateral offset and yaw error drawn from `key`."""
     tunnel = tunnel_arrays(world.meta)
-    k_off, k_yaw, k_run = jax.random.split(key, 3)
+    k_off, k_yaw, k_start, k_run = jax.random.split(key, 4)
     offset = config.max_offset * jax.random.uniform(k_off, (), minval=-1.0, maxval=1.0)
     yaw_err = config.max_yaw * jax.random.uniform(k_yaw, (), minval=-1.0, maxval=1.0)
-    i0 = int(round(config.start_s / float(world.meta.s[1] - world.meta.s[0])))
+    start_s = config.start_s + config.start_spread * jax.random.uniform(k_start, ())
+    spacing = float(world.meta.s[1] - world.meta.s[0])
+    i0 = jnp.clip(jnp.round(start_s / spacing).astype(jnp.int32), 0, len(world.meta.s) - 1)
     start = tunnel.centre[i0] + offset * tunnel.normal[i0] + jnp.array([0, 0, config.altitude])
     heading0 = jnp.arctan2(tunnel.tangent[i0, 1], tunnel.tangent[i0, 0])
     d = mjx.forward(world.mx, _world.initial_data(world, start, heading0 + yaw_err))
-    _, s0, *_ = locate(tunnel, start, jnp.int32(i0))
+    _, s0, *_ = locate(tunnel, start, i0)
     zero = jnp.float32(0.0)
     acc = dict(
         alive=jnp.bool_(True), crashed=jnp.bool_(False), reached=jnp.bool_(False),
         time=zero, s_max=s0, lat2=zero, n=zero, min_clear=jnp.float32(jnp.inf),
         rate2=zero, flips=zero, ticks=zero, head2=zero, soft=zero, last_rate=zero,
-        index=jnp.int32(i0),
+        index=i0, s_last=s0, lat2_all=zero, drate2=zero, prev_cmd=zero,
     )
     return FlightState(d=d, tick=jnp.int32(0), key=k_run, s0=s0, acc=acc)
 
@@ -232,10 +266,9 @@ def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_tic
             min_clear=jnp.where(alive, jnp.minimum(acc["min_clear"], clear),
                                 acc["min_clear"]),
             head2=acc["head2"] + live * head_err**2,
-            # smooth crash proxy for gradients: softplus of the intrusion past a 0.2 m margin
-            soft=acc["soft"] + live * dt * jax.nn.softplus(10.0 * (MAV_RADIUS + 0.2 - clear))
-            / 10.0,
-            index=index,
+            # smooth crash proxy: softplus of the intrusion past a 0.2 m margin, unmasked
+            soft=acc["soft"] + dt * jax.nn.softplus(10.0 * (MAV_RADIUS + 0.2 - clear)) / 10.0,
+            index=index, s_last=s, lat2_all=acc["lat2_all"] + lateral**2,
         )
         return (d, acc, cmd), None
 
@@ -248,7 +281,8 @@ def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_tic
         flip = (rate * acc["last_rate"] < 0).astype(jnp.float32)
         acc = dict(acc, rate2=acc["rate2"] + live * rate**2, ticks=acc["ticks"] + live,
                    flips=acc["flips"] + live * flip,
-                   last_rate=jnp.where(rate != 0, rate, acc["last_rate"]))
+                   last_rate=jnp.where(rate != 0, rate, acc["last_rate"]),
+                   drate2=acc["drate2"] + (rate - acc["prev_cmd"]) ** 2, prev_cmd=rate)
         row = None
         if config.trace:
             _, s, lateral, clear, _ = locate(tunnel, d.qpos[:3], acc["index"])
@@ -258,12 +292,14 @@ def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_tic
         (d, acc, _), _ = lax.scan(physics_step, (d, acc, cmd), None, length=steps_per_tick)
         return state.replace(d=d, acc=acc, tick=state.tick + 1), row
 
+    if config.remat:  # keep only each tick's carry for the backward pass
+        tick = jax.checkpoint(tick)
     return lax.scan(tick, state, None, length=n_ticks)
 
 
 def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
     """The episode's metrics from the running sums."""
-    _, _, _, tick_dt, finish_s = _timing(world, config)
+    _, steps, _, tick_dt, finish_s = _timing(world, config)
     acc, s0 = state.acc, state.s0
     n = jnp.maximum(acc["n"], 1.0)
     ticks = jnp.maximum(acc["ticks"], 1.0)
@@ -276,6 +312,9 @@ def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
         rms_yaw_rate=jnp.sqrt(acc["rate2"] / ticks),
         sign_flips_per_s=acc["flips"] / (ticks * tick_dt),
         rms_heading_error=jnp.sqrt(acc["head2"] / n), soft_wall=acc["soft"],
+        smooth_progress=(acc["s_last"] - s0) / (finish_s - s0),
+        smooth_lateral=jnp.sqrt(acc["lat2_all"] / (state.tick * steps + 1e-6)),
+        smooth_oscillation=jnp.sqrt(acc["drate2"] / jnp.maximum(state.tick, 1)),
     )
 
 

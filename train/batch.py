@@ -1,0 +1,55 @@
+"""Run many episodes at once, sharded over every visible JAX device.
+
+A batch is a flat list of (gains, key) work items. It is padded to a multiple of the
+device count, placed with a `NamedSharding` over a 1-D mesh of all devices, and flown by
+one jitted, vmapped rollout, so the same code runs on one CPU, on 8 forced host devices
+(`XLA_FLAGS=--xla_force_host_platform_device_count=8`) and on several GPUs.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from sim.rollout import FlightConfig, Gains, Metrics, rollout
+
+__all__ = ["BatchRunner"]
+
+
+class BatchRunner:
+    """Flies fixed-size batches of episodes; compiles once per (world, config, size).
+
+    `runner(gains, keys)` takes gains leaves of shape (N,) and keys (N,), N <= size, and
+    returns host-side Metrics of shape (N,).
+    """
+
+    def __init__(self, world, config: FlightConfig, size: int, devices=None):
+        self.devices = list(devices or jax.devices())
+        n_dev = len(self.devices)
+        self.size = -(-size // n_dev) * n_dev  # round up to a multiple of the devices
+        mesh = Mesh(np.array(self.devices), ("episodes",))
+        self.sharding = NamedSharding(mesh, PartitionSpec("episodes"))
+        self.traces = 0  # compilations, for the no-recompile test
+
+        def run(gains, keys):
+            self.traces += 1
+            return jax.vmap(lambda g, k: rollout(world, config, g, k)[0])(gains, keys)
+
+        self._run = jax.jit(run, out_shardings=self.sharding)
+
+    def __call__(self, gains: Gains, keys) -> Metrics:
+        n = keys.shape[0]
+        if n > self.size:
+            raise ValueError(f"batch of {n} episodes exceeds the runner's {self.size}")
+        pad = self.size - n
+
+        def padded(x):
+            x = jnp.asarray(x)
+            if pad:
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+            return jax.device_put(x, self.sharding)
+
+        out = self._run(jax.tree.map(padded, gains), padded(keys))
+        return jax.tree.map(lambda a: np.asarray(a)[:n], out)

@@ -1,0 +1,67 @@
+"""One cost for every search, and its smooth twin for gradients.
+
+    cost = w_crash * crashed + w_progress * (1 - progress_frac)
+         + w_lateral * rms_lateral + w_oscillation * sign_flips_per_s
+
+averaged over R episodes. The smooth twin replaces each hard term by a differentiable
+one accumulated over the whole (truncated) horizon with no termination:
+
+    smooth = w_crash * soft_wall / horizon + w_progress * (1 - smooth_progress)
+           + w_lateral * smooth_lateral + w_oscillation * smooth_oscillation / tick_dt
+
+`evaluate` scores a population of gains with common random numbers: every candidate
+flies the same R episodes (the same initial offsets, yaws and sensor noise), so the
+differences between candidates are differences of gains, not of luck.
+"""
+
+from __future__ import annotations
+
+import jax
+
+from jaxheading._pytree import pytree_dataclass
+from sim.rollout import FlightConfig, Gains, Metrics, _timing, rollout
+
+__all__ = ["CostWeights", "DEFAULT_WEIGHTS", "hard_cost", "smooth_cost", "evaluate",
+           "population_metrics"]
+
+
+@pytree_dataclass
+class CostWeights:
+    crash: float = 10.0  # a crash outweighs everything else
+    progress: float = 5.0  # per fraction of the tunnel not flown
+    lateral: float = 1.0  # per m RMS off the centreline
+    oscillation: float = 0.5  # per yaw-rate sign flip per second (the paper's Fig. 12)
+
+
+DEFAULT_WEIGHTS = CostWeights()
+
+
+def hard_cost(m: Metrics, w: CostWeights = DEFAULT_WEIGHTS):
+    """Per-episode cost from the rollout metrics (any leading shape)."""
+    return (w.crash * m.crashed + w.progress * (1.0 - m.progress_frac)
+            + w.lateral * m.rms_lateral + w.oscillation * m.sign_flips_per_s)
+
+
+def smooth_cost(m: Metrics, horizon: float, tick_dt: float, w: CostWeights = DEFAULT_WEIGHTS):
+    """The differentiable twin of `hard_cost` (see the module docstring)."""
+    return (w.crash * m.soft_wall / horizon + w.progress * (1.0 - m.smooth_progress)
+            + w.lateral * m.smooth_lateral + w.oscillation * m.smooth_oscillation / tick_dt)
+
+
+def population_metrics(world, config: FlightConfig, gains: Gains, keys) -> Metrics:
+    """Metrics of shape (P, R): P candidates (leading axis of the gains) x R episodes.
+
+    The same R keys for every candidate: common random numbers.
+    """
+    per_episode = jax.vmap(lambda g, k: rollout(world, config, g, k)[0], in_axes=(None, 0))
+    return jax.vmap(per_episode, in_axes=(0, None))(gains, keys)
+
+
+def evaluate(world, config: FlightConfig, gains: Gains, keys, w: CostWeights = DEFAULT_WEIGHTS,
+             smooth: bool = False):
+    """Mean cost per candidate, shape (P,), over the R episodes of `keys`."""
+    m = population_metrics(world, config, gains, keys)
+    if smooth:
+        tick_dt = _timing(world, config)[3]
+        return smooth_cost(m, config.duration, tick_dt, w).mean(-1)
+    return hard_cost(m, w).mean(-1)

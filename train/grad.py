@@ -1,0 +1,92 @@
+"""Gradient search: Adam (optax) on a method's two gains through `jax.grad` of the sim.
+
+The loss is the smooth cost (`train.cost.smooth_cost`) of R episodes over a truncated
+horizon, differentiated through the whole MJX closed loop: the lidar's `mjx.ray`
+ranges, the estimator, the controller and `mjx.step`. Each tick is rematerialised in
+the backward pass (`FlightConfig.remat`), so memory grows with the number of ticks, not
+of physics steps. Episodes start at random places along the tunnel
+(`start_spread`) so that short horizons still see every bend. Camera methods
+differentiate through a soft-centroid surrogate (`FlightConfig.surrogate`) used only for
+the gradient; the forward pass is the real estimator.
+
+The parameters are the unit-square coordinates of `train.space`; after each Adam step
+they are projected back into [0, 1]^2 (the bounds). Gradients are clipped by global
+norm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sim.rollout import FlightConfig, _timing, rollout
+from train.cost import DEFAULT_WEIGHTS, smooth_cost
+from train.space import to_gains, to_unit
+
+__all__ = ["GradSettings", "run_grad", "grad_config", "smooth_loss"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GradSettings:
+    method: str
+    steps: int = 20
+    episodes: int = 4
+    horizon: float = 12.0  # s of flight per episode (truncated backprop)
+    learning_rate: float = 0.08  # in unit-square coordinates per step
+    clip: float = 1.0  # global gradient-norm clip
+    seed: int = 0
+
+    @property
+    def rollouts(self) -> int:
+        return self.steps * self.episodes
+
+
+def grad_config(config: FlightConfig, settings: GradSettings, tunnel_length: float):
+    """The flight config of the gradient path: truncated, rematerialised, spread starts."""
+    spread = max(0.0, tunnel_length - 2.0 - 0.5 * settings.horizon - config.start_s)
+    return config.replace(duration=settings.horizon, remat=True, trace=False,
+                          surrogate=config.method != "lidar", start_spread=spread)
+
+
+def smooth_loss(world, config: FlightConfig, method: str, u, keys, weights=DEFAULT_WEIGHTS):
+    """Mean smooth cost of gains `u` (unit coords, (2,)) over the episodes `keys`."""
+    gains = to_gains(method, u)
+    tick_dt = _timing(world, config)[3]
+
+    def one(key):
+        m, _ = rollout(world, config, gains, key)
+        return smooth_cost(m, config.duration, tick_dt, weights)
+
+    return jax.vmap(one)(keys).mean()
+
+
+def run_grad(world, config: FlightConfig, settings: GradSettings, start_gains,
+             weights=DEFAULT_WEIGHTS, progress=None):
+    """Adam on the smooth cost from `start_gains`; returns (final unit point, history)."""
+    config = grad_config(config, settings, float(world.meta.length))
+    value_and_grad = jax.jit(jax.value_and_grad(
+        lambda u, keys: smooth_loss(world, config, settings.method, u, keys, weights)))
+    optimiser = optax.chain(optax.clip_by_global_norm(settings.clip),
+                            optax.adam(settings.learning_rate))
+    u = jnp.clip(to_unit(settings.method, start_gains), 0.0, 1.0)
+    opt_state = optimiser.init(u)
+    key = jax.random.key(settings.seed)
+    history = []
+    for step in range(settings.steps):
+        keys = jax.random.split(jax.random.fold_in(key, step), settings.episodes)
+        loss, grad = value_and_grad(u, keys)
+        if not bool(jnp.all(jnp.isfinite(grad))):
+            raise FloatingPointError(f"non-finite gradient at step {step}: {grad}")
+        updates, opt_state = optimiser.update(grad, opt_state, u)
+        u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)
+        gains = to_gains(settings.method, u)
+        history.append({"step": step, "rollouts": (step + 1) * settings.episodes,
+                        "loss": float(loss), "grad_norm": float(jnp.linalg.norm(grad)),
+                        **{k: float(v) for k, v in vars(gains).items()}})
+        if progress:
+            progress(history[-1])
+    return np.asarray(u), history
