@@ -6,6 +6,8 @@
     jaxheading fly --tunnel T --method M --drones N [--beta B] [--theta-geom G] [--seed S]
                    [--duration S] [--json] [--out DIR] [--video FILE.mp4]
     jaxheading tunnel T [--xml FILE]
+    jaxheading sweep [--tunnel T] [--method M] [--cells 8x8] [--episodes R] [--out DIR] ...
+    jaxheading tune [--search {cmaes,grad}] [--tunnel T] [--method M] [--budget N] ...
 
 The top floor: it may import everything; nothing imports it. JAX loads only inside the
 commands, so `jaxheading --help` is instant.
@@ -20,6 +22,7 @@ import sys
 from pathlib import Path
 
 IMAGE_METHODS = ("depth", "contour")
+CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour.MODES, no JAX
 
 
 def _positive(text: str) -> float:
@@ -56,7 +59,7 @@ def _estimators(args):
     if args.method == "depth":
         params, fn = jh.DepthParams(), jh.depth_heading
     else:
-        params, fn = jh.ContourParams(), jh.contour_heading
+        params, fn = jh.ContourParams(mode=args.contour_mode), jh.contour_heading
     if args.beta is not None:
         params = params.replace(beta=args.beta)
     return params, jax.jit(fn)
@@ -196,7 +199,8 @@ def _flight_setup(args):
     # Long enough to fly the tunnel at 0.5 m/s with 30% to spare.
     duration = args.duration or math.ceil(1.3 * world.meta.length / 0.5)
     config = FlightConfig(method=args.method, duration=float(duration),
-                          trace=bool(args.out or args.video), avoid_walls=args.avoid_walls)
+                          trace=bool(args.out or args.video), avoid_walls=args.avoid_walls,
+                          contour_mode=args.contour_mode)
     gains = paper_gains(args.method)
     if args.beta is not None:
         gains = gains.replace(beta=args.beta)
@@ -262,6 +266,65 @@ def cmd_tunnel(args) -> int:
     return 0
 
 
+def _experiment_settings(args, defaults: dict) -> dict:
+    """--config FILE, then the flags given on the command line, over the defaults."""
+    settings = {}
+    if args.config:
+        try:
+            settings = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"--config {args.config}: {err}") from None
+        settings.pop("command", None)
+    for key in defaults:
+        value = getattr(args, key, None)
+        if value is not None:
+            settings[key] = value
+    from train.tune import check_settings
+
+    return check_settings(settings, defaults)
+
+
+def cmd_tune(args) -> int:
+    """Tune a method's gains by CMA-ES or gradient descent; print paper vs tuned."""
+    from train.tune import TUNE_DEFAULTS, run_tune
+
+    try:
+        settings = _experiment_settings(args, TUNE_DEFAULTS)
+    except ValueError as err:
+        print(f"jaxheading tune: {err}", file=sys.stderr)
+        return 2
+    run_tune(settings)
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """Grid-sweep a method's two gains; resumable; heatmaps and the best cell's bundle."""
+    from train.tune import SWEEP_DEFAULTS, run_sweep_report
+
+    try:
+        settings = _experiment_settings(args, SWEEP_DEFAULTS)
+    except ValueError as err:
+        print(f"jaxheading sweep: {err}", file=sys.stderr)
+        return 2
+    run_sweep_report(settings)
+    return 0
+
+
+def _add_experiment_args(parser):
+    """Flags shared by sweep and tune; None means 'from --config, else the default'."""
+    parser.add_argument("--config", metavar="FILE",
+                        help="a report's config.json: re-run that experiment")
+    parser.add_argument("--tunnel", metavar="T",
+                        help="preset, random:SEED or JSON file (default mjolkudd)")
+    parser.add_argument("--method", help="lidar (default), depth or contour")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--out", metavar="DIR", help="report folder")
+    parser.add_argument("--episodes", type=int, help="episodes per candidate")
+    parser.add_argument("--eval-episodes", type=int, dest="eval_episodes",
+                        help="episodes for the before/after evaluation")
+    parser.add_argument("--duration", type=float, help="s per episode (0: fly the tunnel)")
+
+
 def _add_tunnel(parser, positional=False):
     names = ["tunnel"] if positional else ["--tunnel"]
     kwargs = {} if positional else {"default": "mjolkudd"}
@@ -293,6 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--overlay", metavar="DIR", help="write overlay PNGs here")
     est.add_argument("--beta", type=_positive, help="camera gain divisor (paper 1.25 / 2.5)")
     est.add_argument("--theta-geom", type=_positive, help="lidar divisor, rad (paper pi/3)")
+    est.add_argument("--contour-mode", choices=CONTOUR_MODES, default="otsu2",
+                     help="method b variant: paper (the literal box centre), moments, otsu2 "
+                          "(default: scored best in the sim), band")
     est.add_argument("--median-window", type=_odd_window, default=1,
                      help="lidar median filter over N neighbouring beams (odd; 1 = off)")
     est.set_defaults(func=cmd_estimate)
@@ -310,6 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--drones", type=_count, default=16)
     fly.add_argument("--beta", type=_positive, help="camera gain divisor (paper 1.25 / 2.5)")
     fly.add_argument("--theta-geom", type=_positive, help="lidar divisor, rad (paper pi/3)")
+    fly.add_argument("--contour-mode", choices=CONTOUR_MODES, default="otsu2")
     fly.add_argument("--seed", type=int, default=0)
     fly.add_argument("--duration", type=_positive, help="s (default: the tunnel at 0.5 m/s "
                      "plus 30%%)")
@@ -319,6 +386,21 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--out", metavar="DIR", help="write top-down, yaw-rate and frame plots")
     fly.add_argument("--video", metavar="FILE.mp4", help="drone 0's camera and top-down view")
     fly.set_defaults(func=cmd_fly)
+
+    sweep = sub.add_parser("sweep", help="grid sweep over a method's gains (resumable)")
+    _add_experiment_args(sweep)
+    sweep.add_argument("--cells", help="grid size, e.g. 8x8 (default)")
+    sweep.add_argument("--chunk", type=int, help="episodes per batch (default 64)")
+    sweep.set_defaults(func=cmd_sweep)
+
+    tune = sub.add_parser("tune", help="tune a method's gains (the main job)")
+    _add_experiment_args(tune)
+    tune.add_argument("--search", choices=("cmaes", "grad"), help="default cmaes")
+    tune.add_argument("--budget", type=int, help="search rollouts (default 256)")
+    tune.add_argument("--population", type=int, help="CMA-ES population (default 8)")
+    tune.add_argument("--horizon", type=float, help="gradient horizon, s (default 12)")
+    tune.add_argument("--learning-rate", type=float, dest="learning_rate")
+    tune.set_defaults(func=cmd_tune)
 
     tunnel = sub.add_parser("tunnel", help="describe a tunnel; export it as MJCF")
     _add_tunnel(tunnel, positional=True)
@@ -330,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if hasattr(args, "tunnel"):
+    if args.command in ("fly", "tunnel"):
         _parse_tunnel(parser, args)
     return args.func(args)
 

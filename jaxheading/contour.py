@@ -43,7 +43,9 @@ class ContourParams:
     beta: float = _rate.BETA_CONTOUR
     alpha: float | None = None
     max_yaw_rate: float = _rate.MAX_YAW_RATE
-    mode: str = static_field("paper")  # one of MODES (module docstring)
+    # One of MODES (module docstring). otsu2 scored best against the sim's geometric truth
+    # (benchmarks/accuracy.py, BENCHMARKS.md); "paper" is the method as published.
+    mode: str = static_field("otsu2")
     band: float = static_field(1 / 3)  # "band" mode: band height as a fraction of H
 
     def __post_init__(self):

@@ -65,7 +65,7 @@ class FlightConfig:
     trace: bool = static_field(False)  # also return per-tick traces for plots
     remat: bool = static_field(False)  # recompute each tick in the backward pass (grad)
     surrogate: bool = static_field(False)  # camera methods: soft-centroid gradient path
-    contour_mode: str = static_field("paper")  # method b variant, jaxheading.contour.MODES
+    contour_mode: str = static_field("otsu2")  # method b variant, jaxheading.contour.MODES
     median_window: int = static_field(5)  # lidar estimator median filter (paper 4.4)
     vx: float = 0.5  # m/s forward (paper)
     altitude: float = 1.0  # m above the floor (paper)

@@ -20,6 +20,7 @@ from jaxheading import ContourParams, contour_heading, label_components, moore_b
 from jaxheading._image import grey_levels
 
 EIGHT = np.ones((3, 3), dtype=int)  # scipy structuring element for 8-connectivity
+PAPER = ContourParams(mode="paper")  # the method as the paper states it: what the refs do
 
 otsu_jit = jax.jit(jaxheading.otsu_threshold)
 label_jit = jax.jit(label_components)
@@ -330,7 +331,7 @@ def test_largest_box_equals_scipy_and_cv2(name):
     assert n_tied == 1, "pick an image whose largest component is unique (cv2 order differs)"
     box_cv, area_cv = _box_cv2(dark)
     assert box_sp == box_cv and area_sp == area_cv  # the two references agree
-    r = contour_jit(ContourParams(), grey)
+    r = contour_jit(PAPER, grey)
     assert int(r.threshold) == t
     assert tuple(int(v) for v in r.box) == box_sp
     assert int(r.area) == area_sp
@@ -345,7 +346,7 @@ def test_largest_box_full_size(name):
     grey = sample_grey(name)
     box_sp, area_sp, region_sp, n_tied = _box_scipy(grey <= threshold_otsu(grey))
     assert n_tied == 1
-    r = contour_jit(ContourParams(), grey)
+    r = contour_jit(PAPER, grey)
     assert tuple(int(v) for v in r.box) == box_sp and int(r.area) == area_sp
     assert np.array_equal(np.asarray(r.mask), region_sp)
 
@@ -354,7 +355,7 @@ def test_largest_box_tie_picks_first_in_raster_order():
     grey = np.full((20, 30), 200, np.uint8)
     grey[10:14, 2:6] = 10  # 16 px, starts later in raster order
     grey[2:6, 20:24] = 10  # 16 px, first pixel at raster index 2 * 30 + 20
-    r = contour_jit(ContourParams(), grey)
+    r = contour_jit(PAPER, grey)
     assert tuple(int(v) for v in r.box) == (20, 2, 23, 5)
 
 
@@ -403,7 +404,7 @@ def opencv_method_b(rgb):
 def test_method_b_matches_opencv_pipeline(h, w, fx, fy, shape, noise, seed):
     rgb = tunnel_image(h, w, fx, fy, shape=shape, noise=noise, seed=seed)
     sx_cv, sy_cv = opencv_method_b(rgb)
-    r = contour_jit(ContourParams(), rgb)
+    r = contour_jit(PAPER, rgb)
     assert bool(r.valid)
     # 1 px: cv2 picks the largest contour by polygon area (ours: pixel count), its Otsu may
     # differ by a grey level, and its grey conversion may differ by one level on some pixels.
@@ -454,7 +455,7 @@ def test_moore_boundary_random_blobs(seed):
 
 def test_moore_boundary_of_contour_result_mask():
     rgb = tunnel_image(120, 160, 0.3, 0.5, noise=20.0, seed=11)
-    r = contour_jit(ContourParams(), rgb)
+    r = contour_jit(PAPER, rgb)
     _check_moore(np.asarray(r.mask))
 
 
@@ -488,7 +489,7 @@ def test_moore_boundary_empty():
 @pytest.mark.parametrize("value", [0, 255, 128])
 def test_constant_image_invalid(value):
     h, w = 30, 40
-    r = contour_jit(ContourParams(), np.full((h, w, 3), value, np.uint8))
+    r = contour_jit(PAPER, np.full((h, w, 3), value, np.uint8))
     assert not bool(r.valid)
     assert float(r.yaw_rate) == 0.0
     assert float(r.sx) == w / 2 and float(r.sy) == h / 2
@@ -499,7 +500,7 @@ def test_constant_image_invalid(value):
 def test_tiny_contrast_is_valid():
     grey = np.full((30, 40), 128, np.uint8)
     grey[5:9, 30:36] = 129  # one grey level of contrast
-    r = contour_jit(ContourParams(), grey)
+    r = contour_jit(PAPER, grey)
     assert bool(r.valid)
     assert int(r.threshold) == 128
     assert int(r.area) == 30 * 40 - 24  # the 128 class, one component around the bright patch
@@ -511,10 +512,10 @@ def test_tiny_contrast_is_valid():
 
 def test_dark_on_right_turns_right_and_mirror_negates():
     rgb = tunnel_image(120, 160, 0.8, 0.5, seed=21)
-    r = contour_jit(ContourParams(), rgb)
+    r = contour_jit(PAPER, rgb)
     assert float(r.sx) / 160 > 0.5
     assert float(r.yaw_rate) < 0  # REP-103: open space right -> clockwise -> negative
-    m = contour_jit(ContourParams(), np.ascontiguousarray(rgb[:, ::-1]))
+    m = contour_jit(PAPER, np.ascontiguousarray(rgb[:, ::-1]))
     assert float(m.sx) / 160 < 0.5
     assert abs(float(m.yaw_rate) + float(r.yaw_rate)) <= 1e-6  # float32 rounding of sx / W
     # Magnitude is the paper's (sx / alpha - 0.5) / beta with beta = 2.5.
@@ -528,7 +529,7 @@ def test_batch_equals_loop():
     imgs = np.stack([tunnel_image(60, 80, fx, 0.5, seed=s)
                      for s, fx in enumerate((0.2, 0.4, 0.6, 0.85))])
     imgs[3] = 90  # one constant image in the batch
-    params = ContourParams()
+    params = PAPER
     batched = contour_jit(params, imgs)
     assert batched.sx.shape == (4,) and batched.mask.shape == (4, 60, 80)
     for i in range(4):
@@ -549,12 +550,12 @@ def test_no_retrace_on_new_values():
     jf = jax.jit(f)
     a = tunnel_image(60, 80, 0.3, 0.5, seed=1)
     b = tunnel_image(60, 80, 0.7, 0.4, seed=2)
-    ra = jf(ContourParams(), a)
-    rb = jf(ContourParams(beta=1.7), b)  # new image and a new traced gain
+    ra = jf(PAPER, a)
+    rb = jf(PAPER.replace(beta=1.7), b)  # new image and a new traced gain
     jax.block_until_ready((ra, rb))
     assert traces == 1
     assert float(ra.sx) != float(rb.sx)
-    jf(ContourParams(), a[:50])  # a new shape must retrace: the counter works
+    jf(PAPER, a[:50])  # a new shape must retrace: the counter works
     assert traces == 2
 
 
@@ -578,18 +579,18 @@ def test_otsu_no_retrace():
 @pytest.mark.parametrize("shape", [(4, 5, 2), (10,), (4, 5, 4), (2, 4, 5, 2)])
 def test_bad_shape_raises(shape):
     with pytest.raises(ValueError, match=r"\(H, W\)"):
-        contour_heading(ContourParams(), np.zeros(shape, np.uint8))
+        contour_heading(PAPER, np.zeros(shape, np.uint8))
 
 
 def test_int16_raises():
     with pytest.raises(TypeError, match="uint8.*float"):
-        contour_heading(ContourParams(), np.zeros((8, 8), np.int16))
+        contour_heading(PAPER, np.zeros((8, 8), np.int16))
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 1, 3), (1, 9), (9, 1, 3)])
 def test_too_small_raises(shape):
     with pytest.raises(ValueError, match="at least 2x2"):
-        contour_heading(ContourParams(), np.zeros(shape, np.uint8))
+        contour_heading(PAPER, np.zeros(shape, np.uint8))
 
 
 @pytest.mark.parametrize("kw", [{"beta": 0.0}, {"beta": -2.5}, {"max_yaw_rate": 0.0},
@@ -598,3 +599,39 @@ def test_bad_params_raise(kw):
     name = next(iter(kw))
     with pytest.raises(ValueError, match=f"ContourParams.{name} must be > 0"):
         ContourParams(**kw)
+
+
+# ------------------------------------------------------------------ method b variants
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_variants_against_references(seed):
+    from jaxheading.synthetic import tunnel_frame
+
+    rng = np.random.default_rng(seed)
+    rgb = tunnel_frame(160, 120, yaw=float(rng.uniform(-0.3, 0.3)), seed=seed)
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    t1 = threshold_otsu(grey)
+    # otsu2: a second Otsu level over the dark class alone, then the paper's box centre
+    two = contour_jit(ContourParams(mode="otsu2"), rgb)
+    assert int(two.threshold) == int(threshold_otsu(grey[grey <= t1]))
+    labels, n = ndi.label(grey <= int(two.threshold), structure=EIGHT)
+    biggest = np.argmax(np.bincount(labels.ravel())[1:]) + 1
+    np.testing.assert_array_equal(np.asarray(two.mask), labels == biggest)
+    # moments: the paper's region, centroid of its pixel centres (scipy's is at indices)
+    mom = contour_jit(ContourParams(mode="moments"), rgb)
+    region = np.asarray(contour_jit(PAPER, rgb).mask)
+    cy, cx = ndi.center_of_mass(region)
+    assert float(mom.sx) == pytest.approx(cx + 0.5, abs=1e-3)  # float32 sums of 19k px
+    assert float(mom.sy) == pytest.approx(cy + 0.5, abs=1e-3)
+    # band: only the middle third of the rows can be part of the region
+    band = np.asarray(contour_jit(ContourParams(mode="band"), rgb).mask)
+    rows = np.nonzero(band.any(1))[0]
+    assert rows.min() >= 40 and rows.max() < 80
+
+
+def test_default_mode_is_the_measured_best():
+    # benchmarks/accuracy.py scored otsu2 best against the geometric truth (BENCHMARKS.md)
+    assert ContourParams().mode == "otsu2"
+    with pytest.raises(ValueError, match="mode"):
+        ContourParams(mode="widest")

@@ -1,0 +1,211 @@
+"""The `sweep` and `tune` experiments end to end: settings in, report folder out.
+
+Settings are plain dicts (saved as the report's `config.json`; `--config` loads one back),
+so an experiment is re-run to the same numbers from its own report.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from sim.rollout import FlightConfig, paper_gains
+from sim.tunnel import parse_tunnel
+from sim.world import make_world
+from train import report
+from train.batch import BatchRunner
+from train.cost import DEFAULT_WEIGHTS, hard_cost
+from train.space import space, to_gains
+
+__all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "check_settings", "run_tune", "run_sweep_report"]
+
+TUNE_DEFAULTS = {
+    "tunnel": "mjolkudd", "method": "lidar", "search": "cmaes", "budget": 256, "seed": 0,
+    "out": "reports/tune", "population": 8, "episodes": 4, "eval_episodes": 32,
+    "duration": 0.0, "horizon": 12.0, "learning_rate": 0.08,
+}
+SWEEP_DEFAULTS = {
+    "tunnel": "mjolkudd", "method": "lidar", "cells": "8x8", "episodes": 8, "seed": 0,
+    "out": "reports/sweep", "chunk": 64, "duration": 0.0, "eval_episodes": 32,
+}
+METHODS = ("lidar", "depth", "contour")
+
+
+def check_settings(settings: dict, defaults: dict) -> dict:
+    """Defaults filled in, types and ranges checked: one ValueError naming the problem."""
+    unknown = sorted(set(settings) - set(defaults))
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}; known: {sorted(defaults)}")
+    s = {**defaults, **{k: v for k, v in settings.items() if v is not None}}
+    if s["method"] not in METHODS:
+        raise ValueError(f"unknown method {s['method']!r}; choose from {METHODS}")
+    parse_tunnel(s["tunnel"])  # raises with its own message
+    for key in ("budget", "population", "episodes", "eval_episodes", "chunk"):
+        if key in s and not (isinstance(s[key], int) and s[key] >= 1):
+            raise ValueError(f"{key} must be an integer >= 1, got {s[key]!r}")
+    if "search" in s and s["search"] not in ("cmaes", "grad"):
+        raise ValueError(f"unknown search {s['search']!r}; choose cmaes or grad")
+    if "population" in s and s["population"] < 4:
+        raise ValueError(f"population must be >= 4 for CMA-ES, got {s['population']}")
+    if not (isinstance(s["duration"], (int, float)) and s["duration"] >= 0):
+        raise ValueError(f"duration must be >= 0 s (0 = auto), got {s['duration']!r}")
+    if "cells" in s:
+        s["cells_shape"] = _cells(s["cells"])
+    for key in ("horizon", "learning_rate"):
+        if key in s and not s[key] > 0:
+            raise ValueError(f"{key} must be > 0, got {s[key]!r}")
+    return s
+
+
+def _cells(text) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"cells must look like 8x8, got {text!r}") from None
+    if a < 1 or b < 1:
+        raise ValueError(f"cells must be >= 1 along each axis, got {text!r}")
+    return a, b
+
+
+def _world_and_config(s: dict):
+    spec = parse_tunnel(s["tunnel"])
+    world = make_world(spec)
+    # Long enough to fly the tunnel at 0.5 m/s with 30% to spare.
+    duration = float(s["duration"]) or float(math.ceil(1.3 * world.meta.length / 0.5))
+    return spec, world, FlightConfig(method=s["method"], duration=duration)
+
+
+def _summary(metrics, weights=DEFAULT_WEIGHTS) -> dict:
+    from sim.report import aggregate
+
+    out = aggregate(metrics)
+    out["cost"] = float(np.mean(np.asarray(hard_cost(metrics, weights))))
+    return out
+
+
+def _evaluate(runner: BatchRunner, method: str, gains, keys) -> dict:
+    n = keys.shape[0]
+    batch = jax.tree.map(lambda v: np.full((n,), float(v), np.float32), gains)
+    return _summary(runner(batch, keys))
+
+
+def run_tune(s: dict, say=print) -> dict:
+    """CMA-ES or Adam from the paper's gains; before/after on common evaluation episodes."""
+    from tqdm import tqdm
+
+    from sim.report import aggregate  # noqa: F401 (fail early if plotting deps are missing)
+    from train.sweep import episode_keys
+
+    out = Path(s["out"])
+    spec, world, config = _world_and_config(s)
+    method = s["method"]
+    prov = report.provenance(s["tunnel"], spec, s["seed"])
+    report.write_json(out / "config.json", {"command": "tune", **{k: v for k, v in s.items()
+                                                                 if k != "cells_shape"}})
+    start = time.perf_counter()
+    eval_keys = episode_keys(s["seed"] + 1, s["eval_episodes"])  # never searched on
+    evaluator = BatchRunner(world, config, s["eval_episodes"])
+    paper = paper_gains(method)
+    before = _evaluate(evaluator, method, paper, eval_keys)
+    say(f"paper gains: cost {before['cost']:.3f}, success {before['success_rate']:.0%}")
+    if s["search"] == "cmaes":
+        from train.cmaes import CmaesSettings, run_cmaes
+
+        generations = max(1, s["budget"] // (s["population"] * s["episodes"]))
+        cs = CmaesSettings(method=method, population=s["population"], episodes=s["episodes"],
+                           generations=generations, seed=s["seed"])
+        with tqdm(total=generations, desc="CMA-ES", unit="gen", leave=False) as bar:
+            def log(h):
+                bar.update(1)
+                bar.write(f"gen {h['generation']:>3}  best {h['best']:.3f}  mean "
+                          f"{h['mean']:.3f}  std {h['std']:.3f}  success "
+                          f"{h['success_rate']:.0%}")
+            best_u, mean_u, history = run_cmaes(world, config, cs, paper, progress=log)
+        candidates = {"best": best_u, "mean": mean_u}
+        rollouts = cs.rollouts
+    else:
+        from train.grad import GradSettings, run_grad
+
+        gs = GradSettings(method=method, steps=max(1, s["budget"] // s["episodes"]),
+                          episodes=s["episodes"], horizon=s["horizon"],
+                          learning_rate=s["learning_rate"], seed=s["seed"])
+        with tqdm(total=gs.steps, desc="Adam", unit="step", leave=False) as bar:
+            def log(h):
+                bar.update(1)
+                bar.write(f"step {h['step']:>3}  smooth loss {h['loss']:.3f}  |grad| "
+                          f"{h['grad_norm']:.3g}")
+            final_u, history = run_grad(world, config, gs, paper, progress=log)
+        candidates = {"final": final_u}
+        rollouts = gs.rollouts
+    scored = {name: _evaluate(evaluator, method, to_gains(method, u), eval_keys)
+              for name, u in candidates.items()}
+    chosen = min(scored, key=lambda n: scored[n]["cost"])
+    tuned = to_gains(method, candidates[chosen])
+    after = scored[chosen]
+    if after["cost"] > before["cost"]:  # never export something worse than the paper
+        chosen, tuned, after = "paper", paper, before
+    elapsed = time.perf_counter() - start
+    table = report.before_after_table(before, after)
+    tuned_dict = {k: float(v) for k, v in vars(tuned).items()}
+    summary = {"command": "tune", "search": s["search"], "method": method,
+               "search_rollouts": rollouts, "eval_episodes": s["eval_episodes"],
+               "paper_gains": {k: float(v) for k, v in vars(paper).items()},
+               "tuned_gains": tuned_dict, "chosen": chosen, "before": before,
+               "after": after, "candidates": scored, "seconds": elapsed,
+               "provenance": prov}
+    report.write_json(out / "summary.json", summary)
+    report.write_csv(out / "history.csv", history)
+    key = "best" if s["search"] == "cmaes" else "loss"
+    title = (f"{s['search']} on {s['tunnel']} ({method})" +
+             ("" if key == "best" else ": smooth loss"))
+    report.plot_convergence(out, history, key, title,
+                            reference=before["cost"] if key == "best" else None)
+    report.write_bundle(out, method, tuned, after, prov)
+    say(table)
+    axes = space(method)
+    say("tuned: " + ", ".join(f"{a.name} {tuned_dict[a.name]:.3f}" for a in axes) +
+        f"  ({rollouts} search rollouts, {elapsed:.0f} s); report in {out}/")
+    return summary
+
+
+def run_sweep_report(s: dict, say=print) -> dict:
+    """The grid sweep with its table, heatmaps, summary and bundle of the best cell."""
+    from tqdm import tqdm
+
+    from train.sweep import SweepSettings, run_sweep, sweep_table
+
+    out = Path(s["out"])
+    spec, world, config = _world_and_config(s)
+    settings = SweepSettings(method=s["method"], tunnel=s["tunnel"], cells=s["cells_shape"],
+                             episodes=s["episodes"], seed=s["seed"], chunk=s["chunk"],
+                             duration=config.duration)
+    report.write_json(out / "config.json", {"command": "sweep", **{k: v for k, v in s.items()
+                                                                  if k != "cells_shape"}})
+    n_cells = settings.cells[0] * settings.cells[1]
+    total = n_cells * settings.episodes
+    start = time.perf_counter()
+    with tqdm(total=total, desc="sweep", unit="episode", leave=False) as bar:
+        flown = run_sweep(world, config, settings, out, progress=bar.update)
+    elapsed = time.perf_counter() - start
+    table = sweep_table(out, settings)
+    axes = space(s["method"])
+    report.write_csv(out / "sweep.csv", table)
+    report.plot_heatmaps(out, table, axes, settings.cells)
+    best = min(table, key=lambda r: r["cost"])
+    gains = paper_gains(s["method"]).replace(**{a.name: best[a.name] for a in axes})
+    prov = report.provenance(s["tunnel"], spec, s["seed"])
+    summary = {"command": "sweep", "method": s["method"], "cells": list(settings.cells),
+               "episodes_per_cell": settings.episodes, "rollouts": total,
+               "chunks_flown_now": flown, "seconds": elapsed,
+               "rollouts_per_s": (flown * settings.chunk) / elapsed if flown else None,
+               "best": best, "provenance": prov}
+    report.write_json(out / "summary.json", summary)
+    report.write_bundle(out, s["method"], gains, best, prov)
+    say("best cell: " + ", ".join(f"{a.name} {best[a.name]:.3f}" for a in axes) +
+        f"  cost {best['cost']:.3f}  success {best['success_rate']:.0%}  "
+        f"({total} rollouts, {flown} chunks flown now, {elapsed:.0f} s); report in {out}/")
+    return summary
