@@ -43,7 +43,7 @@ def save_contour_overlay(path, image, result):
     """The frame with the dark region's outer boundary and box centre in red (cf. Fig. 9)."""
     h, w = image.shape[:2]
     plt, fig, (ax,) = _figure(1, h / w)
-    ax.imshow(image)
+    ax.imshow(image, extent=(0, w, h, 0))  # continuous coordinates: centres at i + 0.5
     boundary = moore_boundary(np.asarray(result.mask))
     if len(boundary):
         closed = np.vstack([boundary, boundary[:1]]) + 0.5  # pixel centres
@@ -56,7 +56,7 @@ def save_depth_overlay(path, image, result):
     """The frame with the far-cluster centroid, beside the DCP depth map (cf. Fig. 7)."""
     h, w = image.shape[:2]
     plt, fig, (ax, ax_depth) = _figure(2, h / w)
-    ax.imshow(image)
+    ax.imshow(image, extent=(0, w, h, 0))
     _mark(ax, float(result.sx), float(result.sy), float(result.yaw_rate))
     ax_depth.imshow(np.asarray(result.depth), cmap="gray", extent=(0, w, h, 0))
     _mark(ax_depth, float(result.sx), float(result.sy), float(result.yaw_rate))
