@@ -9,7 +9,7 @@ turn toward the tunnel (sign(rate) == sign(W/2 - truth)). For method b's literal
 mode we also count the frames where the largest dark region spans the whole width, which
 pins sx to the image centre.
 
-    python benchmarks/accuracy.py [--frames 512] [--tunnels 8] [--out FILE.json]
+    python -m benchmarks.accuracy [--frames 512] [--tunnels 8] [--out FILE.json]
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Throughput of the camera estimators (methods a and b) in JAX against OpenCV / scikit-image.
 
-    python benchmarks/estimators.py                      # 640x480 and 160x120, batch 1 and 64
-    python benchmarks/estimators.py --quick              # a tiny smoke run
-    python benchmarks/estimators.py --sizes 320x240 --batches 1,8,32 --out bench.json
+    python -m benchmarks.estimators                      # 640x480 and 160x120, batch 1 and 64
+    python -m benchmarks.estimators --quick              # a tiny smoke run
+    python -m benchmarks.estimators --sizes 320x240 --batches 1,8,32 --out bench.json
 
 What is timed, per (method, resolution, batch):
 

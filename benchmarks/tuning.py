@@ -8,8 +8,8 @@ Every result is scored on the grid's own R episodes (common random numbers), so
 "within 5% of the grid's best" compares like with like. Then one CMA-ES generation at
 population x episodes >= 1024 is timed.
 
-    python benchmarks/tuning.py [--tunnel mjolkudd] [--method lidar] [--cells 8x8]
-                                [--episodes 8] [--gen-duration 10] [--out FILE.json]
+    python -m benchmarks.tuning [--tunnel mjolkudd] [--method lidar] [--cells 8x8]
+                                 [--episodes 8] [--gen-duration 10] [--out FILE.json]
 """
 
 from __future__ import annotations

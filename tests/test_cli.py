@@ -130,3 +130,10 @@ def test_load_scan_rejects_mismatched_fields(tmp_path):
         io.load_scan(tmp_path / "m.npz")
     with pytest.raises(io.InputError, match="suffix"):
         io.load_scan(tmp_path / "m.txt")
+
+
+def test_cli_contour_modes_match_the_estimator():
+    # the CLI lists the modes without importing JAX; they must not drift apart
+    from jaxheading.contour import MODES
+
+    assert cli.CONTOUR_MODES == MODES

@@ -1,0 +1,80 @@
+"""`jaxheading tune` and `sweep` end to end on a tiny tunnel: reports, re-runs, resumes."""
+
+import json
+
+import pytest
+
+from jaxheading import cli
+
+TINY = {"length": 6.0, "s_amplitude": 0.3, "s_wavelength": 12.0}
+
+
+@pytest.fixture(scope="module")
+def tunnel(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tunnel") / "tiny.json"
+    path.write_text(json.dumps(TINY))
+    return str(path)
+
+
+def _tune(tunnel, out, *extra):
+    return cli.main(["tune", "--tunnel", tunnel, "--budget", "8", "--population", "4",
+                     "--episodes", "2", "--eval-episodes", "2", "--duration", "3",
+                     "--out", str(out), *extra])
+
+
+def test_tune_writes_a_report_and_config_reruns_it(tunnel, tmp_path, capsys):
+    first = tmp_path / "first"
+    assert _tune(tunnel, first) == 0
+    printed = capsys.readouterr().out
+    assert "paper gains" in printed and "tuned gains" in printed and "sign flips" in printed
+    for name in ("config.json", "summary.json", "history.csv", "convergence.png",
+                 "bundle/gains.json"):
+        assert (first / name).is_file(), name
+    summary = json.loads((first / "summary.json").read_text())
+    assert summary["search_rollouts"] == 8 and summary["provenance"]["tunnel"] == tunnel
+    assert {"jax", "mujoco", "evosax"} <= set(summary["provenance"]["versions"])
+    bundle = json.loads((first / "bundle/gains.json").read_text())
+    assert bundle["schema"] == "jaxheading.gains/1" and bundle["method"] == "lidar"
+    assert bundle["gains"] == summary["tuned_gains"]
+    # the report's own config re-runs the same experiment to the same numbers
+    again = tmp_path / "again"
+    assert cli.main(["tune", "--config", str(first / "config.json"), "--out", str(again)]) == 0
+    rerun = json.loads((again / "summary.json").read_text())
+    assert rerun["tuned_gains"] == summary["tuned_gains"]
+    assert rerun["after"] == summary["after"] and rerun["before"] == summary["before"]
+
+
+def test_sweep_report_and_resume(tunnel, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--tunnel", tunnel, "--cells", "2x2", "--episodes", "2", "--chunk", "4",
+            "--duration", "3", "--out", str(out)]
+    assert cli.main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rollouts"] == 8 and summary["chunks_flown_now"] == 2
+    for name in ("sweep.csv", "heatmap_cost.png", "heatmap_success_rate.png",
+                 "bundle/gains.json"):
+        assert (out / name).is_file(), name
+    table = (out / "sweep.csv").read_text()
+    assert cli.main(argv) == 0  # a second run finds every chunk on disk
+    assert json.loads((out / "summary.json").read_text())["chunks_flown_now"] == 0
+    assert (out / "sweep.csv").read_text() == table
+    assert "best cell" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["tune", "--budget", "0"], "budget must be"),
+    (["tune", "--method", "sonar"], "unknown method"),
+    (["tune", "--population", "2"], "population"),
+    (["sweep", "--cells", "3by3"], "cells must look like"),
+    (["tune", "--tunnel", "nowhere"], "unknown tunnel"),
+])
+def test_bad_settings_fail_before_compiling(argv, message, capsys):
+    assert cli.main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_config_with_unknown_keys_is_refused(tmp_path, capsys):
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"command": "tune", "budgett": 5}))
+    assert cli.main(["tune", "--config", str(config)]) == 2
+    assert "unknown settings" in capsys.readouterr().err
