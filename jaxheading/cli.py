@@ -396,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune = sub.add_parser("tune", help="tune a method's gains (the main job)")
     _add_experiment_args(tune)
     tune.add_argument("--search", choices=("cmaes", "grad"), help="default cmaes")
-    tune.add_argument("--budget", type=int, help="search rollouts (default 256)")
+    tune.add_argument("--budget", type=int, help="search rollouts (default 192)")
     tune.add_argument("--population", type=int, help="CMA-ES population (default 8)")
     tune.add_argument("--horizon", type=float, help="gradient horizon, s (default 12)")
     tune.add_argument("--learning-rate", type=float, dest="learning_rate")

@@ -114,8 +114,11 @@ class TunnelSpec:
 
 PRESETS = {
     # Mjolkuddsberget: S-shaped, 3.5 m wide x 3 m high x 30 m (paper section 3.2).
+    # 2 m wall boxes: the chords stray 3 cm from the 15 m bend radius, and half the geoms
+    # of 1 m boxes halve the cost of every mjx.ray cast (the lidar loop's largest cost).
     "mjolkudd": TunnelSpec(length=30.0, width=3.5, height=3.0, s_amplitude=1.5,
-                           s_wavelength=30.0, clutter=0, albedo_variation=0.2, seed=0),
+                           s_wavelength=30.0, clutter=0, albedo_variation=0.2,
+                           segment_length=2.0, seed=0),
     # The mine 790 m deep: S-shaped, 6 x 4 x 150 m with a small inclination.
     "mine790": TunnelSpec(length=150.0, width=6.0, height=4.0, s_amplitude=6.0,
                           s_wavelength=150.0, inclination=0.03, clutter=12,

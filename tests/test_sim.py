@@ -61,7 +61,7 @@ def test_meta_arrays_are_consistent():
 def test_every_tunnel_geom_has_a_material_and_no_collisions(mjolkudd):
     model = mjolkudd.model
     walls = model.geom_bodyid == 0
-    assert walls.sum() >= 4 * 30
+    assert walls.sum() >= 4 * 15  # 2 m boxes along 30 m
     assert np.all(model.geom_matid[walls] >= 0)
     assert np.all(model.geom_contype == 0) and np.all(model.geom_conaffinity == 0)
     # albedo variation lives in the geoms' rgba
@@ -281,3 +281,41 @@ def test_chunked_flight_equals_one_shot(mjolkudd):
     # the same program split in three: XLA may fuse float ops differently across chunks
     np.testing.assert_allclose(part_trace.pos, np.asarray(whole_trace.pos), atol=1e-4)
     np.testing.assert_allclose(parts.progress, np.asarray(whole.progress), atol=1e-4)
+
+
+# ---------------------------------------------------------------- estimators on sim frames
+
+
+@pytest.mark.parametrize("s, side", [(5.0, +1), (20.0, -1)])
+def test_camera_estimators_follow_a_bend(mjolkudd, s, side):
+    # mjolkudd's S bends right before x = 7.5 m and left before x = 22.5 m: a MAV on the
+    # centreline facing the local tangent sees the far end on that side of the image.
+    import jaxheading as jh
+    from sim.camera import CameraParams, render
+    from sim.truth import farthest_visible_x
+
+    meta = mjolkudd.meta
+    i = int(np.argmin(np.abs(meta.s - s)))
+    pos = jnp.asarray(meta.centre[i] + np.array([0.0, 0.0, 1.0]))
+    yaw = float(np.arctan2(meta.tangent[i, 1], meta.tangent[i, 0]))
+    d = _forward(mjolkudd.mx, initial_data(mjolkudd, pos, yaw))
+    camera = CameraParams()
+    image, _ = jax.jit(lambda q: render(mjolkudd, camera, d, q, jax.random.key(0)))(d.qpos)
+    truth, visible = farthest_visible_x(mjolkudd, camera, d, d.qpos)
+    centre = camera.width / 2
+    assert bool(visible) and np.sign(float(truth) - centre) == side
+    for estimate in (jh.depth_heading(jh.DepthParams(), image),
+                     jh.contour_heading(jh.ContourParams(), image)):
+        assert np.sign(float(estimate.sx) - centre) == side
+        assert np.sign(float(estimate.yaw_rate)) == -side  # REP-103: right bend, right turn
+
+
+def test_potential_field_pushes_away_from_the_near_wall():
+    from sim.rollout import _potential_field
+
+    config = FlightConfig(avoid_walls=True)
+    angles = beam_angles(360)
+    ranges = jnp.where(jnp.sin(angles) > 0, 0.6, 2.5)  # left wall 0.6 m, right 2.5 m
+    assert float(_potential_field(config, ranges, angles)) < 0  # push right (-y)
+    assert float(_potential_field(config, ranges[::-1], angles)) > 0
+    assert float(_potential_field(config, jnp.full(360, 1.5), angles)) == pytest.approx(0, abs=1e-6)

@@ -78,3 +78,21 @@ def test_config_with_unknown_keys_is_refused(tmp_path, capsys):
     config.write_text(json.dumps({"command": "tune", "budgett": 5}))
     assert cli.main(["tune", "--config", str(config)]) == 2
     assert "unknown settings" in capsys.readouterr().err
+
+
+def test_fly_prints_metrics_and_writes_plots_and_video(tunnel, tmp_path, capsys):
+    import imageio.v3 as iio
+
+    out = tmp_path / "fly"
+    video = tmp_path / "fly.mp4"
+    assert cli.main(["fly", "--tunnel", tunnel, "--method", "lidar", "--drones", "2",
+                     "--duration", "3", "--json", "--out", str(out), "--video", str(video)]) == 0
+    record = json.loads(capsys.readouterr().out)
+    for key in ("success_rate", "crash_rate", "mean_progress", "rms_lateral", "rms_yaw_rate",
+                "sign_flips_per_s"):
+        assert key in record
+    assert len(record["per_drone"]) == 2 and record["tunnel"] == tunnel
+    for name in ("topdown.png", "yaw_rate.png", "frames.png"):
+        assert (out / name).stat().st_size > 1000, name
+    frames = iio.imread(video, plugin="pyav") if False else iio.imread(video)
+    assert frames.shape[0] == 30  # 3 s of 10 Hz lidar ticks, one frame each

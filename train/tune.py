@@ -24,8 +24,8 @@ from train.space import space, to_gains
 __all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "check_settings", "run_tune", "run_sweep_report"]
 
 TUNE_DEFAULTS = {
-    "tunnel": "mjolkudd", "method": "lidar", "search": "cmaes", "budget": 256, "seed": 0,
-    "out": "reports/tune", "population": 8, "episodes": 4, "eval_episodes": 32,
+    "tunnel": "mjolkudd", "method": "lidar", "search": "cmaes", "budget": 192, "seed": 0,
+    "out": "reports/tune", "population": 8, "episodes": 4, "eval_episodes": 16,
     "duration": 0.0, "horizon": 12.0, "learning_rate": 0.08,
 }
 SWEEP_DEFAULTS = {
