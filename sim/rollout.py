@@ -313,8 +313,9 @@ def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
         sign_flips_per_s=acc["flips"] / (ticks * tick_dt),
         rms_heading_error=jnp.sqrt(acc["head2"] / n), soft_wall=acc["soft"],
         smooth_progress=(acc["s_last"] - s0) / (finish_s - s0),
-        smooth_lateral=jnp.sqrt(acc["lat2_all"] / (state.tick * steps + 1e-6)),
-        smooth_oscillation=jnp.sqrt(acc["drate2"] / jnp.maximum(state.tick, 1)),
+        # + 1e-12 inside the roots: their gradient at exactly 0 would be NaN
+        smooth_lateral=jnp.sqrt(acc["lat2_all"] / jnp.maximum(state.tick * steps, 1) + 1e-12),
+        smooth_oscillation=jnp.sqrt(acc["drate2"] / jnp.maximum(state.tick, 1) + 1e-12),
     )
 
 
