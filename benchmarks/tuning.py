@@ -2,8 +2,9 @@
 
 1. Grid sweep: cells x R episodes (the reference: its best cell's mean cost).
 2. CMA-ES from the paper's gains with a quarter of the grid's rollouts.
-3. Adam on the smooth cost from a poor start (weak turning: theta_geom or beta near the
-   upper bound and a low yaw-rate limit), also a quarter of the grid's rollouts.
+3. Adam on the smooth cost from a poor start (by default aggressive turning: theta_geom
+   or beta near the lower bound and a high yaw-rate limit), a quarter of the grid's
+   rollouts too.
 Every result is scored on the grid's own R episodes (common random numbers), so
 "within 5% of the grid's best" compares like with like. Then one CMA-ES generation at
 population x episodes >= 1024 is timed.
@@ -50,7 +51,13 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--duration", type=float, default=0.0, help="0: fly the tunnel")
     parser.add_argument("--grad-episodes", type=int, default=4)
+    parser.add_argument("--grad-steps", type=int, default=0,
+                        help="Adam steps (0: a quarter of the grid's rollouts)")
+    parser.add_argument("--skip-generation", action="store_true")
     parser.add_argument("--horizon", type=float, default=12.0)
+    parser.add_argument("--grad-start", choices=("weak", "aggressive"), default="aggressive",
+                        help="poor start: weak (divisor high, rate limit low) or aggressive "
+                             "(divisor low, rate limit high)")
     parser.add_argument("--gen-duration", type=float, default=10.0,
                         help="episode length of the timed 1024-episode generation, s")
     parser.add_argument("--gen-population", type=int, default=32)
@@ -107,9 +114,12 @@ def main(argv=None) -> int:
           f"rollouts: cost {cma_cost:.4f} ({cma_cost / best['cost']:.3f} of the grid's best) "
           f"in {cma_s:.0f} s", flush=True)
 
-    poor = paper_gains(method).replace(**{axes[0].name: axes[0].high * 0.9,
-                                          axes[1].name: axes[1].low * 1.5})
-    steps = max(1, budget // args.grad_episodes)
+    if args.grad_start == "weak":
+        poor = {axes[0].name: axes[0].high * 0.9, axes[1].name: axes[1].low * 1.5}
+    else:
+        poor = {axes[0].name: axes[0].low * 1.2, axes[1].name: axes[1].high * 0.9}
+    poor = paper_gains(method).replace(**poor)
+    steps = args.grad_steps or max(1, budget // args.grad_episodes)
     t0 = time.perf_counter()
     final_u, grad_history = run_grad(
         world, config, GradSettings(method=method, steps=steps, episodes=args.grad_episodes,
@@ -118,6 +128,7 @@ def main(argv=None) -> int:
     start_cost = _score(scorer, method, to_unit(method, poor), keys)
     grad_cost = _score(scorer, method, final_u, keys)
     result["grad"] = {"rollouts": steps * args.grad_episodes, "horizon": args.horizon,
+                      "start": {k: float(v) for k, v in vars(poor).items()},
                       "seconds": grad_s, "start_cost": start_cost,
                       "cost_on_grid_episodes": grad_cost,
                       "ratio_to_grid_best": grad_cost / best["cost"],
@@ -127,6 +138,8 @@ def main(argv=None) -> int:
           f"from cost {start_cost:.4f}: cost {grad_cost:.4f} ({grad_cost / best['cost']:.3f} "
           f"of the grid's best) in {grad_s:.0f} s", flush=True)
 
+    if args.skip_generation:
+        return _write(args.out, result)
     gen_config = FlightConfig(method=method, duration=args.gen_duration)
     n = args.gen_population * args.gen_episodes
     runner = BatchRunner(world, gen_config, n)
@@ -144,8 +157,12 @@ def main(argv=None) -> int:
     print(f"one CMA-ES generation of {args.gen_population} x {args.gen_episodes} = {n} "
           f"episodes of {args.gen_duration:.0f} s: {gen_s:.2f} s "
           f"({n * steps_per_episode / gen_s:,.0f} drone-steps/s)", flush=True)
-    if args.out:
-        with open(args.out, "w") as handle:
+    return _write(args.out, result)
+
+
+def _write(path, result) -> int:
+    if path:
+        with open(path, "w") as handle:
             json.dump(result, handle, indent=1, default=float)
     return 0
 
