@@ -26,8 +26,6 @@ import datetime
 import json
 import os
 import platform
-import shutil
-import subprocess
 import sys
 import time
 
@@ -39,6 +37,9 @@ import skimage
 import skimage.filters
 
 import jaxheading
+from benchmarks._timing import lscpu_model as _lscpu_model
+from benchmarks._timing import progress as _progress
+from benchmarks._timing import time_calls
 from jaxheading import ContourParams, DepthParams
 from jaxheading.synthetic import tunnel_frame
 
@@ -61,17 +62,6 @@ def tunnel_frames(n: int, height: int, width: int, seed: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- timing
-
-def time_calls(call, min_time: float, min_reps: int) -> dict:
-    """Run `call()` until both `min_time` seconds and `min_reps` calls; median per call."""
-    times = []
-    start = time.perf_counter()
-    while len(times) < min_reps or time.perf_counter() - start < min_time:
-        t0 = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t0)
-    return {"median_s": float(np.median(times)), "reps": len(times),
-            "min_s": float(min(times)), "max_s": float(max(times))}
 
 
 # --------------------------------------------------------------------------- JAX
@@ -168,18 +158,6 @@ def bench_baseline(fn, images: np.ndarray, min_time: float, min_reps: int):
 
 
 # --------------------------------------------------------------------------- reporting
-
-def _lscpu_model() -> str | None:
-    if not shutil.which("lscpu"):
-        return None
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-    for line in text.splitlines():
-        if line.startswith("Model name:"):
-            return line.split(":", 1)[1].strip()
-    return None
 
 
 def environment(cv_threads_before: int, cv_threads: int, args) -> dict:
@@ -311,10 +289,6 @@ def parse_args(argv=None):
     if any(b < 1 for b in args.batches) or args.min_reps < 1:
         p.error("batch sizes and --min-reps must be >= 1")
     return args
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:

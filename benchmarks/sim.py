@@ -59,8 +59,6 @@ import math
 import multiprocessing
 import os
 import platform
-import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -77,6 +75,9 @@ import numpy as np
 from jax import lax
 from mujoco import mjx
 
+from benchmarks._timing import lscpu_model as _lscpu_model
+from benchmarks._timing import progress as _progress
+from benchmarks._timing import time_calls
 from jaxheading import rate as _rate
 from sim import rollout as _rollout
 from sim import world as _world
@@ -95,17 +96,6 @@ CAMERA_SIZE = (160, 120)  # W x H of the camera rows
 
 
 # --------------------------------------------------------------------------- timing
-
-def time_calls(call, min_time: float, min_reps: int) -> dict:
-    """Run `call()` until both `min_time` seconds and `min_reps` calls; median per call."""
-    times = []
-    start = time.perf_counter()
-    while len(times) < min_reps or time.perf_counter() - start < min_time:
-        t0 = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t0)
-    return {"median_s": float(np.median(times)), "reps": len(times),
-            "min_s": float(min(times)), "max_s": float(max(times))}
 
 
 def bench_jax(fn, args, min_time: float, min_reps: int):
@@ -483,18 +473,6 @@ def check_agreement(world, cb: CBaseline, duration: float, n_drones: int, seed: 
 
 # --------------------------------------------------------------------------- reporting
 
-def _lscpu_model() -> str | None:
-    if not shutil.which("lscpu"):
-        return None
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-    for line in text.splitlines():
-        if line.startswith("Model name:"):
-            return line.split(":", 1)[1].strip()
-    return None
-
 
 def _version(dist: str) -> str:
     try:
@@ -663,10 +641,6 @@ def parse_args(argv=None):
     if args.c_workers < 1:
         p.error("--c-workers must be >= 1")
     return args
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def _row(loop, batch, steps, mjx_t, c_t=None, **extra) -> dict:

@@ -1,0 +1,41 @@
+"""Timing and machine-description helpers shared by the benchmark scripts."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def time_calls(call, min_time: float, min_reps: int) -> dict:
+    """Run `call()` until both `min_time` seconds and `min_reps` calls; median per call."""
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_reps or time.perf_counter() - start < min_time:
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return {"median_s": float(np.median(times)), "reps": len(times),
+            "min_s": float(min(times)), "max_s": float(max(times))}
+
+
+def lscpu_model() -> str | None:
+    """The CPU model name from lscpu, if it is there."""
+    if not shutil.which("lscpu"):
+        return None
+    try:
+        text = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in text.splitlines():
+        if line.startswith("Model name:"):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def progress(msg: str) -> None:
+    """Progress lines go to stderr so stdout stays clean Markdown."""
+    print(msg, file=sys.stderr, flush=True)
