@@ -403,3 +403,21 @@ def test_gradient_descent_improves_on_a_bad_start(world, loss_and_grad):
     assert all(math.isfinite(h["loss"]) and math.isfinite(h["grad_norm"]) for h in history)
     assert np.all((0 <= final) & (final <= 1))
     assert loss(final) < loss(start), (final, [h["loss"] for h in history])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["contour", "depth"])
+def test_camera_methods_have_a_finite_surrogate_gradient(method):
+    # The real camera estimators are discrete; the soft dark-centroid surrogate carries
+    # the gradient (FlightConfig.surrogate, switched on by grad_config for camera methods).
+    from sim.camera import CameraParams
+    from train.grad import GradSettings, grad_config, smooth_loss
+
+    world = make_world(TunnelSpec(length=8.0, s_amplitude=0.5, s_wavelength=16.0))
+    config = FlightConfig(method=method, camera=CameraParams(width=24, height=18))
+    config = grad_config(config, GradSettings(method=method, horizon=0.5, episodes=2), 8.0)
+    assert config.surrogate
+    keys = jax.random.split(jax.random.key(0), 2)
+    grad = jax.jit(jax.grad(lambda u: smooth_loss(world, config, method, u, keys)))(
+        jnp.array([0.4, 0.5]))
+    assert np.all(np.isfinite(np.asarray(grad))) and abs(float(grad[0])) > 0
