@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.rollout import FlightConfig, paper_gains
+from sim.rollout import FlightConfig, paper_gains, tunnel_duration
 from sim.tunnel import parse_tunnel
 from sim.world import make_world
 from train.batch import BatchRunner
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     cells = tuple(int(v) for v in args.cells.split("x"))
     method = args.method
     world = make_world(parse_tunnel(args.tunnel))
-    duration = args.duration or float(np.ceil(1.3 * world.meta.length / 0.5))
+    duration = args.duration or tunnel_duration(world)
     config = FlightConfig(method=method, duration=duration)
     grid_rollouts = cells[0] * cells[1] * args.episodes
     budget = grid_rollouts // 4

@@ -21,7 +21,6 @@ import math
 import sys
 from pathlib import Path
 
-IMAGE_METHODS = ("depth", "contour")
 CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour.MODES, no JAX
 
 
@@ -192,12 +191,11 @@ def _count(text: str) -> int:
 
 def _flight_setup(args):
     """(world, config, gains) for `fly`: paper gains unless --beta/--theta-geom override."""
-    from sim.rollout import FlightConfig, paper_gains
+    from sim.rollout import FlightConfig, paper_gains, tunnel_duration
     from sim.world import make_world
 
     world = make_world(args.tunnel)
-    # Long enough to fly the tunnel at 0.5 m/s with 30% to spare.
-    duration = args.duration or math.ceil(1.3 * world.meta.length / 0.5)
+    duration = args.duration or tunnel_duration(world)
     config = FlightConfig(method=args.method, duration=float(duration),
                           trace=bool(args.out or args.video), avoid_walls=args.avoid_walls,
                           contour_mode=args.contour_mode)
@@ -235,6 +233,13 @@ def cmd_fly(args) -> int:
               f"beta {float(gains.beta):.3g}, theta_geom {float(gains.theta_geom):.3g}")
         for key, value in summary.items():
             print(f"  {key:<20} {value:10.4f}")
+        if args.drones <= 16:
+            print(f"\n  {'drone':>5} {'success':>8} {'crashed':>8} {'progress m':>11} "
+                  f"{'lateral m':>10} {'flips/s':>8}")
+            for i, d in enumerate(drones):
+                print(f"  {i:>5} {str(bool(d['success'])):>8} {str(bool(d['crashed'])):>8} "
+                      f"{d['progress']:>11.2f} {d['rms_lateral']:>10.3f} "
+                      f"{d['sign_flips_per_s']:>8.3f}")
     if args.out:
         out = Path(args.out)
         tick_dt = _timing(world, config)[3]

@@ -34,7 +34,8 @@ from sim.metrics import locate, tunnel_arrays
 from sim.tunnel import MAV_RADIUS
 
 __all__ = ["Gains", "FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly",
-           "fly_chunked", "init_state", "advance", "finish", "METHODS", "paper_gains"]
+           "fly_chunked", "init_state", "advance", "finish", "METHODS", "paper_gains",
+           "tunnel_duration"]
 
 METHODS = ("lidar", "depth", "contour", "cnn")
 _FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
@@ -48,6 +49,11 @@ class Gains:
     beta: float = _rate.BETA_CONTOUR
     theta_geom: float = _rate.THETA_GEOM
     max_yaw_rate: float = _rate.MAX_YAW_RATE
+
+
+def tunnel_duration(world, vx: float = 0.5) -> float:
+    """Episode length that flies the whole tunnel at `vx` with 30% to spare, whole seconds."""
+    return float(math.ceil(1.3 * float(world.meta.length) / vx))
 
 
 def paper_gains(method: str) -> Gains:

@@ -6,14 +6,13 @@ so an experiment is re-run to the same numbers from its own report.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from sim.rollout import FlightConfig, paper_gains
+from sim.rollout import FlightConfig, paper_gains, tunnel_duration
 from sim.tunnel import parse_tunnel
 from sim.world import make_world
 from train import report
@@ -74,8 +73,7 @@ def _cells(text) -> tuple[int, int]:
 def _world_and_config(s: dict):
     spec = parse_tunnel(s["tunnel"])
     world = make_world(spec)
-    # Long enough to fly the tunnel at 0.5 m/s with 30% to spare.
-    duration = float(s["duration"]) or float(math.ceil(1.3 * world.meta.length / 0.5))
+    duration = float(s["duration"]) or tunnel_duration(world)
     return spec, world, FlightConfig(method=s["method"], duration=duration)
 
 
