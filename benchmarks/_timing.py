@@ -39,3 +39,30 @@ def lscpu_model() -> str | None:
 def progress(msg: str) -> None:
     """Progress lines go to stderr so stdout stays clean Markdown."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def machine() -> dict:
+    """Date, host and JAX device fields every benchmark header starts with."""
+    import datetime
+    import os
+    import platform
+
+    import jax
+    import jaxlib
+
+    devices = jax.devices()
+    return {
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S"),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_model": lscpu_model(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__,
+        "jax_backend": jax.default_backend(),
+        "jax_devices": [str(d) for d in devices],
+        "jax_device_kind": devices[0].device_kind,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }

@@ -22,24 +22,20 @@ JAX picks its default device (CPU here, the GPU on a GPU machine); nothing else 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import sys
 import time
 
 import cv2
 import jax
-import jaxlib
 import numpy as np
 import skimage
 import skimage.filters
 
 import jaxheading
-from benchmarks._timing import lscpu_model as _lscpu_model
+from benchmarks._timing import machine, time_calls
 from benchmarks._timing import progress as _progress
-from benchmarks._timing import time_calls
 from jaxheading import ContourParams, DepthParams
 from jaxheading.synthetic import tunnel_frame
 
@@ -161,25 +157,12 @@ def bench_baseline(fn, images: np.ndarray, min_time: float, min_reps: int):
 
 
 def environment(cv_threads_before: int, cv_threads: int, args) -> dict:
-    devices = jax.devices()
     return {
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S"),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_model": _lscpu_model(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
+        **machine(),
         "opencv": cv2.__version__,
         "skimage": skimage.__version__,
-        "numpy": np.__version__,
-        "jax_backend": jax.default_backend(),
-        "jax_devices": [str(d) for d in devices],
-        "jax_device_kind": devices[0].device_kind,
         "cv_threads_default": cv_threads_before,
         "cv_threads": cv_threads,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "min_time_s": args.min_time,
         "min_reps": args.min_reps,
         "seed": args.seed,

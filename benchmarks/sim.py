@@ -52,13 +52,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import datetime
 import importlib.metadata
 import json
 import math
 import multiprocessing
 import os
-import platform
 import sys
 import threading
 import time
@@ -69,15 +67,13 @@ with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints "Failed to imp
 
 import jax
 import jax.numpy as jnp
-import jaxlib
 import mujoco
 import numpy as np
 from jax import lax
 from mujoco import mjx
 
-from benchmarks._timing import lscpu_model as _lscpu_model
+from benchmarks._timing import machine, time_calls
 from benchmarks._timing import progress as _progress
-from benchmarks._timing import time_calls
 from jaxheading import rate as _rate
 from sim import rollout as _rollout
 from sim import world as _world
@@ -482,24 +478,11 @@ def _version(dist: str) -> str:
 
 
 def environment(args) -> dict:
-    devices = jax.devices()
     return {
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S"),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_model": _lscpu_model(),
-        "cpu_count": os.cpu_count(),
+        **machine(),
         "loadavg_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
         "mujoco": mujoco.__version__,
         "mujoco_mjx": _version("mujoco-mjx"),
-        "numpy": np.__version__,
-        "jax_backend": jax.default_backend(),
-        "jax_devices": [str(d) for d in devices],
-        "jax_device_kind": devices[0].device_kind,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "tunnel": args.tunnel,
         "c_pool": args.c_pool,
         "c_workers": args.c_workers,

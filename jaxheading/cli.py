@@ -289,30 +289,28 @@ def _experiment_settings(args, defaults: dict) -> dict:
     return check_settings(settings, defaults)
 
 
+def _run_experiment(args, name: str) -> int:
+    """Settings from --config and the flags, checked before anything compiles, then run."""
+    from train import tune
+
+    defaults = tune.TUNE_DEFAULTS if name == "tune" else tune.SWEEP_DEFAULTS
+    try:
+        settings = _experiment_settings(args, defaults)
+    except ValueError as err:
+        print(f"jaxheading {name}: {err}", file=sys.stderr)
+        return 2
+    (tune.run_tune if name == "tune" else tune.run_sweep_report)(settings)
+    return 0
+
+
 def cmd_tune(args) -> int:
     """Tune a method's gains by CMA-ES or gradient descent; print paper vs tuned."""
-    from train.tune import TUNE_DEFAULTS, run_tune
-
-    try:
-        settings = _experiment_settings(args, TUNE_DEFAULTS)
-    except ValueError as err:
-        print(f"jaxheading tune: {err}", file=sys.stderr)
-        return 2
-    run_tune(settings)
-    return 0
+    return _run_experiment(args, "tune")
 
 
 def cmd_sweep(args) -> int:
     """Grid-sweep a method's two gains; resumable; heatmaps and the best cell's bundle."""
-    from train.tune import SWEEP_DEFAULTS, run_sweep_report
-
-    try:
-        settings = _experiment_settings(args, SWEEP_DEFAULTS)
-    except ValueError as err:
-        print(f"jaxheading sweep: {err}", file=sys.stderr)
-        return 2
-    run_sweep_report(settings)
-    return 0
+    return _run_experiment(args, "sweep")
 
 
 def _add_experiment_args(parser):
