@@ -13,6 +13,7 @@ import argparse
 import contextlib
 import json
 import sys
+import time
 
 with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints "Failed to import warp"
     from mujoco import mjx
@@ -27,6 +28,9 @@ from benchmarks._timing import machine, time_calls
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--lidar-batch", type=int, default=1024,
+                        help="scans per call (mjx.ray's compile grows with it: >2 min at 4096)")
+    parser.add_argument("--camera-batch", type=int, default=256, help="160x120 frames per call")
     args = parser.parse_args(argv)
     from sim.camera import CameraParams, pixel_rays
     from sim.lidar import beam_angles, sensor_pose
@@ -43,8 +47,9 @@ def main(argv=None):
     lidar = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros_like(angles)], -1)
     small = CameraParams(width=40, height=30) if args.smoke else CameraParams()
     camera = pixel_rays(small).reshape(-1, 3)
-    cases = [("lidar 360 beams", lidar, 8 if args.smoke else 4096),
-             (f"camera {small.width}x{small.height}", camera, 2 if args.smoke else 256)]
+    cases = [("lidar 360 beams", lidar, 8 if args.smoke else args.lidar_batch),
+             (f"camera {small.width}x{small.height}", camera,
+              2 if args.smoke else args.camera_batch)]
     rows = []
     for name, body_dirs, batch in cases:
         qpos = jax.vmap(lambda k: random_pose(world, k))(
@@ -67,7 +72,10 @@ def main(argv=None):
         for label, fn in (("mjx.ray", before), ("cast_scene", after)):
             f = jax.jit(jax.vmap(fn))
             call = lambda f=f, q=qpos: jax.block_until_ready(f(q))
+            t0 = time.perf_counter()
             call()  # compile and warm up
+            print(f"{name} {label}: compiled and ran once in {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr, flush=True)
             t = time_calls(call, min_time=0.5, min_reps=5)["median_s"]
             out[label] = (t, np.asarray(f(qpos)))
         a, b = out["mjx.ray"][1], out["cast_scene"][1]

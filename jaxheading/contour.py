@@ -127,46 +127,54 @@ def _shift(x, dy: int, dx: int, fill):
     return lax.dynamic_slice(padded, (1 - dy, 1 - dx), (h, w))
 
 
-def label_components(mask) -> jax.Array:
+def _runs(mask):
+    """(index of each pixel's horizontal run start, run-end mask) of a boolean `(H, W)` mask."""
+    h, w = mask.shape
+    index = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
+    first = mask & ~_shift(mask, 0, 1, False)
+    last = mask & ~_shift(mask, 0, -1, False)
+    return lax.cummax(jnp.where(first, index, -1), axis=1), last
+
+
+def label_components(mask, jumps: int = 2) -> jax.Array:
     """8-connected component labels of a boolean `(H, W)` mask (unbatched; vmap it).
 
     Each foreground pixel gets the raster index (y * W + x) of its component's first pixel,
     so labels order components as scipy.ndimage.label does; background gets H * W.
 
-    Union-find with min-hooking and full path compression, run until nothing changes, so
-    it is exact for any shape (spirals, serpentines): every round each tree that is not a
-    local minimum among its neighbours hooks onto a smaller root, which takes O(log n)
-    rounds on a path, not O(n) like plain label propagation. Rows start merged: each
-    horizontal run is one tree from the start.
+    Union-find with min-hooking, run until nothing changes, so it is exact for any shape
+    (spirals, serpentines). Rows start merged: each horizontal run is one tree. A round:
+    every pixel takes the smallest label among its 8 neighbours; a pixel that sees a
+    smaller label also hooks its current parent onto it (a scatter-min, which carries the
+    news to the whole tree, not one pixel per round); then `jumps` pointer jumps. Parents
+    only fall and stay inside the component, so the fixed point is the component's first
+    pixel. Only the pixels with news scatter: a scatter from every pixel would pile tens
+    of thousands of atomic updates onto each root (and every background pixel's onto one
+    sentinel), which a GPU serialises.
     """
     h, w = mask.shape
     n = h * w
-    background = jnp.int32(n)
-    index = jnp.arange(n, dtype=jnp.int32).reshape(h, w)
-    run_start = mask & ~_shift(mask, 0, 1, False)
-    start = lax.cummax(jnp.where(run_start, index, -1), axis=1)
-    parent = jnp.append(jnp.where(mask, start, background).ravel(), background)
-
-    def compress(parent):
-        def body(state):
-            p, _ = state
-            q = p[p]
-            return q, jnp.any(q != p)
-        return lax.while_loop(lambda s: s[1], body, (parent, True))[0]
+    start, _ = _runs(mask)
+    parent = jnp.append(jnp.where(mask, start, n).ravel(), n)  # entry n: the background
 
     def neighbour_min(labels):
         best = labels
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 if dy or dx:
-                    best = jnp.minimum(best, _shift(labels, dy, dx, background))
-        return jnp.where(mask, best, background)
+                    best = jnp.minimum(best, _shift(labels, dy, dx, n))
+        return jnp.where(mask, best, n)
 
     def round_(state):
         parent, _ = state
-        labels = parent[:n].reshape(h, w)  # roots, after compression
-        hooked = parent.at[labels.ravel()].min(neighbour_min(labels).ravel())
-        hooked = compress(hooked)
+        labels = parent[:n].reshape(h, w)
+        best = neighbour_min(labels)
+        news = best < labels
+        hooked = parent.at[jnp.where(news, labels, n + 1).ravel()].min(
+            best.ravel(), mode="drop")
+        hooked = jnp.minimum(hooked, jnp.append(best.ravel(), n))
+        for _ in range(jumps):
+            hooked = hooked[hooked]
         return hooked, jnp.any(hooked != parent)
 
     parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
@@ -174,10 +182,17 @@ def label_components(mask) -> jax.Array:
 
 
 def _largest_component(mask):
-    """(region mask, area) of the largest 8-connected component; first in raster order on ties."""
+    """(region mask, area) of the largest 8-connected component; first in raster order on ties.
+
+    Areas are summed per run (its length, scattered from its last pixel), not per pixel:
+    a few hundred atomics per component instead of one per pixel.
+    """
     h, w = mask.shape
     labels = label_components(mask)
-    areas = jnp.zeros(h * w + 1, jnp.int32).at[labels.ravel()].add(1)[: h * w]
+    start, last = _runs(mask)
+    index = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
+    where = jnp.where(last, labels, h * w).ravel()
+    areas = jnp.zeros(h * w, jnp.int32).at[where].add((index - start + 1).ravel(), mode="drop")
     best = jnp.argmax(areas).astype(jnp.int32)
     return labels == best, areas[best]
 

@@ -1,0 +1,204 @@
+"""Before/after of method b's connected-component labelling on one device, stage by stage.
+
+    python -m benchmarks.labelling [--smoke] [--sizes 640x480,128x128] [--batches 256,2048]
+
+Method b is grey -> 256-bin histogram -> Otsu -> dark mask -> labels -> largest region ->
+box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the device:
+
+  otsu           grey levels, histogram (one scatter-add per pixel) and Otsu's threshold
+  otsu rows      the same with the histogram scattered into one row of bins per image row
+                 and then summed (the same counts, ~H times fewer updates per address)
+  label before   `label_components` as it was (every pixel scatters to its root every
+                 round, background to a sentinel, then path compression to convergence),
+                 on the frames' dark masks
+  label after    `jaxheading.contour.label_components` (only pixels that see a smaller label
+                 scatter; `jumps` pointer jumps per round), jumps 1, 2 (the default) and 4
+  full before    `contour_heading(mode="paper")` with the labelling and per-pixel areas as
+                 they were
+  full after     `contour_heading(mode="paper")` as it is
+
+Every "after" output is compared with its "before" on the timed batch (labels, box, area,
+mask, threshold and sx must be identical). Timing: median of repeated calls after one
+untimed warm-up, each ending in block_until_ready; inputs rotate over several batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+from unittest import mock
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from benchmarks._timing import machine, progress, time_calls
+from benchmarks.estimators import tunnel_frames
+from jaxheading import contour
+from jaxheading._image import grey_levels
+
+PAPER = contour.ContourParams(mode="paper")
+
+
+# ---------------------------------------------------------------- "before": as it was
+
+def label_before(mask):
+    """`jaxheading.contour.label_components` before the change, verbatim."""
+    h, w = mask.shape
+    n = h * w
+    background = jnp.int32(n)
+    index = jnp.arange(n, dtype=jnp.int32).reshape(h, w)
+    run_start = mask & ~contour._shift(mask, 0, 1, False)
+    start = lax.cummax(jnp.where(run_start, index, -1), axis=1)
+    parent = jnp.append(jnp.where(mask, start, background).ravel(), background)
+
+    def compress(parent):
+        def body(state):
+            p, _ = state
+            q = p[p]
+            return q, jnp.any(q != p)
+        return lax.while_loop(lambda s: s[1], body, (parent, True))[0]
+
+    def neighbour_min(labels):
+        best = labels
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    best = jnp.minimum(best, contour._shift(labels, dy, dx, background))
+        return jnp.where(mask, best, background)
+
+    def round_(state):
+        parent, _ = state
+        labels = parent[:n].reshape(h, w)
+        hooked = parent.at[labels.ravel()].min(neighbour_min(labels).ravel())
+        hooked = compress(hooked)
+        return hooked, jnp.any(hooked != parent)
+
+    parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
+    return parent[:n].reshape(h, w)
+
+
+def largest_before(mask):
+    """`_largest_component` before the change: one area update per pixel."""
+    h, w = mask.shape
+    labels = label_before(mask)
+    areas = jnp.zeros(h * w + 1, jnp.int32).at[labels.ravel()].add(1)[: h * w]
+    best = jnp.argmax(areas).astype(jnp.int32)
+    return labels == best, areas[best]
+
+
+# ---------------------------------------------------------------- stages
+
+def _otsu_rows(levels):
+    h = levels.shape[0]
+    rows = jnp.broadcast_to(jnp.arange(h)[:, None], levels.shape)
+    hist = jnp.zeros((h, 256), jnp.int32).at[rows, levels].add(1).sum(0)
+    return contour._otsu_from_hist(hist)[0]
+
+
+def _dark(image):
+    levels = grey_levels(image)
+    return levels <= contour._otsu_from_levels(levels)[0]
+
+
+def pipelines():
+    """name -> (jitted fn, input kind 'rgb' or 'mask')."""
+    def full_before(x):
+        with mock.patch.object(contour, "_largest_component", largest_before):
+            return contour.contour_heading(PAPER, x)
+
+    out = {
+        "otsu": (jax.jit(jax.vmap(lambda x: contour._otsu_from_levels(grey_levels(x))[0])),
+                 "rgb"),
+        "otsu rows": (jax.jit(jax.vmap(lambda x: _otsu_rows(grey_levels(x)))), "rgb"),
+        "label before": (jax.jit(jax.vmap(label_before)), "mask"),
+    }
+    for jumps in (1, 2, 4):
+        out[f"label after j{jumps}"] = (
+            jax.jit(jax.vmap(partial(contour.label_components, jumps=jumps))), "mask")
+    # the patched module attribute is read at trace time, so lower full_before here
+    out["full before"] = (jax.jit(full_before), "rgb")
+    out["full after"] = (jax.jit(lambda x: contour.contour_heading(PAPER, x)), "rgb")
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes (CPU check)")
+    parser.add_argument("--sizes", default="640x480,128x128")
+    parser.add_argument("--batches", default="256,2048")
+    parser.add_argument("--sets", type=int, default=3, help="input batches to rotate over")
+    parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    sizes = [tuple(int(v) for v in s.split("x")) for s in
+             ("64x48,32x32" if args.smoke else args.sizes).split(",")]
+    batches = [int(b) for b in ("2,8" if args.smoke else args.batches).split(",")]
+    fns = pipelines()
+    dark = jax.jit(jax.vmap(_dark))
+    rng = np.random.default_rng(0)
+    env = machine()
+    progress(json.dumps(env))
+    rows = []
+    for w, h in sizes:
+        base = tunnel_frames(32 if args.smoke else 64, h, w, seed=1)
+        pool = np.ascontiguousarray(np.concatenate([base, base[:, :, ::-1]]))
+        for batch in batches:
+            sets = [jax.device_put(pool[rng.integers(0, len(pool), batch)])
+                    for _ in range(args.sets)]
+            masks = [dark(x) for x in sets]
+            arg = {"rgb": sets, "mask": masks}
+            progress(f"{w}x{h} batch {batch}: compiling {len(fns)} pipelines")
+            with ThreadPoolExecutor(len(fns)) as ex:  # XLA compiles without the GIL
+                compiled = dict(zip(fns, ex.map(
+                    lambda item: item[1][0].lower(arg[item[1][1]][0]).compile(),
+                    fns.items())))
+            results = {}
+            for name, exe in compiled.items():
+                inputs = arg[fns[name][1]]
+                state = {"i": 0}
+
+                def call(exe=exe, inputs=inputs, state=state):
+                    state["i"] += 1
+                    return jax.block_until_ready(exe(inputs[state["i"] % len(inputs)]))
+
+                results[name] = jax.device_get(exe(inputs[0]))
+                call()  # warm-up
+                t = time_calls(call, args.min_time, 5)
+                row = {"size": f"{w}x{h}", "batch": batch, "pipeline": name,
+                       "median_s": t["median_s"], "reps": t["reps"],
+                       "images_per_s": batch / t["median_s"]}
+                rows.append(row)
+                progress(json.dumps(row))
+            same = {}
+            for name in results:
+                if name.startswith("label after"):
+                    same[name] = bool(np.array_equal(results[name], results["label before"]))
+            fb, fa = results["full before"], results["full after"]
+            same["full"] = all(np.array_equal(getattr(fa, f), getattr(fb, f))
+                               for f in ("sx", "sy", "box", "area", "mask", "threshold"))
+            same["otsu rows"] = bool(np.array_equal(results["otsu rows"], results["otsu"]))
+            rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})
+            progress(json.dumps(rows[-1]))
+            del sets, masks, compiled
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"machine": env, "rows": rows}, f, indent=1)
+    print(f"\n{env['jax_device_kind']}, jax {env['jax']}, {env['date_utc']} UTC\n")
+    print("| size | batch | " + " | ".join(fns) + " |")
+    print("|---|---:|" + "---:|" * len(fns))
+    by = {(r["size"], r["batch"], r["pipeline"]): r["images_per_s"]
+          for r in rows if "pipeline" in r}
+    for (w, h) in sizes:
+        for b in batches:
+            cells = [f"{by[(f'{w}x{h}', b, name)]:,.0f}" for name in fns]
+            print(f"| {w}x{h} | {b} | " + " | ".join(cells) + " |")
+    print("\nimages/s; identical outputs: "
+          + json.dumps([r for r in rows if "identical" in r]))
+
+
+if __name__ == "__main__":
+    main()
