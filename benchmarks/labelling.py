@@ -17,6 +17,9 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  they were
   full after     `contour_heading(mode="paper")` as it is
 
+With --loop-batch B it also flies method b's closed loop (mjolkudd, 160x120 camera at
+20 Hz, 2 s episodes, B drones) with the labelling before and after: drone-steps/s.
+
 Every "after" output is compared with its "before" on the timed batch (labels, box, area,
 mask, threshold and sx must be identical). Timing: median of repeated calls after one
 untimed warm-up, each ending in block_until_ready; inputs rotate over several batches.
@@ -186,6 +189,48 @@ def pipelines():
     return out
 
 
+def loop_rows(batch: int, min_time: float) -> list:
+    """Method b's closed loop with the labelling before and after: drone-steps/s."""
+    from benchmarks.sim import episode_steps, make_keys
+    from sim.camera import CameraParams
+    from sim.rollout import FlightConfig, fly, paper_gains
+    from sim.tunnel import PRESETS
+    from sim.world import make_world
+
+    world = make_world(PRESETS["mjolkudd"])
+    config = FlightConfig(method="contour", duration=2.0, camera=CameraParams())
+    gains = paper_gains("contour")
+    keys = [make_keys(seed, batch) for seed in range(3)]
+
+    def lowered(before: bool):
+        fn = jax.jit(lambda k: fly(world, config, gains, k))
+        if not before:
+            return fn.lower(keys[0])
+        with mock.patch.object(contour, "_largest_component", largest_before):
+            return fn.lower(keys[0])
+
+    progress(f"contour loop, {batch} drones: compiling before and after")
+    low = {"before": lowered(True), "after": lowered(False)}
+    with ThreadPoolExecutor(2) as ex:
+        exes = dict(zip(low, ex.map(lambda lo: lo.compile(), low.values())))
+    steps = batch * episode_steps(2.0, 20.0)
+    row, outs = {"loop": "contour 160x120", "batch": batch}, {}
+    for name, exe in exes.items():
+        state = {"i": 0}
+
+        def call(exe=exe, state=state):
+            state["i"] += 1
+            return jax.block_until_ready(exe(keys[state["i"] % len(keys)]))
+
+        outs[name] = jax.device_get(exe(keys[0]))
+        call()
+        row[name] = steps / time_calls(call, min_time, 3)["median_s"]
+        progress(f"contour loop {name}: {row[name]:,.0f} drone-steps/s")
+    row["identical"] = all(np.array_equal(a, b) for a, b in zip(
+        jax.tree.leaves(outs["before"]), jax.tree.leaves(outs["after"])))
+    return [row]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--smoke", action="store_true", help="tiny sizes (CPU check)")
@@ -193,6 +238,8 @@ def main(argv=None):
     parser.add_argument("--batches", default="256,2048")
     parser.add_argument("--sets", type=int, default=3, help="input batches to rotate over")
     parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--loop-batch", type=int, default=0,
+                        help="also time the contour closed loop at this many drones")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
     sizes = [tuple(int(v) for v in s.split("x")) for s in
@@ -245,6 +292,8 @@ def main(argv=None):
             rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})
             progress(json.dumps(rows[-1]))
             del sets, masks, compiled
+    if args.loop_batch:
+        rows += loop_rows(2 if args.smoke else args.loop_batch, args.min_time)
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"machine": env, "rows": rows}, f, indent=1)
@@ -257,6 +306,11 @@ def main(argv=None):
         for b in batches:
             cells = [f"{by[(f'{w}x{h}', b, name)]:,.0f}" for name in fns]
             print(f"| {w}x{h} | {b} | " + " | ".join(cells) + " |")
+    for r in rows:
+        if "loop" in r:
+            print(f"\ncontour loop, {r['batch']} drones: before {r['before']:,.0f}, after "
+                  f"{r['after']:,.0f} drone-steps/s ({r['after'] / r['before']:.2f}x), same "
+                  f"flights: {r['identical']}")
     print("\nimages/s; identical outputs: "
           + json.dumps([r for r in rows if "identical" in r]))
 
