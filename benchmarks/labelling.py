@@ -16,6 +16,9 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
   full before    `contour_heading(mode="paper")` with the labelling and per-pixel areas as
                  they were
   full after     `contour_heading(mode="paper")` as it is
+  depth before   method a (`depth_heading`) with its K-means cluster sizes counted by one
+                 scatter-add per pixel into K bins, as it was
+  depth after    method a as it is (sizes by comparison and sum)
 
 With --loop-batch B it also flies method b's closed loop (mjolkudd, 160x120 camera at
 20 Hz, 2 s episodes, B drones) with the labelling before and after: drone-steps/s.
@@ -40,7 +43,7 @@ from jax import lax
 
 from benchmarks._timing import machine, progress, time_calls
 from benchmarks.estimators import tunnel_frames
-from jaxheading import contour
+from jaxheading import contour, depth
 from jaxheading._image import grey_levels
 
 PAPER = contour.ContourParams(mode="paper")
@@ -182,6 +185,13 @@ def pipelines():
     for jumps in (1, 2, 4):
         out[f"label after j{jumps}"] = (
             jax.jit(jax.vmap(partial(contour.label_components, jumps=jumps))), "mask")
+    def depth_before(x):  # method a with its cluster sizes counted by a scatter-add, as it was
+        sizes = lambda labels, k: jnp.zeros(k, jnp.int32).at[labels].add(1)
+        with mock.patch.object(depth, "_cluster_sizes", sizes):
+            return depth.depth_heading(depth.DepthParams(), x)
+
+    out["depth before"] = (jax.jit(depth_before), "rgb")
+    out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
     out["label blocks j2"] = (jax.jit(jax.vmap(label_blocks)), "mask")
     # the patched module attribute is read at trace time, so lower full_before here
     out["full before"] = (jax.jit(full_before), "rgb")
@@ -288,6 +298,9 @@ def main(argv=None):
             fb, fa = results["full before"], results["full after"]
             same["full"] = all(np.array_equal(getattr(fa, f), getattr(fb, f))
                                for f in ("sx", "sy", "box", "area", "mask", "threshold"))
+            same["depth"] = all(np.array_equal(getattr(results["depth after"], f),
+                                               getattr(results["depth before"], f))
+                                for f in ("sx", "sy", "mask", "centres"))
             same["otsu rows"] = bool(np.array_equal(results["otsu rows"], results["otsu"]))
             rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})
             progress(json.dumps(rows[-1]))

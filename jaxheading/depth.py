@@ -152,6 +152,12 @@ def kmeans_1d(values, k: int, iterations: int):
     return centres, assign(centres).astype(jnp.int32)
 
 
+def _cluster_sizes(labels, k: int):
+    """Pixels per cluster, `(k,)` int32, by comparison and sum: a scatter-add of every pixel
+    into k bins would queue each bin's atomic updates one after another on a GPU."""
+    return (labels[:, None] == jnp.arange(k, dtype=labels.dtype)).sum(0, dtype=jnp.int32)
+
+
 def _airlight(image, dark, fraction: float):
     """l per channel: the brightest value among the top `fraction` dark-channel pixels."""
     h, w, c = image.shape
@@ -170,7 +176,7 @@ def _depth_core(params: DepthParams, image) -> DepthResult:
     depth = -jnp.log(transmission) / params.scattering
     closed = grey_closing(depth, params.closing_size)
     centres, labels = kmeans_1d(closed, params.k, params.iterations)
-    counts = jnp.zeros(params.k, jnp.int32).at[labels].add(1)
+    counts = _cluster_sizes(labels, params.k)
     far = jnp.argmin(jnp.where(counts > 0, centres, jnp.inf))
     mask = (labels == far).reshape(h, w)
     xs, ys = pixel_grid(h, w)
