@@ -11,8 +11,10 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
   label before   `label_components` as it was (every pixel scatters to its root every
                  round, background to a sentinel, then path compression to convergence),
                  on the frames' dark masks
-  label after    `jaxheading.contour.label_components` (only pixels that see a smaller label
-                 scatter; `jumps` pointer jumps per round), jumps 1, 2 (the default) and 4
+  label pixels   the pixel-level union-find with only pixels that see a smaller label
+                 scattering and `jumps` pointer jumps per round (jumps 1, 2, 4)
+  label after    `jaxheading.contour.label_components`: the same over 2x2 blocks, 4x fewer
+                 nodes (jumps 1, 2 = the default, 4)
   full before    `contour_heading(mode="paper")` with the labelling and per-pixel areas as
                  they were
   full after     `contour_heading(mode="paper")` as it is
@@ -96,64 +98,38 @@ def largest_before(mask):
     return labels == best, areas[best]
 
 
-# ---------------------------------------------------------------- candidate: 2x2 blocks
+# ---------------------------------------------------------------- candidate: per pixel
 
-def label_blocks(mask, jumps: int = 2):
-    """The same labels from a union-find over 2x2 blocks: 4x fewer nodes per pass.
-
-    In 8-connectivity the foreground pixels of a 2x2 block are all connected, so a block
-    is one node. Two blocks connect when a foreground pixel of one touches one of the
-    other across their shared side or corner. A node's value is the raster index of its
-    first foreground pixel (so the fixed point is still the component's first pixel);
-    `node_of` maps a value back to its block.
-    """
+def label_pixels(mask, jumps: int = 2):
+    """Intermediate candidate: the pixel-level union-find with only pixels that see a
+    smaller label scattering, and `jumps` pointer jumps per round (no block grouping)."""
     h, w = mask.shape
     n = h * w
-    m = jnp.pad(mask, ((0, h % 2), (0, w % 2)))
-    a, b, c, d = m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2]
-    bh, bw = a.shape
-    nb = bh * bw
-    fg = a | b | c | d
-    top = (2 * jnp.arange(bh, dtype=jnp.int32)[:, None]) * w + 2 * jnp.arange(bw, dtype=jnp.int32)
-    first = jnp.where(fg, jnp.where(a, top, jnp.where(b, top + 1, jnp.where(c, top + w,
-                                                                        top + w + 1))), n)
-    sh = contour._shift
-    right = (b | d) & sh(a | c, 0, -1, False)  # block (i, j) joins (i, j + 1)
-    down = (c | d) & sh(a | b, -1, 0, False)  # joins (i + 1, j)
-    down_right = d & sh(a, -1, -1, False)
-    down_left = c & sh(b, -1, 1, False)
-    # (dy, dx) of the neighbour -> its connection; out[y, x] = x[y - dy, x - dx] in _shift
-    links = {(0, -1): right, (0, 1): sh(right, 0, 1, False),
-             (-1, 0): down, (1, 0): sh(down, 1, 0, False),
-             (-1, -1): down_right, (1, 1): sh(down_right, 1, 1, False),
-             (-1, 1): down_left, (1, -1): sh(down_left, 1, -1, False)}
-
-    def node_of(v):
-        return jnp.where(v >= n, nb, (v // w // 2) * bw + (v % w) // 2)
+    start, _ = contour._runs(mask)
+    parent = jnp.append(jnp.where(mask, start, n).ravel(), n)  # entry n: the background
 
     def neighbour_min(labels):
         best = labels
-        for (dy, dx), link in links.items():
-            best = jnp.minimum(best, jnp.where(link, sh(labels, dy, dx, n), n))
-        return best
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    best = jnp.minimum(best, contour._shift(labels, dy, dx, n))
+        return jnp.where(mask, best, n)
 
     def round_(state):
         parent, _ = state
-        labels = parent[:nb].reshape(bh, bw)
+        labels = parent[:n].reshape(h, w)
         best = neighbour_min(labels)
         news = best < labels
-        hooked = parent.at[jnp.where(news, node_of(labels), nb + 1).ravel()].min(
+        hooked = parent.at[jnp.where(news, labels, n + 1).ravel()].min(
             best.ravel(), mode="drop")
         hooked = jnp.minimum(hooked, jnp.append(best.ravel(), n))
         for _ in range(jumps):
-            hooked = hooked[node_of(hooked)]
+            hooked = hooked[hooked]
         return hooked, jnp.any(hooked != parent)
 
-    parent = jnp.append(first.ravel(), n)
     parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
-    roots = parent[:nb].reshape(bh, bw)
-    pixels = jnp.repeat(jnp.repeat(roots, 2, axis=0), 2, axis=1)[:h, :w]
-    return jnp.where(mask, pixels, n)
+    return parent[:n].reshape(h, w)
 
 
 # ---------------------------------------------------------------- stages
@@ -183,6 +159,9 @@ def pipelines():
         "label before": (jax.jit(jax.vmap(label_before)), "mask"),
     }
     for jumps in (1, 2, 4):
+        out[f"label pixels j{jumps}"] = (
+            jax.jit(jax.vmap(partial(label_pixels, jumps=jumps))), "mask")
+    for jumps in (1, 2, 4):
         out[f"label after j{jumps}"] = (
             jax.jit(jax.vmap(partial(contour.label_components, jumps=jumps))), "mask")
     def depth_before(x):  # method a with its cluster sizes counted by a scatter-add, as it was
@@ -192,7 +171,6 @@ def pipelines():
 
     out["depth before"] = (jax.jit(depth_before), "rgb")
     out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
-    out["label blocks j2"] = (jax.jit(jax.vmap(label_blocks)), "mask")
     # the patched module attribute is read at trace time, so lower full_before here
     out["full before"] = (jax.jit(full_before), "rgb")
     out["full after"] = (jax.jit(lambda x: contour.contour_heading(PAPER, x)), "rgb")
@@ -293,7 +271,7 @@ def main(argv=None):
                 progress(json.dumps(row))
             same = {}
             for name in results:
-                if name.startswith(("label after", "label blocks")):
+                if name.startswith(("label after", "label pixels")):
                     same[name] = bool(np.array_equal(results[name], results["label before"]))
             fb, fa = results["full before"], results["full after"]
             same["full"] = all(np.array_equal(getattr(fa, f), getattr(fb, f))

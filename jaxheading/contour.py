@@ -142,43 +142,65 @@ def label_components(mask, jumps: int = 2) -> jax.Array:
     Each foreground pixel gets the raster index (y * W + x) of its component's first pixel,
     so labels order components as scipy.ndimage.label does; background gets H * W.
 
-    Union-find with min-hooking, run until nothing changes, so it is exact for any shape
-    (spirals, serpentines). Rows start merged: each horizontal run is one tree. A round:
-    every pixel takes the smallest label among its 8 neighbours; a pixel that sees a
-    smaller label also hooks its current parent onto it (a scatter-min, which carries the
-    news to the whole tree, not one pixel per round); then `jumps` pointer jumps. Parents
-    only fall and stay inside the component, so the fixed point is the component's first
-    pixel. Only the pixels with news scatter: a scatter from every pixel would pile tens
-    of thousands of atomic updates onto each root (and every background pixel's onto one
-    sentinel), which a GPU serialises.
+    Union-find with min-hooking over 2x2 blocks, run until nothing changes, so it is exact
+    for any shape (spirals, serpentines). In 8-connectivity the foreground pixels of a 2x2
+    block are all connected, so a block is one node: 4x fewer nodes per pass than pixels.
+    Two blocks connect when a foreground pixel of one touches one of the other across
+    their shared side or corner. A node's value is the raster index of its first
+    foreground pixel; `node_of` maps a value back to its block.
+
+    A round: every block takes the smallest value among its connected neighbours; a block
+    that sees a smaller value also hooks its current parent onto it (a scatter-min, which
+    carries the news to the whole tree at once); then `jumps` pointer jumps. Values only
+    fall and stay inside the component, so the fixed point is the component's first pixel.
+    Only blocks with news scatter: a scatter from every node would pile thousands of
+    atomic updates onto each root, which a GPU serialises.
     """
     h, w = mask.shape
     n = h * w
-    start, _ = _runs(mask)
-    parent = jnp.append(jnp.where(mask, start, n).ravel(), n)  # entry n: the background
+    m = jnp.pad(mask, ((0, h % 2), (0, w % 2)))
+    a, b, c, d = m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2]
+    bh, bw = a.shape
+    nb = bh * bw
+    top = 2 * w * jnp.arange(bh, dtype=jnp.int32)[:, None] + 2 * jnp.arange(bw, dtype=jnp.int32)
+    first = jnp.select([a, b, c, d], [top, top + 1, top + w, top + w + 1], n)  # n: empty
+    # Block (i, j) joins (i, j + 1), (i + 1, j), (i + 1, j + 1), (i + 1, j - 1) when:
+    right = (b | d) & _shift(a | c, 0, -1, False)
+    down = (c | d) & _shift(a | b, -1, 0, False)
+    down_right = d & _shift(a, -1, -1, False)
+    down_left = c & _shift(b, -1, 1, False)
+    # the neighbour's (dy, dx) as _shift takes it -> whether the block joins it
+    links = {(0, -1): right, (0, 1): _shift(right, 0, 1, False),
+             (-1, 0): down, (1, 0): _shift(down, 1, 0, False),
+             (-1, -1): down_right, (1, 1): _shift(down_right, 1, 1, False),
+             (-1, 1): down_left, (1, -1): _shift(down_left, 1, -1, False)}
+
+    def node_of(v):
+        return jnp.where(v >= n, nb, (v // w // 2) * bw + (v % w) // 2)
 
     def neighbour_min(labels):
         best = labels
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy or dx:
-                    best = jnp.minimum(best, _shift(labels, dy, dx, n))
-        return jnp.where(mask, best, n)
+        for (dy, dx), link in links.items():
+            best = jnp.minimum(best, jnp.where(link, _shift(labels, dy, dx, n), n))
+        return best
 
     def round_(state):
         parent, _ = state
-        labels = parent[:n].reshape(h, w)
+        labels = parent[:nb].reshape(bh, bw)
         best = neighbour_min(labels)
         news = best < labels
-        hooked = parent.at[jnp.where(news, labels, n + 1).ravel()].min(
+        hooked = parent.at[jnp.where(news, node_of(labels), nb + 1).ravel()].min(
             best.ravel(), mode="drop")
         hooked = jnp.minimum(hooked, jnp.append(best.ravel(), n))
         for _ in range(jumps):
-            hooked = hooked[hooked]
+            hooked = hooked[node_of(hooked)]
         return hooked, jnp.any(hooked != parent)
 
+    parent = jnp.append(first.ravel(), n)
     parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
-    return parent[:n].reshape(h, w)
+    roots = parent[:nb].reshape(bh, bw)
+    pixels = jnp.repeat(jnp.repeat(roots, 2, axis=0), 2, axis=1)[:h, :w]
+    return jnp.where(mask, pixels, n)
 
 
 def _largest_component(mask):
