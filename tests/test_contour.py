@@ -260,6 +260,19 @@ def test_labels_random_masks(density, shape):
     assert_labels(mask)
 
 
+@pytest.mark.parametrize("shape", [(4, 4), (3, 5)])
+def test_labels_every_small_mask(shape):
+    """Every mask of 4x4 (2x2 blocks of 2x2 pixels: each way two blocks can touch, sides and
+    corners) and of 3x5 (odd sizes: padded blocks), against scipy."""
+    h, w = shape
+    codes = np.arange(1 << (h * w))
+    masks = ((codes[:, None] >> np.arange(h * w)) & 1).astype(bool).reshape(-1, h, w)
+    got = np.asarray(jax.jit(jax.vmap(label_components))(jnp.asarray(masks)))
+    want = np.stack([expected_labels(m) for m in masks])
+    bad = np.flatnonzero((got != want).any(axis=(1, 2)))
+    assert bad.size == 0, f"{bad.size} masks mislabelled, first {masks[bad[0]].astype(int)}"
+
+
 def test_labels_square_spiral_one_component():
     mask = square_spiral(127)
     assert mask.shape == (127, 127)
