@@ -53,8 +53,19 @@ PAPER = contour.ContourParams(mode="paper")
 
 # ---------------------------------------------------------------- "before": as it was
 
+def _neighbour_min(labels, mask, fill):
+    """The smallest label among each pixel's 8 neighbours and itself; `fill` off the mask."""
+    best = labels
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                best = jnp.minimum(best, contour._shift(labels, dy, dx, fill))
+    return jnp.where(mask, best, fill)
+
+
 def label_before(mask):
-    """`jaxheading.contour.label_components` before the change, verbatim."""
+    """`jaxheading.contour.label_components` before the change (its neighbour minimum is
+    `_neighbour_min`, shared with `label_pixels`)."""
     h, w = mask.shape
     n = h * w
     background = jnp.int32(n)
@@ -70,13 +81,7 @@ def label_before(mask):
             return q, jnp.any(q != p)
         return lax.while_loop(lambda s: s[1], body, (parent, True))[0]
 
-    def neighbour_min(labels):
-        best = labels
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy or dx:
-                    best = jnp.minimum(best, contour._shift(labels, dy, dx, background))
-        return jnp.where(mask, best, background)
+    neighbour_min = partial(_neighbour_min, mask=mask, fill=background)
 
     def round_(state):
         parent, _ = state
@@ -108,13 +113,7 @@ def label_pixels(mask, jumps: int = 2):
     start, _ = contour._runs(mask)
     parent = jnp.append(jnp.where(mask, start, n).ravel(), n)  # entry n: the background
 
-    def neighbour_min(labels):
-        best = labels
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy or dx:
-                    best = jnp.minimum(best, contour._shift(labels, dy, dx, n))
-        return jnp.where(mask, best, n)
+    neighbour_min = partial(_neighbour_min, mask=mask, fill=n)
 
     def round_(state):
         parent, _ = state
