@@ -110,7 +110,9 @@ def label_pixels(mask, jumps: int = 2):
     smaller label scattering, and `jumps` pointer jumps per round (no block grouping)."""
     h, w = mask.shape
     n = h * w
-    start, _ = contour._runs(mask)
+    index = jnp.arange(n, dtype=jnp.int32).reshape(h, w)
+    first = mask & ~contour._shift(mask, 0, 1, False)
+    start = lax.cummax(jnp.where(first, index, -1), axis=1)  # rows start merged
     parent = jnp.append(jnp.where(mask, start, n).ravel(), n)  # entry n: the background
 
     neighbour_min = partial(_neighbour_min, mask=mask, fill=n)
@@ -170,7 +172,6 @@ def pipelines():
 
     out["depth before"] = (jax.jit(depth_before), "rgb")
     out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
-    # the patched module attribute is read at trace time, so lower full_before here
     out["full before"] = (jax.jit(full_before), "rgb")
     out["full after"] = (jax.jit(lambda x: contour.contour_heading(PAPER, x)), "rgb")
     return out
@@ -247,10 +248,12 @@ def main(argv=None):
             masks = [dark(x) for x in sets]
             arg = {"rgb": sets, "mask": masks}
             progress(f"{w}x{h} batch {batch}: compiling {len(fns)} pipelines")
-            with ThreadPoolExecutor(len(fns)) as ex:  # XLA compiles without the GIL
-                compiled = dict(zip(fns, ex.map(
-                    lambda item: item[1][0].lower(arg[item[1][1]][0]).compile(),
-                    fns.items())))
+            # Trace here, one at a time (the "before" pipelines patch module attributes
+            # while they trace), then compile in threads: XLA compiles without the GIL.
+            lowered = {name: fn.lower(arg[kind][0]) for name, (fn, kind) in fns.items()}
+            with ThreadPoolExecutor(len(fns)) as ex:
+                compiled = dict(zip(lowered, ex.map(lambda lo: lo.compile(),
+                                                    lowered.values())))
             results = {}
             for name, exe in compiled.items():
                 inputs = arg[fns[name][1]]

@@ -127,15 +127,6 @@ def _shift(x, dy: int, dx: int, fill):
     return lax.dynamic_slice(padded, (1 - dy, 1 - dx), (h, w))
 
 
-def _runs(mask):
-    """(index of each pixel's horizontal run start, run-end mask) of a boolean `(H, W)` mask."""
-    h, w = mask.shape
-    index = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
-    first = mask & ~_shift(mask, 0, 1, False)
-    last = mask & ~_shift(mask, 0, -1, False)
-    return lax.cummax(jnp.where(first, index, -1), axis=1), last
-
-
 def label_components(mask, jumps: int = 2) -> jax.Array:
     """8-connected component labels of a boolean `(H, W)` mask (unbatched; vmap it).
 
@@ -206,15 +197,18 @@ def label_components(mask, jumps: int = 2) -> jax.Array:
 def _largest_component(mask):
     """(region mask, area) of the largest 8-connected component; first in raster order on ties.
 
-    Areas are summed per run (its length, scattered from its last pixel), not per pixel:
-    a few hundred atomics per component instead of one per pixel.
+    Areas are summed per horizontal run, x_end + 1 - x_start, scattered from each run's
+    two ends: a few hundred updates per component instead of one per pixel, and no
+    cumulative max along rows (XLA lowers that to a window as wide as the image).
     """
     h, w = mask.shape
     labels = label_components(mask)
-    start, last = _runs(mask)
-    index = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
-    where = jnp.where(last, labels, h * w).ravel()
-    areas = jnp.zeros(h * w, jnp.int32).at[where].add((index - start + 1).ravel(), mode="drop")
+    first = mask & ~_shift(mask, 0, 1, False)
+    last = mask & ~_shift(mask, 0, -1, False)
+    x = jnp.arange(w, dtype=jnp.int32)
+    length = jnp.where(last, x + 1, 0) - jnp.where(first, x, 0)
+    where = jnp.where(first | last, labels, h * w).ravel()
+    areas = jnp.zeros(h * w, jnp.int32).at[where].add(length.ravel(), mode="drop")
     best = jnp.argmax(areas).astype(jnp.int32)
     return labels == best, areas[best]
 
