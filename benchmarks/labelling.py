@@ -5,9 +5,10 @@
 Method b is grey -> 256-bin histogram -> Otsu -> dark mask -> labels -> largest region ->
 box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the device:
 
-  otsu           grey levels, histogram (one scatter-add per pixel) and Otsu's threshold
-  otsu rows      the same with the histogram scattered into one row of bins per image row
-                 and then summed (the same counts, ~H times fewer updates per address)
+  otsu before    grey levels, histogram (one scatter-add per pixel into 256 bins, as it
+                 was) and Otsu's threshold
+  otsu after     the same with `jaxheading.contour._histogram`: one row of bins per image
+                 row, then summed (the same counts, ~H times fewer updates per address)
   label before   `label_components` as it was (every pixel scatters to its root every
                  round, background to a sentinel, then path compression to convergence),
                  on the frames' dark masks
@@ -15,7 +16,7 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  scattering and `jumps` pointer jumps per round (jumps 1, 2, 4)
   label after    `jaxheading.contour.label_components`: the same over 2x2 blocks, 4x fewer
                  nodes (jumps 1, 2 = the default, 4)
-  full before    `contour_heading(mode="paper")` with the labelling and per-pixel areas as
+  full before    `contour_heading(mode="paper")` with the histogram, labelling and areas as
                  they were
   full after     `contour_heading(mode="paper")` as it is
   depth before   method a (`depth_heading`) with its K-means cluster sizes counted by one
@@ -135,11 +136,8 @@ def label_pixels(mask, jumps: int = 2):
 
 # ---------------------------------------------------------------- stages
 
-def _otsu_rows(levels):
-    h = levels.shape[0]
-    rows = jnp.broadcast_to(jnp.arange(h)[:, None], levels.shape)
-    hist = jnp.zeros((h, 256), jnp.int32).at[rows, levels].add(1).sum(0)
-    return contour._otsu_from_hist(hist)[0]
+def histogram_before(levels):
+    return jnp.zeros(256, jnp.int32).at[levels.ravel()].add(1)
 
 
 def _dark(image):
@@ -150,13 +148,15 @@ def _dark(image):
 def pipelines():
     """name -> (jitted fn, input kind 'rgb' or 'mask')."""
     def full_before(x):
-        with mock.patch.object(contour, "_largest_component", largest_before):
+        with mock.patch.object(contour, "_largest_component", largest_before), \
+                mock.patch.object(contour, "_histogram", histogram_before):
             return contour.contour_heading(PAPER, x)
 
     out = {
-        "otsu": (jax.jit(jax.vmap(lambda x: contour._otsu_from_levels(grey_levels(x))[0])),
-                 "rgb"),
-        "otsu rows": (jax.jit(jax.vmap(lambda x: _otsu_rows(grey_levels(x)))), "rgb"),
+        "otsu before": (jax.jit(jax.vmap(
+            lambda x: contour._otsu_from_hist(histogram_before(grey_levels(x)))[0])), "rgb"),
+        "otsu after": (jax.jit(jax.vmap(
+            lambda x: contour._otsu_from_levels(grey_levels(x))[0])), "rgb"),
         "label before": (jax.jit(jax.vmap(label_before)), "mask"),
     }
     for jumps in (1, 2, 4):
@@ -278,10 +278,16 @@ def main(argv=None):
             fb, fa = results["full before"], results["full after"]
             same["full"] = all(np.array_equal(getattr(fa, f), getattr(fb, f))
                                for f in ("sx", "sy", "box", "area", "mask", "threshold"))
-            same["depth"] = all(np.array_equal(getattr(results["depth after"], f),
-                                               getattr(results["depth before"], f))
+            da, db = results["depth after"], results["depth before"]
+            same["depth"] = all(np.array_equal(getattr(da, f), getattr(db, f))
                                 for f in ("sx", "sy", "mask", "centres"))
-            same["otsu rows"] = bool(np.array_equal(results["otsu rows"], results["otsu"]))
+            if not same["depth"]:  # float sums may run in another order in another program
+                same["depth_max_abs_diff"] = {
+                    f: float(np.abs(np.asarray(getattr(da, f), np.float64)
+                                    - np.asarray(getattr(db, f), np.float64)).max())
+                    for f in ("sx", "sy", "mask", "centres")}
+                same["depth_mask_pixels_differing"] = int((da.mask != db.mask).sum())
+            same["otsu"] = bool(np.array_equal(results["otsu after"], results["otsu before"]))
             rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})
             progress(json.dumps(rows[-1]))
             del sets, masks, compiled
