@@ -145,7 +145,8 @@ def kmeans_1d(values, k: int, iterations: int):
     def step(centres, _):
         onehot = jax.nn.one_hot(assign(centres), k, dtype=jnp.float32)
         count = onehot.sum(0)
-        total = onehot.T @ values
+        # a float32 sum, not a matmul: a GPU would run onehot.T @ values in TF32 by default
+        total = (onehot * values[:, None]).sum(0)
         return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
 
     centres, _ = lax.scan(step, centres, None, length=iterations)
