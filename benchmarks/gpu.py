@@ -129,10 +129,12 @@ SHADE_OPS_PER_PIXEL = 700
 # closing = 15x15 max + min filters (56), K-means 10 iterations x (3 distances 6, argmin 4,
 # one-hot 6, its matmul 6, counts 3 = 25) + final assign (260), mask and centroid (6).
 DEPTH_OPS_PER_PIXEL = 410
-# Method b per pixel (jaxheading.contour, mode paper): grey (7), histogram (1), dark (1),
-# run starts and cummax (7), then per union-find round 8 neighbour shifts + 8 min + select
-# (17), the hook scatter (1), the labels copy and change test (2) and ~4.5 path-compression
-# passes x (gather + compare + any = 3) ~ 14: 34 per round; areas, argmax, box (5).
+# Method b per pixel (jaxheading.contour, mode paper, as first written; the floor keeps this
+# count after the 2x2-block labelling, so % floor moves with the time alone): grey (7),
+# histogram (1), dark (1), run starts and cummax (7), then per union-find round 8
+# neighbour shifts + 8 min + select (17), the hook scatter (1), the labels copy and change
+# test (2) and ~4.5 path-compression passes x (gather + compare + any = 3) ~ 14: 34 per
+# round; areas, argmax, box (5).
 # Rounds, measured on these synthetic frames: 4-5 at 640x480, 3-4 at 128x128 (a vmapped
 # batch runs its slowest image's count).
 CONTOUR_ROUNDS = {"640x480": 5, "128x128": 4}
