@@ -200,7 +200,7 @@ def loop_rows(batch: int, min_time: float) -> list:
     progress(f"contour loop, {batch} drones: compiling before and after")
     low = {"before": lowered(True), "after": lowered(False)}
     with ThreadPoolExecutor(2) as ex:
-        exes = dict(zip(low, ex.map(lambda lo: lo.compile(), low.values())))
+        exes = dict(zip(low, ex.map(lambda lo: lo.compile(), low.values()), strict=True))
     steps = batch * episode_steps(2.0, 20.0)
     row, outs = {"loop": "contour 160x120", "batch": batch}, {}
     for name, exe in exes.items():
@@ -215,7 +215,7 @@ def loop_rows(batch: int, min_time: float) -> list:
         row[name] = steps / time_calls(call, min_time, 3)["median_s"]
         progress(f"contour loop {name}: {row[name]:,.0f} drone-steps/s")
     row["identical"] = all(np.array_equal(a, b) for a, b in zip(
-        jax.tree.leaves(outs["before"]), jax.tree.leaves(outs["after"])))
+        jax.tree.leaves(outs["before"]), jax.tree.leaves(outs["after"]), strict=True))
     return [row]
 
 
@@ -253,7 +253,7 @@ def main(argv=None):
             lowered = {name: fn.lower(arg[kind][0]) for name, (fn, kind) in fns.items()}
             with ThreadPoolExecutor(len(fns)) as ex:
                 compiled = dict(zip(lowered, ex.map(lambda lo: lo.compile(),
-                                                    lowered.values())))
+                                                    lowered.values()), strict=True))
             results = {}
             for name, exe in compiled.items():
                 inputs = arg[fns[name][1]]

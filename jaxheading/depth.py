@@ -145,7 +145,7 @@ def kmeans_1d(values, k: int, iterations: int):
     def step(centres, _):
         onehot = jax.nn.one_hot(assign(centres), k, dtype=jnp.float32)
         count = onehot.sum(0)
-        # a float32 sum, not a matmul: a GPU would run onehot.T @ values in TF32 by default
+        # a float32 sum, not a matmul: by default JAX may run a float32 matmul in TF32 on a GPU
         total = (onehot * values[:, None]).sum(0)
         return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
 
