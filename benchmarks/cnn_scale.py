@@ -22,16 +22,17 @@ from benchmarks._timing import machine
 
 def _fly(world, method, model, drones, seed, duration=None, size=(640, 480)):
     import jax
+    from jaxheading.sim.camera import CameraParams
+    from jaxheading.sim.metrics import aggregate
+    from jaxheading.sim.rollout import FlightConfig, fly_chunked, tunnel_duration
 
-    from sim.camera import CameraParams
-    from sim.report import aggregate
-    from sim.rollout import FlightConfig, fly_chunked, paper_gains, tunnel_duration
+    from jaxheading.params import default_params
 
     config = FlightConfig(method=method, duration=duration or tunnel_duration(world), cnn=model,
                           camera=CameraParams(width=size[0], height=size[1]))
     keys = jax.random.split(jax.random.key(seed), drones)
     t0 = time.perf_counter()
-    metrics, _ = fly_chunked(world, config, paper_gains(method), keys)
+    metrics, _ = fly_chunked(world, config, default_params(method), keys)
     return {**aggregate(metrics), "seconds": round(time.perf_counter() - t0, 1)}
 
 
@@ -46,17 +47,18 @@ def main(argv=None):
     parser.add_argument("--smoke", action="store_true", help="tiny sizes, to check the script")
     args = parser.parse_args(argv)
 
-    from sim.tunnel import PRESETS
-    from sim.world import make_world
-    from train import cnn_train
+    from jaxheading.sim.tunnel import PRESETS
+    from jaxheading.sim.world import make_world
+    from jaxheading.train import cnn_train
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     settings = cnn_train.TrainSettings(epochs=args.epochs, batch=args.batch,
                                        eval_images=args.eval_images)
     if args.smoke:
+        from jaxheading.train.cnn_data import DataSettings
+
         from jaxheading.cnn import Architecture
-        from train.cnn_data import DataSettings
 
         settings = cnn_train.TrainSettings(
             epochs=2, steps=2, batch=4, eval_images=4, train_seeds=(100,), test_seeds=(900,),

@@ -340,8 +340,8 @@ class Run:
     # -- shared resources
     def world(self):
         if self._world is None:
-            from sim.tunnel import PRESETS
-            from sim.world import make_world
+            from jaxheading.sim.tunnel import PRESETS
+            from jaxheading.sim.world import make_world
 
             self._world = make_world(PRESETS["mjolkudd"])
         return self._world
@@ -349,15 +349,17 @@ class Run:
     def c_pool(self):
         """benchmarks/sim.py's MuJoCo C pool (one process per core), started once."""
         if self._c_pool is None:
+            from jaxheading.sim.rollout import FlightConfig
+            from jaxheading.sim.tunnel import PRESETS
+
             import benchmarks.sim as bsim
-            from sim.rollout import FlightConfig, paper_gains
-            from sim.tunnel import PRESETS
+            from jaxheading.params import default_params
 
             self.log(f"starting {self.workers} MuJoCo C worker processes")
             pool = bsim.CBaseline(PRESETS["mjolkudd"], self.workers, "process", 16)
             cfg = FlightConfig(method="lidar", duration=1.0)
             qpos, i0 = self.starts(1)
-            pool.warm(qpos, i0, bsim.lidar_task_params(cfg, paper_gains("lidar")),
+            pool.warm(qpos, i0, bsim.lidar_task_params(cfg, default_params("lidar")),
                       float(cfg.vx), float(cfg.altitude))
             self._c_pool = pool
         return self._c_pool
@@ -367,8 +369,9 @@ class Run:
         as `fly` draws them (benchmarks.sim.start_poses_np; every FlightConfig here has
         the default start distribution), computed once for the largest n asked."""
         if self._starts is None or len(self._starts[0]) < n:
+            from jaxheading.sim.rollout import FlightConfig
+
             import benchmarks.sim as bsim
-            from sim.rollout import FlightConfig
 
             self._starts = bsim.start_poses_np(self.world(), FlightConfig(method="lidar"),
                                                bsim.make_keys(7, max(n, 1024)))
@@ -779,9 +782,9 @@ class CameraCWorker:
 
     def run(self, task: dict) -> np.ndarray:
         import mujoco
+        from jaxheading.sim.world import CAMERA_OFFSET
 
         from benchmarks.sim import control_np, quat_to_mat_np
-        from sim.world import CAMERA_OFFSET
 
         w = self.base
         m, qpos0 = w.model, task["qpos"]
@@ -824,11 +827,13 @@ def _cam_task(task: dict) -> np.ndarray:
 
 
 def section_closed_loop(run: Run) -> None:
+    from jaxheading.sim.camera import CameraParams
+    from jaxheading.sim.rays import scene_size
+    from jaxheading.sim.rollout import FlightConfig, fly
+    from jaxheading.sim.tunnel import PRESETS
+
     import benchmarks.sim as bsim
-    from sim.camera import CameraParams
-    from sim.rays import scene_size
-    from sim.rollout import FlightConfig, fly, paper_gains
-    from sim.tunnel import PRESETS
+    from jaxheading.params import default_params
 
     p = run.plan
     world = run.world()
@@ -850,7 +855,7 @@ def section_closed_loop(run: Run) -> None:
     cases += [(m, b) for b in p.camera_loop_batches for m in ("depth", "contour")]
     key_spec = lambda b: jax.eval_shape(lambda: jax.random.split(jax.random.key(0), b))
     jobs = {(m, b): (lambda m=m, b=b: jax.jit(
-        lambda k: fly(world, configs[m], paper_gains(m), k)).lower(key_spec(b)))
+        lambda k: fly(world, configs[m], default_params(m), k)).lower(key_spec(b)))
         for m, b in cases}
     compiled = compile_all(run, jobs)
 
@@ -904,7 +909,7 @@ def section_closed_loop(run: Run) -> None:
         run.note("closed_loop", "C baselines skipped: budget")
         return
     nw = run.workers
-    gains = paper_gains("lidar")
+    gains = default_params("lidar")
     cfg = configs["lidar"]
     cb = run.c_pool()
     drones = nw * p.c_lidar_per_worker
@@ -930,7 +935,7 @@ def section_closed_loop(run: Run) -> None:
         for method in ("depth", "contour"):
             if not any(m == method for m, _ in rows):
                 continue
-            g = paper_gains(method)
+            g = default_params(method)
             qpos, i0 = run.starts(drones)
             chunks = np.array_split(np.arange(drones), nw)
 
@@ -974,10 +979,10 @@ def _train_stepper(exe, params, opt_state, keys, xy_sets=None):
 def section_cnn(run: Run) -> None:
     from flax import nnx
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
+    from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
 
     from jaxheading.cnn import HeadingCNN
-    from train.cnn_data import DataSettings, TunnelSet, tunnel_set
-    from train.cnn_train import TrainSettings, make_optimizer, make_step
 
     p = run.plan
     data = DataSettings(width=p.cnn_size[0], height=p.cnn_size[1])
@@ -1120,10 +1125,12 @@ def section_cnn(run: Run) -> None:
 # ---------------------------------------------------------------- 5. CMA-ES generation
 
 def section_cmaes(run: Run) -> None:
+    from jaxheading.sim.rays import scene_size
+    from jaxheading.sim.rollout import FlightConfig
+    from jaxheading.train.cmaes import CmaesSettings, run_cmaes
+
     import benchmarks.sim as bsim
-    from sim.rays import scene_size
-    from sim.rollout import FlightConfig, paper_gains
-    from train.cmaes import CmaesSettings, run_cmaes
+    from jaxheading.params import default_params
 
     p = run.plan
     world = run.world()
@@ -1144,7 +1151,7 @@ def section_cmaes(run: Run) -> None:
     run.log(f"CMA-ES {p.cma_population} x {p.cma_episodes} = {n} episodes of "
             f"{p.cma_duration:g} s, {p.cma_generations} generations")
     peak_before = peak_in_use()
-    run_cmaes(world, config, settings, paper_gains("lidar"), progress=progress)
+    run_cmaes(world, config, settings, default_params("lidar"), progress=progress)
     gens = np.diff(stamps)
     timed = gens[1:] if len(gens) > 1 else gens
     sec = float(np.median(timed))
@@ -1170,7 +1177,7 @@ def section_cmaes(run: Run) -> None:
     qpos, i0 = run.starts(drones)
     run.log(f"C lidar loop, {drones} episodes of {p.cma_duration:g} s")
     timing, _ = bsim.bench_c(cb, qpos, i0, steps, bsim.lidar_task_params(config,
-                             paper_gains("lidar")), config, 0, 0.0, 2)
+                             default_params("lidar")), config, 0, 0.0, 2)
     rate = drones * steps / timing["median_s"]
     row.set_baseline(f"MuJoCo C x{run.workers} proc (scaled)", n * steps / rate,
                      baseline_measured_episodes=drones, baseline_drone_steps_per_s=rate,
@@ -1182,18 +1189,20 @@ def section_cmaes(run: Run) -> None:
 # ---------------------------------------------------------------- 6. gradient memory
 
 def section_grad(run: Run) -> None:
-    from sim.rays import scene_size
-    from sim.rollout import FlightConfig, paper_gains
-    from sim.tunnel import PRESETS
-    from sim.world import make_world
-    from train.grad import GradSettings, grad_config, smooth_loss
-    from train.space import to_unit
+    from jaxheading.sim.rays import scene_size
+    from jaxheading.sim.rollout import FlightConfig
+    from jaxheading.sim.tunnel import PRESETS
+    from jaxheading.sim.world import make_world
+    from jaxheading.train.grad import GradSettings, grad_config, smooth_loss
+    from jaxheading.train.space import encode
+
+    from jaxheading.params import default_params
 
     p = run.plan
     world = run.world()
     cpu = jax.devices("cpu")[0]
     cpu_world = on_cpu(lambda: make_world(PRESETS["mjolkudd"]))  # its arrays on the host
-    u = jnp.clip(to_unit("lidar", paper_gains("lidar")), 0.0, 1.0)
+    u = jnp.clip(encode(default_params("lidar")), 0.0, 1.0)
     u_cpu = jax.device_put(u, cpu)
     steps = int(round(p.grad_horizon * 100))
     n_box, n_cap = scene_size(world)

@@ -179,15 +179,17 @@ def pipelines():
 
 def loop_rows(batch: int, min_time: float) -> list:
     """Method b's closed loop with the labelling before and after: drone-steps/s."""
+    from jaxheading.sim.camera import CameraParams
+    from jaxheading.sim.rollout import FlightConfig, fly
+    from jaxheading.sim.tunnel import PRESETS
+    from jaxheading.sim.world import make_world
+
     from benchmarks.sim import episode_steps, make_keys
-    from sim.camera import CameraParams
-    from sim.rollout import FlightConfig, fly, paper_gains
-    from sim.tunnel import PRESETS
-    from sim.world import make_world
+    from jaxheading.params import default_params
 
     world = make_world(PRESETS["mjolkudd"])
     config = FlightConfig(method="contour", duration=2.0, camera=CameraParams())
-    gains = paper_gains("contour")
+    gains = default_params("contour")
     keys = [make_keys(seed, batch) for seed in range(3)]
 
     def lowered(before: bool):

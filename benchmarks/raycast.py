@@ -32,13 +32,13 @@ def main(argv=None):
                         help="scans per call (mjx.ray's compile grows with it: >2 min at 4096)")
     parser.add_argument("--camera-batch", type=int, default=256, help="160x120 frames per call")
     args = parser.parse_args(argv)
-    from sim.camera import CameraParams, pixel_rays
-    from sim.lidar import beam_angles, sensor_pose
-    from sim.rays import cast_scene, scene_of
-    from sim.report import _static_data
-    from sim.truth import random_pose
-    from sim.tunnel import PRESETS, WALL_GROUP
-    from sim.world import CAMERA_OFFSET, make_world
+    from jaxheading.sim.camera import CameraParams, pixel_rays
+    from jaxheading.sim.frames import static_data as _static_data
+    from jaxheading.sim.lidar import beam_angles, sensor_pose
+    from jaxheading.sim.rays import cast_scene, scene_of
+    from jaxheading.sim.truth import random_pose
+    from jaxheading.sim.tunnel import PRESETS, WALL_GROUP
+    from jaxheading.sim.world import CAMERA_OFFSET, make_world
 
     world = make_world(PRESETS["mjolkudd"])
     d, scene = _static_data(world), scene_of(world)

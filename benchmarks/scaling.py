@@ -23,14 +23,15 @@ import time
 
 import jax
 import numpy as np
+from jaxheading.sim.rollout import FlightConfig
+from jaxheading.sim.tunnel import parse_tunnel
+from jaxheading.sim.world import make_world
+from jaxheading.train.batch import BatchRunner
+from jaxheading.train.space import decode, grid_points
+from jaxheading.train.sweep import episode_keys
 
 from benchmarks._timing import machine, progress, time_calls
-from sim.rollout import FlightConfig
-from sim.tunnel import parse_tunnel
-from sim.world import make_world
-from train.batch import BatchRunner
-from train.space import grid_points, to_gains
-from train.sweep import episode_keys
+from jaxheading.params import default_params
 
 
 def device_counts(available: int, wanted=(1, 2, 4, 8)) -> list[int]:
@@ -43,7 +44,7 @@ def sweep_batch(method: str, size: int, seed: int):
     u = grid_points(8, 8)
     cell = np.arange(size) % len(u)
     keys = episode_keys(seed, size)
-    return to_gains(method, u[cell]), keys
+    return decode(default_params(method), u[cell]), keys
 
 
 def measure(world, config, devices, per_device: int, min_time: float, min_reps: int,

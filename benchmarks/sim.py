@@ -12,7 +12,7 @@ Rows, all on the tunnel preset `--tunnel` (default 'mjolkudd'), per batch size B
             controller `sim.controller.control` with a constant Command (vx 0.5 m/s,
             vy 0, altitude 1 m, yaw rate 0): the closed loop minus its sensors.
   lidar     MJX: `sim.rollout.fly(world, FlightConfig(method='lidar', duration=T),
-            paper_gains('lidar'), keys)`: 360-beam `mjx.ray` scans at 10 Hz (with noise,
+            default_params('lidar'), keys)`: 360-beam `mjx.ray` scans at 10 Hz (with noise,
             dropouts and the 5-beam median), `jaxheading.lidar_heading`, the controller
             and the flight metrics.
   contour,  MJX: the same `fly` with method 'contour' / 'depth' and the 160x120 ray-cast
@@ -70,18 +70,18 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax import lax
+from jaxheading.sim import rollout as _rollout
+from jaxheading.sim import world as _world
+from jaxheading.sim.controller import Command, ControllerParams, G, control
+from jaxheading.sim.lidar import LidarSensor
+from jaxheading.sim.metrics import WINDOW, locate, tunnel_arrays
+from jaxheading.sim.rollout import FlightConfig, fly
+from jaxheading.sim.tunnel import PRESETS, WALL_GROUP, TunnelSpec, tunnel_meta
 from mujoco import mjx
 
 from benchmarks._timing import machine, print_machine_header, time_calls
 from benchmarks._timing import progress as _progress
-from jaxheading import rate as _rate
-from sim import rollout as _rollout
-from sim import world as _world
-from sim.controller import Command, ControllerParams, G, control
-from sim.lidar import LidarSensor
-from sim.metrics import WINDOW, locate, tunnel_arrays
-from sim.rollout import FlightConfig, fly, paper_gains
-from sim.tunnel import PRESETS, WALL_GROUP, TunnelSpec, tunnel_meta
+from jaxheading.params import default_params
 
 DEFAULT_BATCHES = {"cpu": "1,16,64,256", "accel": "1,64,256,1024,4096"}
 DEFAULT_CAMERA_BATCHES = {"cpu": "1,4", "accel": "1,16,64"}
@@ -422,19 +422,16 @@ class CBaseline:
         self.pool.shutdown()
 
 
-def lidar_task_params(config: FlightConfig, gains) -> dict:
+def lidar_task_params(config: FlightConfig, params) -> dict:
     sensor = config.lidar
     return {
         "n_beams": sensor.n_beams,
         "steps_per_tick": max(1, int(round(1.0 / (sensor.rate_hz * DT)))),
         "noise": float(sensor.noise), "dropout": float(sensor.dropout),
         "range_min": float(sensor.range_min), "range_max": float(sensor.range_max),
-        "theta_geom": float(gains.theta_geom),
-        # a Gains field in newer sim.rollout, a FlightConfig field in older ones
-        "max_yaw_rate": float(getattr(gains, "max_yaw_rate", None)
-                              or getattr(config, "max_yaw_rate", _rate.MAX_YAW_RATE)),
-        "median_window": config.median_window, "centre": _rate.CENTRE_SECTOR,
-        "left": _rate.LEFT_SECTOR, "right": _rate.RIGHT_SECTOR,
+        "theta_geom": float(params.theta_geom), "max_yaw_rate": float(params.max_yaw_rate),
+        "median_window": params.median_window, "centre": tuple(params.centre_sector),
+        "left": tuple(params.left_sector), "right": tuple(params.right_sector),
     }
 
 
@@ -456,7 +453,7 @@ def check_agreement(world, cb: CBaseline, duration: float, n_drones: int, seed: 
     # at t = duration (half a tick keeps ceil() from rounding up a float error).
     config = FlightConfig(method="lidar", duration=(n_ticks + 0.5) / hz, trace=True,
                           lidar=sensor)
-    gains = paper_gains("lidar")
+    gains = default_params("lidar")
     keys = make_keys(seed + 7, n_drones)
     _, trace = jax.jit(lambda k: fly(world, config, gains, k))(keys)
     mjx_pos = np.asarray(trace.pos[:, n_ticks])
@@ -651,7 +648,7 @@ def main(argv=None) -> int:
     notes = []
 
     base = FlightConfig(method="lidar", duration=1.0)
-    lidar_gains = paper_gains("lidar")
+    lidar_gains = default_params("lidar")
     cb = None
     check = []
     if not args.no_c:
@@ -711,14 +708,14 @@ def main(argv=None) -> int:
     camera = None
     if args.camera_batches:
         try:
-            import sim.camera as camera
+            import jaxheading.sim.camera as camera
         except Exception as err:  # another engineer's module; absent or broken
             notes.append(f"camera rows skipped: `import sim.camera` failed ({err!r})")
     if camera is not None:
         params = camera.CameraParams(width=CAMERA_SIZE[0], height=CAMERA_SIZE[1])
         for method in ("contour", "depth"):
             cfg = FlightConfig(method=method, duration=args.camera_duration, camera=params)
-            gains = paper_gains(method)
+            gains = default_params(method)
             n_cam = episode_steps(args.camera_duration, 20.0)
             for batch in args.camera_batches:
                 log(f"{method} {CAMERA_SIZE[0]}x{CAMERA_SIZE[1]} batch {batch}: MJX")

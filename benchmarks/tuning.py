@@ -25,21 +25,23 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxheading.sim.rollout import FlightConfig, tunnel_duration
+from jaxheading.sim.tunnel import parse_tunnel
+from jaxheading.sim.world import make_world
+from jaxheading.train.batch import BatchRunner
+from jaxheading.train.cmaes import CmaesSettings, run_cmaes
+from jaxheading.train.cost import hard_cost
+from jaxheading.train.grad import GradSettings, best_iterate, run_grad
+from jaxheading.train.space import axes, decode, encode, gains_of
+from jaxheading.train.sweep import SweepSettings, episode_keys, run_sweep, sweep_table
 
-from sim.rollout import FlightConfig, paper_gains, tunnel_duration
-from sim.tunnel import parse_tunnel
-from sim.world import make_world
-from train.batch import BatchRunner
-from train.cmaes import CmaesSettings, run_cmaes
-from train.cost import hard_cost
-from train.grad import GradSettings, best_iterate, run_grad
-from train.space import space, to_gains, to_unit
-from train.sweep import SweepSettings, episode_keys, run_sweep, sweep_table
+from jaxheading.params import default_params
 
 
 def _score(runner, method, u, keys) -> float:
     n = keys.shape[0]
-    gains = jax.tree.map(lambda v: np.full((n,), float(v), np.float32), to_gains(method, u))
+    params = decode(default_params(method), u)
+    gains = jax.tree.map(lambda v: np.full((n,), float(v), np.float32), params)
     return float(np.mean(np.asarray(hard_cost(runner(gains, keys)))))
 
 
@@ -88,11 +90,11 @@ def main(argv=None) -> int:
     best = min(table, key=lambda r: r["cost"])
     keys = episode_keys(args.seed, args.episodes)
     scorer = BatchRunner(world, config, args.episodes)
-    axes = space(method)
+    gain_axes = axes(method)
     result["grid"] = {"rollouts": grid_rollouts, "seconds": grid_s,
                       "rollouts_per_s": grid_rollouts / grid_s, "best_cost": best["cost"],
-                      "best": {a.name: best[a.name] for a in axes},
-                      "paper_cost": _score(scorer, method, to_unit(method, paper_gains(method)),
+                      "best": {a.name: best[a.name] for a in gain_axes},
+                      "paper_cost": _score(scorer, method, encode(default_params(method)),
                                            keys)}
     print(f"grid {cells[0]}x{cells[1]}x{args.episodes}: best cost {best['cost']:.4f} at "
           f"{result['grid']['best']} in {grid_s:.0f} s ({grid_rollouts / grid_s:.1f} "
@@ -104,7 +106,7 @@ def main(argv=None) -> int:
     best_u, mean_u, history = run_cmaes(
         world, config, CmaesSettings(method=method, population=population, episodes=reps,
                                      generations=generations, seed=args.seed),
-        paper_gains(method))
+        default_params(method))
     cma_s = time.perf_counter() - t0
     cma_cost = min(_score(scorer, method, best_u, keys), _score(scorer, method, mean_u, keys))
     result["cmaes"] = {"rollouts": population * reps * generations, "seconds": cma_s,
@@ -115,26 +117,28 @@ def main(argv=None) -> int:
           f"in {cma_s:.0f} s", flush=True)
 
     if args.grad_start == "weak":
-        poor = {axes[0].name: axes[0].high * 0.9, axes[1].name: axes[1].low * 1.5}
+        poor = {gain_axes[0].name: gain_axes[0].search.high * 0.9,
+                gain_axes[1].name: gain_axes[1].search.low * 1.5}
     else:
-        poor = {axes[0].name: axes[0].low * 1.2, axes[1].name: axes[1].high * 0.9}
-    poor = paper_gains(method).replace(**poor)
+        poor = {gain_axes[0].name: gain_axes[0].search.low * 1.2,
+                gain_axes[1].name: gain_axes[1].search.high * 0.9}
+    poor = default_params(method).replace(**poor)
     steps = args.grad_steps or max(1, budget // args.grad_episodes)
     t0 = time.perf_counter()
     final_u, grad_history = run_grad(
         world, config, GradSettings(method=method, steps=steps, episodes=args.grad_episodes,
                                     horizon=args.horizon, seed=args.seed), poor)
     grad_s = time.perf_counter() - t0
-    start_cost = _score(scorer, method, to_unit(method, poor), keys)
+    start_cost = _score(scorer, method, encode(poor), keys)
     # like CMA-ES's best and mean: the final point and the best iterate, the better one
     grad_cost = min(_score(scorer, method, final_u, keys),
                     _score(scorer, method, best_iterate(grad_history), keys))
     result["grad"] = {"rollouts": steps * args.grad_episodes, "horizon": args.horizon,
-                      "start": {k: float(v) for k, v in vars(poor).items()},
+                      "start": gains_of(poor),
                       "seconds": grad_s, "start_cost": start_cost,
                       "cost_on_grid_episodes": grad_cost,
                       "ratio_to_grid_best": grad_cost / best["cost"],
-                      "final": {k: float(v) for k, v in vars(to_gains(method, final_u)).items()},
+                      "final": gains_of(decode(default_params(method), final_u)),
                       "history": grad_history}
     print(f"grad {steps} steps x {args.grad_episodes} episodes ({args.horizon:.0f} s horizon) "
           f"from cost {start_cost:.4f}: cost {grad_cost:.4f} ({grad_cost / best['cost']:.3f} "
@@ -146,7 +150,7 @@ def main(argv=None) -> int:
     n = args.gen_population * args.gen_episodes
     runner = BatchRunner(world, gen_config, n)
     u = np.random.default_rng(0).uniform(0.2, 0.8, (args.gen_population, 2))
-    gains = to_gains(method, np.repeat(u, args.gen_episodes, axis=0))
+    gains = decode(default_params(method), np.repeat(u, args.gen_episodes, axis=0))
     gen_keys = jnp.tile(episode_keys(1, args.gen_episodes), args.gen_population)
     runner(gains, gen_keys)  # compile
     t0 = time.perf_counter()

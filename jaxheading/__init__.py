@@ -40,7 +40,8 @@ _EXPORTS = {
     "moore_boundary": "jaxheading.runtime.moore",
 }
 
-_SUBMODULES = {"cli", "cnn", "contour", "depth", "export", "lidar", "rate", "replay", "runtime"}
+_SUBMODULES = {"cnn", "contour", "depth", "export", "lidar", "methods", "params", "rate", "replay",
+               "runtime"}
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 

@@ -16,10 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxheading.runtime import conventions
+
 # BT.601 luma in 15-bit fixed point, as OpenCV >= 5 computes cv2.COLOR_RGB2GRAY on uint8
 # (0.299, 0.587, 0.114) * 2^15. OpenCV 4 used 14 bits and differs by +-1 on ~0.3% of colours.
-_GREY_WEIGHTS = (9798, 19235, 3735)
-_GREY_SHIFT = 15
+_GREY_WEIGHTS, _GREY_SHIFT = conventions.GREY_WEIGHTS, conventions.GREY_SHIFT
 
 
 def split_batch(image, name: str = "image"):

@@ -31,24 +31,26 @@ from flax import nnx
 
 from jaxheading import rate as _rate
 from jaxheading._image import grey_levels, map_images, split_batch
-from jaxheading._pytree import check_positive, pytree_dataclass, static_field
+from jaxheading.params import params_class
+from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime.resize import area_weights
+from jaxheading.runtime.schema import ARCH_DEFAULT
 
 __all__ = ["Architecture", "HeadingCNN", "CnnParams", "CnnResult", "preprocess",
            "preprocess_grey", "cnn_heading", "weights_dict", "load_weights", "model_from_weights",
            "parameter_count", "load_model", "INPUT_SIZE"]
 
-INPUT_SIZE = 128
+INPUT_SIZE = ARCH_DEFAULT["size"]
 
 
 @dataclasses.dataclass(frozen=True)
 class Architecture:
     """The network's shape: everything needed to rebuild it from its weights."""
 
-    widths: tuple = (32, 64)  # filters per conv + pool block
-    dense: int = 128
-    kernel: int = 3
-    dropout: float = 0.5
+    widths: tuple = tuple(ARCH_DEFAULT["widths"])  # filters per conv + pool block
+    dense: int = ARCH_DEFAULT["dense"]
+    kernel: int = ARCH_DEFAULT["kernel"]
+    dropout: float = ARCH_DEFAULT["dropout"]
     size: int = INPUT_SIZE  # input is size x size x 1
 
     def __post_init__(self):
@@ -96,16 +98,7 @@ class HeadingCNN(nnx.Module):
         return nnx.sigmoid(self.head(x))[:, 0]
 
 
-@pytree_dataclass
-class CnnParams:
-    """Gains for method c. The CNN's sx is already normalised (alpha = 1, paper 2.2.4)."""
-
-    beta: float = _rate.BETA_CONTOUR
-    max_yaw_rate: float = _rate.MAX_YAW_RATE
-    size: int = static_field(INPUT_SIZE)
-
-    def __post_init__(self):
-        check_positive("CnnParams", beta=self.beta, max_yaw_rate=self.max_yaw_rate)
+CnnParams = params_class("cnn")  # every field, default and check: the schema's
 
 
 @pytree_dataclass

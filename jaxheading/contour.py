@@ -26,36 +26,20 @@ from jax import lax
 
 from jaxheading import rate as _rate
 from jaxheading._image import grey_levels, map_images, pixel_grid, split_batch
-from jaxheading._pytree import check_positive, pytree_dataclass, static_field
+from jaxheading.params import params_class
+from jaxheading.pytree import pytree_dataclass
+from jaxheading.runtime.schema import CONTOUR_MODES
+
+MODES = CONTOUR_MODES  # the variants of the module docstring
 
 __all__ = [
     "ContourParams", "ContourResult", "contour_heading", "otsu_threshold", "label_components",
 ]
 
 _MAX_PIXELS = 8_000_000  # the Otsu sums stay exact in int32 up to 255 * 8.4e6
-MODES = ("paper", "moments", "otsu2", "band")
 
 
-@pytree_dataclass
-class ContourParams:
-    """Gains for method b. `alpha=None` means the image width."""
-
-    beta: float = _rate.BETA_CONTOUR
-    alpha: float | None = None
-    max_yaw_rate: float = _rate.MAX_YAW_RATE
-    # One of MODES (module docstring). otsu2 scored best against the sim's geometric truth
-    # (benchmarks/accuracy.py, BENCHMARKS.md); "paper" is the method as published.
-    mode: str = static_field("otsu2")
-    band: float = static_field(1 / 3)  # "band" mode: band height as a fraction of H
-
-    def __post_init__(self):
-        check_positive("ContourParams", beta=self.beta, max_yaw_rate=self.max_yaw_rate)
-        if self.alpha is not None:
-            check_positive("ContourParams", alpha=self.alpha)
-        if self.mode not in MODES:
-            raise ValueError(f"ContourParams.mode must be one of {MODES}, got {self.mode!r}")
-        if not 0 < self.band <= 1:
-            raise ValueError(f"ContourParams.band must be in (0, 1], got {self.band!r}")
+ContourParams = params_class("contour")  # every field, default and check: the schema's
 
 
 @pytree_dataclass

@@ -24,7 +24,8 @@ from jax import lax
 
 from jaxheading import rate as _rate
 from jaxheading._image import as_float, map_images, pixel_grid, split_batch
-from jaxheading._pytree import check_positive, pytree_dataclass, static_field
+from jaxheading.params import params_class
+from jaxheading.pytree import pytree_dataclass
 
 __all__ = [
     "DepthParams", "DepthResult", "depth_heading", "dark_channel", "grey_closing",
@@ -32,39 +33,7 @@ __all__ = [
 ]
 
 
-@pytree_dataclass
-class DepthParams:
-    """Gains and settings for method a. `alpha=None` means the image width."""
-
-    beta: float = _rate.BETA_DEPTH
-    alpha: float | None = None
-    max_yaw_rate: float = _rate.MAX_YAW_RATE
-    omega: float = 0.95  # He et al.: keep a little haze so far objects stay natural
-    t_min: float = 0.1  # lower clip on the transmission: keeps -ln(T) finite
-    scattering: float = 1.0  # theta in eq. 2; scales D only, not the clusters' order
-    patch: int = static_field(15)  # dark-channel min filter, odd
-    closing_size: int = static_field(15)  # square structuring element of the closing, odd
-    k: int = static_field(3)  # K-means clusters
-    iterations: int = static_field(10)  # Lloyd iterations
-    airlight_fraction: float = static_field(0.001)  # share of pixels that set l
-
-    def __post_init__(self):
-        check_positive("DepthParams", beta=self.beta, max_yaw_rate=self.max_yaw_rate,
-                       t_min=self.t_min, scattering=self.scattering)
-        if self.alpha is not None:
-            check_positive("DepthParams", alpha=self.alpha)
-        for name in ("patch", "closing_size"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1 and v % 2 == 1):
-                raise ValueError(f"DepthParams.{name} must be an odd int >= 1, got {v!r}")
-        if not (isinstance(self.k, int) and self.k >= 2):
-            raise ValueError(f"DepthParams.k must be an int >= 2, got {self.k!r}")
-        if not (isinstance(self.iterations, int) and self.iterations >= 1):
-            raise ValueError(f"DepthParams.iterations must be an int >= 1, "
-                             f"got {self.iterations!r}")
-        if not 0 < self.airlight_fraction <= 1:
-            raise ValueError(f"DepthParams.airlight_fraction must be in (0, 1], "
-                             f"got {self.airlight_fraction!r}")
+DepthParams = params_class("depth")  # every field, default and check: the schema's
 
 
 @pytree_dataclass

@@ -27,35 +27,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxheading import rate as _rate
-from jaxheading._pytree import check_positive, pytree_dataclass, static_field
+from jaxheading.params import params_class
+from jaxheading.pytree import pytree_dataclass
+from jaxheading.runtime import conventions
 
 __all__ = ["LidarParams", "LidarResult", "lidar_heading", "lidar_heading_laserscan"]
 
-_EDGE_TOL = 1e-5  # rad: a beam this close to a sector edge is on it, whatever the rounding
-_BIG = 1e9  # sorts excluded beams to the end of a median window; finite, so no inf * 0
+_EDGE_TOL, _BIG = conventions.EDGE_TOL, conventions.BIG
 
 
-@pytree_dataclass
-class LidarParams:
-    """Gains and sensor settings for method d. Angles in radians, ranges in metres."""
-
-    theta_geom: float = _rate.THETA_GEOM
-    centre_sector: tuple = _rate.CENTRE_SECTOR
-    left_sector: tuple = _rate.LEFT_SECTOR
-    right_sector: tuple = _rate.RIGHT_SECTOR
-    range_min: float = _rate.RANGE_MIN
-    range_max: float = _rate.RANGE_MAX
-    max_yaw_rate: float = _rate.MAX_YAW_RATE
-    median_window: int = static_field(1)  # odd; 1 = no filter
-
-    def __post_init__(self):
-        check_positive("LidarParams", theta_geom=self.theta_geom, range_max=self.range_max,
-                       max_yaw_rate=self.max_yaw_rate)
-        if not (isinstance(self.median_window, int) and self.median_window >= 1
-                and self.median_window % 2 == 1):
-            raise ValueError(f"LidarParams.median_window must be an odd int >= 1, "
-                             f"got {self.median_window!r}")
+LidarParams = params_class("lidar")  # every field, default and check: the schema's
 
 
 @pytree_dataclass

@@ -12,25 +12,24 @@ beta = 2.5 it spans +-0.2 rad/s.
 
 from __future__ import annotations
 
-import math
-
 import jax.numpy as jnp
 
-# Paper presets (section 4 and Table 1); estimators default to these.
-IMAGE_WIDTH = 640  # alpha: the PlayStation Eye's image width, px
-IMAGE_HEIGHT = 480
-BETA_DEPTH = 1.25  # method a
-BETA_CONTOUR = 2.5  # method b
-BETA_CNN = 2.5  # method c
-THETA_GEOM = math.pi / 3  # method d
-CENTRE_SECTOR = (-math.pi / 4, math.pi / 4)
-LEFT_SECTOR = (math.pi / 4, math.pi / 2)
-RIGHT_SECTOR = (-math.pi / 2, -math.pi / 4)
-RANGE_MIN = 0.15  # RPLidar A2, m
-RANGE_MAX = 12.0
-MAX_YAW_RATE = 1.0  # rad/s; section 2.3 bounds the lidar command to [-1, 1]
+from jaxheading.runtime import conventions, schema
 
-_TINY = 1e-12
+# The paper's presets live in the settings schema; these names are kept for callers.
+_LIDAR = schema.METHODS["lidar"]
+IMAGE_WIDTH, IMAGE_HEIGHT = schema.PAPER.image_width, schema.PAPER.image_height
+BETA_DEPTH = schema.METHODS["depth"].setting("beta").default  # method a
+BETA_CONTOUR = schema.METHODS["contour"].setting("beta").default  # method b
+BETA_CNN = schema.METHODS["cnn"].setting("beta").default  # method c
+THETA_GEOM = _LIDAR.setting("theta_geom").default  # method d
+CENTRE_SECTOR = _LIDAR.setting("centre_sector").default
+LEFT_SECTOR = _LIDAR.setting("left_sector").default
+RIGHT_SECTOR = _LIDAR.setting("right_sector").default
+RANGE_MIN, RANGE_MAX = schema.PAPER.range_min, schema.PAPER.range_max
+MAX_YAW_RATE = _LIDAR.setting("max_yaw_rate").default  # rad/s; section 2.3's [-1, 1]
+
+_TINY = conventions.TINY
 
 
 def centroid_to_yaw_rate(sx, alpha=IMAGE_WIDTH, beta=BETA_CONTOUR, max_yaw_rate=MAX_YAW_RATE):

@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from jaxheading.runtime.schema import PAPER
+
 __all__ = ["tunnel_frame", "tunnel_scan", "vanishing_point_x"]
 
 
@@ -52,9 +54,10 @@ def _hit_box(origin, rays, width, height, length):
 
 
 def tunnel_frame(
-    width_px: int = 640, height_px: int = 480, *, yaw: float = 0.0, offset: float = 0.0,
+    width_px: int = PAPER.image_width, height_px: int = PAPER.image_height, *,
+    yaw: float = 0.0, offset: float = 0.0,
     altitude: float = 1.0, tunnel_width: float = 3.5, tunnel_height: float = 3.0,
-    length: float = 30.0, fov: float = math.radians(75), dust: float = 0.05,
+    length: float = 30.0, fov: float = PAPER.camera_fov, dust: float = 0.05,
     noise: float = 0.01, seed: int = 0,
 ) -> np.ndarray:
     """An RGB uint8 frame lit only by a light at the camera: inverse-square, cosine, dust.
@@ -81,7 +84,7 @@ def tunnel_frame(
 
 def tunnel_scan(
     n_beams: int = 360, *, yaw: float = 0.0, offset: float = 0.0, tunnel_width: float = 3.5,
-    length: float = 30.0, range_max: float = 12.0, noise: float = 0.0, seed: int = 0,
+    length: float = 30.0, range_max: float = PAPER.range_max, noise: float = 0.0, seed: int = 0,
 ):
     """A 2D scan at the MAV's height: (ranges, angles), body-frame CCW angles from -pi.
 
@@ -98,8 +101,8 @@ def tunnel_scan(
     return np.where(ranges > range_max, np.inf, ranges).astype(np.float32), angles
 
 
-def vanishing_point_x(width_px: int = 640, *, yaw: float = 0.0,
-                      fov: float = math.radians(75)) -> float:
+def vanishing_point_x(width_px: int = PAPER.image_width, *, yaw: float = 0.0,
+                      fov: float = PAPER.camera_fov) -> float:
     """Image x (px) of the tunnel axis at infinity: where the open end appears."""
     f = (width_px / 2) / math.tan(fov / 2)
     return width_px / 2 + f * math.tan(yaw)

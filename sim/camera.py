@@ -55,11 +55,12 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxheading.sim.lidar import sensor_pose
+from jaxheading.sim.rays import scene_normals, scene_of, trace_scene
+from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
-from jaxheading._pytree import pytree_dataclass, static_field
-from sim.lidar import sensor_pose
-from sim.rays import scene_normals, scene_of, trace_scene
-from sim.world import CAMERA_OFFSET, LED_OFFSETS
+from jaxheading.pytree import pytree_dataclass, static_field
+from jaxheading.runtime.schema import PAPER
 
 __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear", "expose",
            "render", "render_scene"]
@@ -92,7 +93,7 @@ class CameraParams:
     tint: tuple = (1.0, 0.96, 0.88)
     width: int = static_field(160)
     height: int = static_field(120)
-    fov: float = static_field(math.radians(75.0))
+    fov: float = static_field(PAPER.camera_fov)
 
 
 def pixel_rays(params: CameraParams):

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jaxheading.sim.rays import trace_rays
 from mujoco import mjx
 
-from jaxheading import rate as _rate
-from jaxheading._pytree import pytree_dataclass, static_field
-from sim.rays import trace_rays
+from jaxheading.pytree import pytree_dataclass, static_field
+from jaxheading.runtime.schema import PAPER
 
 __all__ = ["LidarSensor", "beam_angles", "lidar_scan", "sensor_pose"]
 
@@ -26,15 +26,15 @@ __all__ = ["LidarSensor", "beam_angles", "lidar_scan", "sensor_pose"]
 class LidarSensor:
     """RPLidar A2 model. noise: 1-sigma range noise as a fraction of range (datasheet ~1%)."""
 
-    range_min: float = _rate.RANGE_MIN
-    range_max: float = _rate.RANGE_MAX
+    range_min: float = PAPER.range_min
+    range_max: float = PAPER.range_max
     noise: float = 0.01
     dropout: float = 0.02  # probability that a beam reads 0
-    n_beams: int = static_field(360)
-    rate_hz: float = static_field(10.0)
+    n_beams: int = static_field(PAPER.lidar_beams)
+    rate_hz: float = static_field(PAPER.lidar_hz)
 
 
-def beam_angles(n_beams: int = 360):
+def beam_angles(n_beams: int = PAPER.lidar_beams):
     return -jnp.pi + 2 * jnp.pi * jnp.arange(n_beams, dtype=jnp.float32) / n_beams
 
 
@@ -59,7 +59,7 @@ def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
 
     `key` drives the noise and the dropouts; pass `noise=0, dropout=0` for exact ranges.
     """
-    from sim.world import LIDAR_OFFSET
+    from jaxheading.sim.world import LIDAR_OFFSET
 
     origin, rot = sensor_pose(qpos, LIDAR_OFFSET)
     angles = beam_angles(sensor.n_beams)

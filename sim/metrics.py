@@ -2,15 +2,21 @@
 
 All from `TunnelMeta` arrays, never from MJX contacts, so the clearance is a smooth
 function of the MAV's position almost everywhere (and its gradient is clean).
+`aggregate` and `per_drone` turn a flight's `Metrics` into Python numbers for reports.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jaxheading._pytree import pytree_dataclass
+from jaxheading.pytree import pytree_dataclass
 
-__all__ = ["TunnelArrays", "tunnel_arrays", "locate", "WINDOW"]
+__all__ = ["TunnelArrays", "tunnel_arrays", "locate", "WINDOW", "aggregate", "per_drone",
+           "metrics_arrays"]
 
 WINDOW = 12  # centreline samples searched each side of the last match (1.2 m)
 
@@ -83,3 +89,42 @@ def locate(t: TunnelArrays, pos, index):
     walls = jnp.minimum(t.half_width[index] - jnp.abs(lateral),
                         jnp.minimum(height, t.height - height))
     return index, s, lateral, jnp.minimum(walls, _clutter_clearance(t, pos)), tangent
+
+
+# ------------------------------------------------------------------ metrics as numbers
+
+
+def metrics_arrays(metrics):
+    return {f.name: np.atleast_1d(np.asarray(jax.device_get(getattr(metrics, f.name))))
+            for f in dataclasses.fields(metrics)}
+
+
+def per_drone(metrics) -> list[dict]:
+    """One dict per drone with every `Metrics` field as a Python bool (flags) or float."""
+    values = metrics_arrays(metrics)
+    n = len(next(iter(values.values())))
+    out = []
+    for i in range(n):
+        row = {}
+        for name, v in values.items():
+            x = v[i]
+            row[name] = bool(x) if v.dtype == np.bool_ else float(x)
+        out.append(row)
+    return out
+
+
+def aggregate(metrics) -> dict:
+    """Swarm summary as Python floats: rates and means over drones, the smallest clearance."""
+    v = {k: a.astype(np.float64) for k, a in metrics_arrays(metrics).items()}
+    return {
+        "success_rate": float(v["success"].mean()),
+        "crash_rate": float(v["crashed"].mean()),
+        "mean_progress": float(v["progress"].mean()),
+        "mean_progress_frac": float(v["progress_frac"].mean()),
+        "rms_lateral": float(v["rms_lateral"].mean()),
+        "rms_yaw_rate": float(v["rms_yaw_rate"].mean()),
+        "sign_flips_per_s": float(v["sign_flips_per_s"].mean()),
+        "min_clearance": float(v["min_clearance"].min()),
+        "mean_time": float(v["time"].mean()),
+    }
+

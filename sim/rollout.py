@@ -1,12 +1,13 @@
 """The closed loop, pure and jittable: sensor -> estimator -> controller -> mjx.step.
 
-    rollout(world, config, gains, key) -> (Metrics, Trace | None)     one drone
-    fly(world, config, gains, keys)                                     vmapped over drones
+    rollout(world, config, params, key) -> (Metrics, Trace | None)    one drone
+    fly(world, config, params, keys)                                    vmapped over drones
 
 Time is two nested `lax.scan`s: an outer one over sensor ticks (10 Hz lidar, 20 Hz
 camera: the method's own sensor rate) and an inner one over the physics steps between
-ticks (100 Hz). The heading method is static; the gains (beta, theta_geom) are a pytree,
-one per drone, so a population of candidates is one `vmap`.
+ticks (100 Hz). The heading method is static; `params` is the method's params pytree
+(`jaxheading.methods`: LidarParams, DepthParams, ...), exactly what a bundle exports, one
+per drone, so a population of candidate gains is one `vmap`.
 
 Randomisation by PRNG key: initial lateral offset and yaw, sensor noise and dropouts.
 Candidates that share a key share all of it (common random numbers).
@@ -22,59 +23,43 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxheading.sim import world as _world
+from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
+from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
+from jaxheading.sim.metrics import locate, tunnel_arrays
+from jaxheading.sim.tunnel import MAV_RADIUS
 from mujoco import mjx
 
 import jaxheading as jh
+from jaxheading import methods
 from jaxheading import rate as _rate
-from jaxheading._pytree import pytree_dataclass, static_field
-from sim import world as _world
-from sim.controller import Command, ControllerParams, control, euler_zyx
-from sim.lidar import LidarSensor, beam_angles, lidar_scan
-from sim.metrics import locate, tunnel_arrays
-from sim.tunnel import MAV_RADIUS
+from jaxheading.pytree import pytree_dataclass, static_field
+from jaxheading.runtime.schema import PAPER
 
-__all__ = ["Gains", "FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly",
-           "fly_chunked", "init_state", "advance", "finish", "METHODS", "paper_gains",
-           "tunnel_duration"]
+__all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
+           "init_state", "advance", "finish", "timing", "tunnel_duration", "FINISH_MARGIN",
+           "camera_params", "broadcast_params"]
 
-METHODS = ("lidar", "depth", "contour", "cnn")
-_FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
+FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
 
 
-@pytree_dataclass
-class Gains:
-    """What the tuners vary; one per drone. beta is used by camera methods, theta_geom by
-    lidar, and every method clips its command to +-max_yaw_rate (the paper's psi_dot limits)."""
-
-    beta: float = _rate.BETA_CONTOUR
-    theta_geom: float = _rate.THETA_GEOM
-    max_yaw_rate: float = _rate.MAX_YAW_RATE
-
-
-def tunnel_duration(world, vx: float = 0.5) -> float:
+def tunnel_duration(world, vx: float = PAPER.vx) -> float:
     """Episode length that flies the whole tunnel at `vx` with 30% to spare, whole seconds."""
     return float(math.ceil(1.3 * float(world.meta.length) / vx))
 
 
-def paper_gains(method: str) -> Gains:
-    """The paper's settings (section 4) for a method."""
-    beta = _rate.BETA_DEPTH if method == "depth" else _rate.BETA_CONTOUR
-    return Gains(beta=beta, theta_geom=_rate.THETA_GEOM, max_yaw_rate=_rate.MAX_YAW_RATE)
-
-
 @pytree_dataclass
 class FlightConfig:
-    """Everything about an episode but the gains. Sizes and the method are static."""
+    """Everything about an episode but the estimator's params. Sizes and the method are
+    static; the estimator's own settings (median window, contour mode) are in its params."""
 
     method: str = static_field("lidar")
     duration: float = static_field(70.0)  # s
     trace: bool = static_field(False)  # also return per-tick traces for plots
     remat: bool = static_field(False)  # recompute each tick in the backward pass (grad)
     surrogate: bool = static_field(False)  # camera methods: soft-centroid gradient path
-    contour_mode: str = static_field("otsu2")  # method b variant, jaxheading.contour.MODES
-    median_window: int = static_field(5)  # lidar estimator median filter (paper 4.4)
-    vx: float = 0.5  # m/s forward (paper)
-    altitude: float = 1.0  # m above the floor (paper)
+    vx: float = PAPER.vx  # m/s forward
+    altitude: float = PAPER.altitude  # m above the floor
     start_s: float = 1.0  # m along the centreline
     start_spread: float = 0.0  # m: the start is drawn in [start_s, start_s + start_spread]
     max_offset: float = 0.5  # m, initial lateral offset drawn in +-max_offset
@@ -88,9 +73,8 @@ class FlightConfig:
     cnn: object = None  # the trained jaxheading.cnn.HeadingCNN (a pytree) for method cnn
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; choose from {METHODS}")
-        if self.method == "cnn" and self.cnn is None:
+        spec = methods.get(self.method).spec  # ValueError for an unknown method
+        if spec.weights and self.cnn is None:
             raise ValueError("the cnn method needs a trained network: FlightConfig(cnn=model), "
                              "or --weights/--bundle on the command line")
         if not (isinstance(self.duration, (int, float)) and self.duration > 0):
@@ -135,57 +119,46 @@ class Trace:
 
 
 def _sensor_hz(config: FlightConfig) -> float:
-    return config.lidar.rate_hz if config.method == "lidar" else 20.0
+    lidar = methods.get(config.method).sensor == "lidar"
+    return config.lidar.rate_hz if lidar else PAPER.camera_hz
 
 
-def _camera_params(config: FlightConfig):
-    from sim.camera import CameraParams
+def camera_params(config: FlightConfig):
+    """The flight's camera model (`sim.camera.CameraParams()` when the config has none)."""
+    from jaxheading.sim.camera import CameraParams
 
     return config.camera if config.camera is not None else CameraParams()
 
 
-def _heading_command(world, config, gains, d, qpos, key):
+def _heading_command(world, config, params, d, qpos, key):
     """(yaw rate, lateral velocity) commands from this tick's sensor reading."""
     k_lidar, k_cam = jax.random.split(key)
+    estimator = methods.get(config.method)
     vy = jnp.float32(0.0)
-    if config.method == "lidar" or config.avoid_walls:
+    if estimator.sensor == "lidar" or config.avoid_walls:
         ranges, _ = lidar_scan(world, config.lidar, d, qpos, k_lidar)
         angles = beam_angles(config.lidar.n_beams)
         if config.avoid_walls:
             vy = _potential_field(config, ranges, angles)
-    if config.method == "lidar":
-        params = jh.LidarParams(theta_geom=gains.theta_geom, range_min=config.lidar.range_min,
-                                range_max=config.lidar.range_max,
-                                max_yaw_rate=gains.max_yaw_rate,
-                                median_window=config.median_window)
-        rate = jh.lidar_heading(params, ranges, angles).yaw_rate
+    if estimator.sensor == "lidar":
+        rate = estimator.run(params, (ranges, angles)).yaw_rate
     else:
-        from sim.camera import expose, render_linear
+        from jaxheading.sim.camera import expose, render_linear
 
-        camera = _camera_params(config)
+        camera = camera_params(config)
         linear, _ = render_linear(world, camera, d, qpos)
         image = expose(camera, lax.stop_gradient(linear), k_cam)
-        if config.method == "depth":
-            est = jh.depth_heading(jh.DepthParams(beta=gains.beta,
-                                                  max_yaw_rate=gains.max_yaw_rate), image)
-        elif config.method == "cnn":
-            cnn_params = jh.CnnParams(beta=gains.beta, max_yaw_rate=gains.max_yaw_rate)
-            est = jh.cnn_heading(cnn_params, config.cnn, image)
-        else:
-            est = jh.contour_heading(jh.ContourParams(beta=gains.beta,
-                                                      max_yaw_rate=gains.max_yaw_rate,
-                                                      mode=config.contour_mode), image)
-        rate = est.yaw_rate
+        rate = estimator.run(params, image, config.cnn).yaw_rate
         if config.surrogate:
-            if config.method == "cnn":  # the network itself, on the unquantised frame
-                soft = _soft_cnn_rate(camera, gains, config.cnn, linear)
+            if config.cnn is not None:  # the network itself, on the unquantised frame
+                soft = _soft_cnn_rate(camera, params, config.cnn, linear)
             else:
-                soft = _soft_dark_rate(camera, gains, linear, image)
+                soft = _soft_dark_rate(camera, params, linear, image)
             rate = rate + soft - lax.stop_gradient(soft)
     return config.yaw_sign * rate, vy
 
 
-def _soft_dark_rate(camera, gains: Gains, linear, image):
+def _soft_dark_rate(camera, params, linear, image):
     """Differentiable surrogate of the camera methods, used only for the gradient.
 
     The soft centroid of the dark class: each pixel weighs sigmoid((t - I) / tau), with I
@@ -198,10 +171,10 @@ def _soft_dark_rate(camera, gains: Gains, linear, image):
     weight = jax.nn.sigmoid((t - grey) / (0.25 * t))
     xs = jnp.arange(camera.width, dtype=jnp.float32) + 0.5
     sx = (weight * xs[None, :]).sum() / jnp.maximum(weight.sum(), 1e-6)
-    return _rate.centroid_to_yaw_rate(sx, camera.width, gains.beta, gains.max_yaw_rate)
+    return _rate.centroid_to_yaw_rate(sx, camera.width, params.beta, params.max_yaw_rate)
 
 
-def _soft_cnn_rate(camera, gains: Gains, model, linear):
+def _soft_cnn_rate(camera, params, model, linear):
     """The CNN's rate on the noise-free frame before rounding to uint8: differentiable in
     the pose through the rendering (method c's surrogate)."""
     from jaxheading.cnn import preprocess_grey
@@ -209,7 +182,7 @@ def _soft_cnn_rate(camera, gains: Gains, model, linear):
     encoded = jnp.power(jnp.clip(linear, 1e-8, 1.0), 1.0 / camera.gamma)
     grey = 255.0 * encoded @ jnp.array([0.299, 0.587, 0.114], jnp.float32)
     sx = model(preprocess_grey(grey, model.arch.size)[None])[0]
-    return _rate.centroid_to_yaw_rate(sx, 1.0, gains.beta, gains.max_yaw_rate)
+    return _rate.centroid_to_yaw_rate(sx, 1.0, params.beta, params.max_yaw_rate)
 
 
 def _potential_field(config, ranges, angles):
@@ -231,13 +204,13 @@ class FlightState:
     acc: dict
 
 
-def _timing(world, config: FlightConfig):
+def timing(world, config: FlightConfig):
     """(physics dt, physics steps per tick, ticks per episode, tick dt, finish arc length)."""
     dt = float(world.model.opt.timestep)
     sensor_hz = _sensor_hz(config)
     steps_per_tick = max(1, int(round(1.0 / (sensor_hz * dt))))
     n_ticks = int(math.ceil(config.duration * sensor_hz))
-    finish_s = float(world.meta.length) - _FINISH_MARGIN
+    finish_s = float(world.meta.length) - FINISH_MARGIN
     return dt, steps_per_tick, n_ticks, steps_per_tick * dt, finish_s
 
 
@@ -264,10 +237,10 @@ def init_state(world, config: FlightConfig, key) -> FlightState:
     return FlightState(d=d, tick=jnp.int32(0), key=k_run, s0=s0, acc=acc)
 
 
-def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_ticks: int):
+def advance(world, config: FlightConfig, params, state: FlightState, n_ticks: int):
     """Fly `n_ticks` sensor ticks: (state, Trace of n_ticks rows or None)."""
     tunnel = tunnel_arrays(world.meta)
-    dt, steps_per_tick, _, _, finish_s = _timing(world, config)
+    dt, steps_per_tick, _, _, finish_s = timing(world, config)
 
     def physics_step(carry, _):
         d, acc, cmd = carry
@@ -300,7 +273,7 @@ def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_tic
     def tick(state: FlightState, _):
         d, acc = state.d, state.acc
         tick_key = jax.random.fold_in(state.key, state.tick)
-        rate, vy = _heading_command(world, config, gains, d, d.qpos[:7], tick_key)
+        rate, vy = _heading_command(world, config, params, d, d.qpos[:7], tick_key)
         cmd = Command(vx=config.vx, vy=vy, altitude=config.altitude, yaw_rate=rate)
         live = acc["alive"].astype(jnp.float32)
         flip = (rate * acc["last_rate"] < 0).astype(jnp.float32)
@@ -324,7 +297,7 @@ def advance(world, config: FlightConfig, gains: Gains, state: FlightState, n_tic
 
 def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
     """The episode's metrics from the running sums."""
-    _, steps, _, tick_dt, finish_s = _timing(world, config)
+    _, steps, _, tick_dt, finish_s = timing(world, config)
     acc, s0 = state.acc, state.s0
     n = jnp.maximum(acc["n"], 1.0)
     ticks = jnp.maximum(acc["ticks"], 1.0)
@@ -344,35 +317,45 @@ def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
     )
 
 
-def rollout(world, config: FlightConfig, gains: Gains, key):
+def _check_params(config: FlightConfig, params) -> None:
+    expected = methods.get(config.method).params
+    if not isinstance(params, expected):
+        raise TypeError(f"method {config.method} flies {expected.__name__}, got "
+                        f"{type(params).__name__}")
+
+
+def rollout(world, config: FlightConfig, params, key):
     """One drone's episode: (Metrics, Trace or None). Pure; jit and vmap it."""
-    n_ticks = _timing(world, config)[2]
-    state, trace = advance(world, config, gains, init_state(world, config, key), n_ticks)
+    _check_params(config, params)
+    n_ticks = timing(world, config)[2]
+    state, trace = advance(world, config, params, init_state(world, config, key), n_ticks)
     return finish(world, config, state), trace
 
 
-def _broadcast_gains(gains: Gains, n: int) -> Gains:
-    return jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), gains)
+def broadcast_params(params, n: int):
+    """`params` with every traced (scalar) setting repeated along a leading (n,) axis."""
+    return jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), params)
 
 
-def fly(world, config: FlightConfig, gains: Gains, keys):
-    """`rollout` vmapped over drones: gains leaves and keys carry a leading (N,) axis.
+def fly(world, config: FlightConfig, params, keys):
+    """`rollout` vmapped over drones: params leaves and keys carry a leading (N,) axis.
 
-    Scalar gains are broadcast to every drone.
+    Scalar settings are broadcast to every drone.
     """
-    gains = _broadcast_gains(gains, keys.shape[0])
-    return jax.vmap(lambda g, k: rollout(world, config, g, k))(gains, keys)
+    params = broadcast_params(params, keys.shape[0])
+    return jax.vmap(lambda p, k: rollout(world, config, p, k))(params, keys)
 
 
-def fly_chunked(world, config: FlightConfig, gains: Gains, keys, chunk_s: float = 5.0,
+def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
                 progress=None):
     """`fly` run as jitted chunks of `chunk_s` seconds, calling `progress(ticks)` after each.
 
     Same numbers as `fly` (per-tick keys are folded from the tick count); this is what the
     CLI uses to show a progress bar. Returns (Metrics, Trace or None) on the host.
     """
-    gains = _broadcast_gains(gains, keys.shape[0])
-    n_ticks = _timing(world, config)[2]
+    _check_params(config, params)
+    params = broadcast_params(params, keys.shape[0])
+    n_ticks = timing(world, config)[2]
     chunk = max(1, min(n_ticks, int(round(chunk_s * _sensor_hz(config)))))
     runners = {}  # ticks per call -> jitted vmapped advance (at most two sizes)
 
@@ -386,7 +369,7 @@ def fly_chunked(world, config: FlightConfig, gains: Gains, keys, chunk_s: float 
     rows, done = [], 0
     while done < n_ticks:
         size = min(chunk, n_ticks - done)
-        state, row = runner(size)(gains, state)
+        state, row = runner(size)(params, state)
         rows.append(row)
         done += size
         if progress is not None:

@@ -340,14 +340,3 @@ def tunnel_meta(spec: TunnelSpec) -> TunnelMeta:
         box_rot=f32([b[1] for b in boxes]).reshape(-1, 3, 3),
         box_half=f32([b[2] for b in boxes]).reshape(-1, 3),
     )
-
-
-def export_xml(spec: TunnelSpec, path, with_mav: bool = True) -> Path:
-    """Write the tunnel (and the MAV at its start) as MJCF for MuJoCo's viewer."""
-    from sim import world
-
-    mj = world.build_world_spec(spec) if with_mav else build_tunnel(spec)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(mj.to_xml())
-    return path

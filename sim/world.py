@@ -11,18 +11,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jaxheading.sim.tunnel import TunnelMeta, TunnelSpec, build_tunnel, tunnel_meta
 from mujoco import mjx
 
-from sim.tunnel import TunnelMeta, TunnelSpec, build_tunnel, tunnel_meta
+from jaxheading.runtime.schema import PAPER
 
-__all__ = ["World", "make_world", "build_world_spec", "MAV_MASS", "TIMESTEP"]
+__all__ = ["World", "make_world", "build_world_spec", "export_xml", "MAV_MASS", "TIMESTEP"]
 
-MAV_MASS = 1.5  # kg (paper section 3.1)
+MAV_MASS = PAPER.mass  # kg (paper section 3.1)
 TIMESTEP = 0.01  # s: 100 Hz physics
 ACTUATOR_LAG = 0.03  # s, motor + ESC time constant
 THRUST_MAX = 2.0 * MAV_MASS * 9.81  # N: thrust-to-weight 2
@@ -126,3 +128,12 @@ def initial_data(world: World, pos, yaw) -> mjx.Data:
     qpos = d.qpos.at[:3].set(pos).at[3:7].set(quat)
     hover = jnp.zeros(world.mx.nu).at[0].set(MAV_MASS * 9.81)
     return d.replace(qpos=qpos, act=hover, ctrl=hover)
+
+
+def export_xml(spec: TunnelSpec, path, with_mav: bool = True) -> Path:
+    """Write the tunnel (and the MAV at its start) as MJCF for MuJoCo's viewer."""
+    mj = build_world_spec(spec) if with_mav else build_tunnel(spec)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(mj.to_xml())
+    return path

@@ -8,7 +8,10 @@ holds only NumPy and `pip install --no-deps .`, the way the MAV installs jaxhead
 It writes a bundle of each method with `jaxheading.runtime.bundle.write_bundle` (random
 CNN weights drawn in NumPy), loads it with `HeadingRuntime.from_bundle`, steps it once on
 the analytic tunnel (`jaxheading.synthetic`, NumPy only) and checks the rate is finite,
-and for the geometric methods that it turns left towards the open end. Exit code 0 = ok.
+and for the geometric methods that it turns left towards the open end. It also checks
+that `import sim` and `import train` fail: they install as `jaxheading.sim` and
+`jaxheading.train`. Exit code 0 = ok. Run it from outside the checkout's root (`python
+tests/runtime_only_check.py` puts tests/, not the root, on the path).
 """
 
 from __future__ import annotations
@@ -58,6 +61,12 @@ def main(argv: list[str]) -> int:
                   f"valid {out.valid}: {'ok' if ok else 'FAILED'}")
             if not ok:
                 failures.append(method)
+    # sim/ and train/ install under the jaxheading namespace: no generic top-level names
+    generic = [m for m in ("sim", "train") if importlib.util.find_spec(m) is not None]
+    if generic:
+        print(f"runtime check: top-level modules {generic} are importable; they must "
+              f"install as jaxheading.{generic[0]}")
+        failures.append("namespace")
     loaded = [m for m in HEAVY if sys.modules.get(m) is not None]
     if loaded:
         print(f"runtime check: the runtime imported {loaded}")

@@ -5,13 +5,15 @@ import math
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import jaxheading as jh
-from jaxheading import cli
-from jaxheading.export import estimator_settings, export_bundle
+from jaxheading.app import cli
+from jaxheading.export import estimator_from_params, export_bundle
+from jaxheading.params import default_params
 from jaxheading.runtime import (
     BundleError,
     HeadingRuntime,
@@ -103,7 +105,7 @@ def test_defaults_and_keys_follow_the_jax_dataclasses():
     for method, cls in classes.items():
         fields = tuple(f.name for f in dataclasses.fields(cls))
         assert ESTIMATOR_KEYS[method] == fields + (("arch",) if method == "cnn" else ())
-        assert estimator_settings(method) == default_estimator(method), method
+        assert estimator_from_params(default_params(method)) == default_estimator(method), method
 
 
 def test_cnn_weight_shapes_match_the_flax_model():
@@ -123,24 +125,23 @@ def test_cnn_weight_shapes_match_the_flax_model():
     assert shapes == cnn_weight_shapes(Architecture().to_dict())
 
 
-def test_export_bundle_from_gains_and_settings(tmp_path):
-    from sim.rollout import Gains
+def test_export_bundle_holds_exactly_the_params(tmp_path):
+    import jax.numpy as jnp
 
-    gains = Gains(beta=1.7, theta_geom=0.9, max_yaw_rate=0.6)
-    lidar = read_bundle(export_bundle(tmp_path / "l", "lidar", gains, median_window=5))
-    assert lidar.estimator["theta_geom"] == pytest.approx(0.9)
-    assert lidar.estimator["max_yaw_rate"] == pytest.approx(0.6)
-    assert lidar.estimator["median_window"] == 5
-    contour = read_bundle(export_bundle(tmp_path / "c", "contour", gains, mode="paper"))
-    assert contour.estimator["beta"] == pytest.approx(1.7) and contour.estimator["mode"] == "paper"
-    # no gains: the paper's presets
-    assert read_bundle(export_bundle(tmp_path / "d", "depth")).estimator["beta"] == 1.25
-    with pytest.raises(ValueError, match="unknown setting 'theta_geom' for method depth"):
-        export_bundle(tmp_path / "x", "depth", theta_geom=1.0)
-    with pytest.raises(ValueError, match="given both in gains and as a setting"):
-        export_bundle(tmp_path / "x", "lidar", gains, theta_geom=1.0)
+    # traced gains (0-d arrays, as a tuner leaves them) and static settings alike
+    lidar = jh.LidarParams(theta_geom=jnp.float32(0.9), max_yaw_rate=0.6, median_window=3)
+    got = read_bundle(export_bundle(tmp_path / "l", lidar)).estimator
+    assert got["theta_geom"] == pytest.approx(0.9) and got["max_yaw_rate"] == 0.6
+    assert got["median_window"] == 3 and got["range_max"] == lidar.range_max
+    contour = read_bundle(export_bundle(tmp_path / "c", jh.ContourParams(beta=1.7,
+                                                                         mode="paper")))
+    assert contour.estimator["beta"] == 1.7 and contour.estimator["mode"] == "paper"
+    # the defaults: the paper's presets
+    assert read_bundle(export_bundle(tmp_path / "d", jh.DepthParams())).estimator["beta"] == 1.25
+    with pytest.raises(TypeError, match="params pytree"):
+        export_bundle(tmp_path / "x", {"beta": 1.0})
     with pytest.raises(BundleError, match="needs model="):
-        export_bundle(tmp_path / "x", "cnn")
+        export_bundle(tmp_path / "x", default_params("cnn"))
 
 
 # ------------------------------------------------------------------ corruptions
@@ -273,7 +274,8 @@ def exported(tmp_path_factory):
     d = tmp_path_factory.mktemp("exported")
     model = HeadingCNN(Architecture.from_dict(SMALL_ARCH), rngs=nnx.Rngs(4))
     for method in METHODS:
-        export_bundle(d / method, method, model=model if method == "cnn" else None)
+        export_bundle(d / method, default_params(method),
+                      model=model if method == "cnn" else None)
     frame = tunnel_frame(160, 120, yaw=-0.2, seed=1)  # open end on the left: turn left
     ranges, angles = tunnel_scan(yaw=-0.2, noise=0.01, seed=1)
     return d, frame, ranges, angles, _jax_rates(frame, ranges, angles, model)
@@ -402,10 +404,13 @@ def test_export_cli_cnn_weights(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--method", "depth", "--theta-geom", "1"], "unknown setting 'theta_geom' for method "
-                                                  "depth"),
+    (["--method", "depth", "--theta-geom", "1"], "--theta-geom applies to method lidar "
+                                                  "only, not depth"),
+    (["--method", "depth", "--set", "theta_geom=1"], "unknown key estimator.theta_geom for "
+                                                     "method depth"),
     (["--method", "cnn"], "method cnn needs --weights"),
-    (["--method", "lidar", "--weights", "w.npz"], "--weights applies to method cnn only"),
+    (["--method", "lidar", "--weights", "w.npz"], "--weights applies to method cnn only, "
+                                                  "not lidar"),
     (["--bundle", "nowhere"], "nowhere: no such bundle directory"),
     (["--method", "contour", "--set", "patch"], "expected KEY=VALUE"),
     (["--beta", "2"], "--method is required"),
@@ -415,3 +420,22 @@ def test_export_cli_errors(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("jaxheading export: ") and message in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_a_bundle_written_before_the_schema_still_loads(tmp_path):
+    # tests/fixtures/bundle_v1_lidar: `jaxheading tune`'s bundle as the release before the
+    # settings schema wrote it (schema_version 1)
+    path = Path(__file__).parent / "fixtures" / "bundle_v1_lidar"
+    manifest = json.loads((path / "manifest.json").read_text())
+    bundle = read_bundle(path)
+    assert bundle.schema_version == 1 and bundle.estimator == manifest["estimator"]
+    rt = HeadingRuntime.from_loaded(bundle)
+    ranges, angles = tunnel_scan(yaw=0.2, noise=0.01, seed=3)
+    out = rt.step_scan(ranges, angles)
+    params = jh.LidarParams(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in manifest["estimator"].items()})
+    assert out.valid and out.yaw_rate == pytest.approx(
+        float(jh.lidar_heading(params, ranges, angles).yaw_rate), abs=1e-6)
+    # and what the new export writes from the same params is the same manifest entry
+    again = read_bundle(export_bundle(tmp_path / "again", params))
+    assert again.estimator == bundle.estimator

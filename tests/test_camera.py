@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from jaxheading.sim.camera import CameraParams, expose, pixel_rays, render, render_linear
+from jaxheading.sim.lidar import sensor_pose
+from jaxheading.sim.rays import cast_rays
+from jaxheading.sim.tunnel import PRESETS, WALL_GROUP
+from jaxheading.sim.world import CAMERA_OFFSET, initial_data, make_world
 from mujoco import mjx
 
 from jaxheading.synthetic import _camera_rays, vanishing_point_x
-from sim.camera import CameraParams, expose, pixel_rays, render, render_linear
-from sim.lidar import sensor_pose
-from sim.rays import cast_rays
-from sim.tunnel import PRESETS, WALL_GROUP
-from sim.world import CAMERA_OFFSET, initial_data, make_world
 
 SMALL = CameraParams(width=64, height=48)
 QUIET = SMALL.replace(shot_noise=0.0, read_noise=0.0)

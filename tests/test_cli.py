@@ -7,7 +7,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from jaxheading import cli, io
+from jaxheading import io
+from jaxheading.app import cli
 from jaxheading.synthetic import tunnel_frame, tunnel_scan
 
 
@@ -130,10 +131,3 @@ def test_load_scan_rejects_mismatched_fields(tmp_path):
         io.load_scan(tmp_path / "m.npz")
     with pytest.raises(io.InputError, match="suffix"):
         io.load_scan(tmp_path / "m.txt")
-
-
-def test_cli_contour_modes_match_the_estimator():
-    # the CLI lists the modes without importing JAX; they must not drift apart
-    from jaxheading.contour import MODES
-
-    assert cli.CONTOUR_MODES == MODES

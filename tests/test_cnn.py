@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from jaxheading.train import cnn_train
+from jaxheading.train.cnn_data import DataSettings, paper_label, sample_batch, tunnel_set
 
 import jaxheading as jh
 from jaxheading.cnn import (
@@ -23,8 +25,6 @@ from jaxheading.cnn import (
     preprocess,
     weights_dict,
 )
-from train import cnn_train
-from train.cnn_data import DataSettings, paper_label, sample_batch, tunnel_set
 
 TINY = Architecture(widths=(4, 8), dense=8)
 SMALL_DATA = DataSettings(width=64, height=48)
@@ -129,7 +129,7 @@ _SHARDED = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     from flax import nnx
     from jaxheading.cnn import Architecture, HeadingCNN
-    from train import cnn_train
+    from jaxheading.train import cnn_train
     arch = Architecture(widths=(4, 8), dense=8)
     settings = cnn_train.TrainSettings(arch=arch)
     graphdef, params = nnx.split(HeadingCNN(arch, rngs=nnx.Rngs(0)))
@@ -181,10 +181,10 @@ def test_sample_batch_shapes_ranges_and_keys(tunnels):
 def test_labels_i_and_ii_agree_in_sign_on_clear_bends(s, side):
     """mjolkudd turns right after ~10 m and left after ~22 m (see test_sim's bend test):
     a MAV on the centreline just before a bend, facing along the tunnel."""
-    from sim.camera import render
-    from sim.truth import farthest_visible_x
-    from sim.tunnel import PRESETS
-    from sim.world import initial_data, make_world
+    from jaxheading.sim.camera import render
+    from jaxheading.sim.truth import farthest_visible_x
+    from jaxheading.sim.tunnel import PRESETS
+    from jaxheading.sim.world import initial_data, make_world
 
     world = make_world(PRESETS["mjolkudd"])
     meta = world.meta
@@ -209,7 +209,7 @@ def test_train_cli_then_estimate_and_fly_with_the_weights(tmp_path):
 
     out = tmp_path / "cnn"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    cli = [sys.executable, "-m", "jaxheading.cli"]
+    cli = [sys.executable, "-m", "jaxheading.app.cli"]
     subprocess.run(cli + ["train-cnn", "--epochs", "2", "--steps", "2", "--batch", "8",
                           "--images", "24", "--eval-images", "8", "--tunnels", "2",
                           "--test-tunnels", "1", "--render", "64x48", "--widths", "4,8",
@@ -240,7 +240,7 @@ def test_train_cli_then_estimate_and_fly_with_the_weights(tmp_path):
 
 
 def test_cnn_method_needs_weights_and_resume_refuses_other_settings(tmp_path):
-    from sim.rollout import FlightConfig
+    from jaxheading.sim.rollout import FlightConfig
 
     with pytest.raises(ValueError, match="needs a trained network"):
         FlightConfig(method="cnn")
@@ -255,8 +255,7 @@ def test_cnn_method_needs_weights_and_resume_refuses_other_settings(tmp_path):
 
 def test_shards_round_trip_and_real_images_are_labelled_by_method_a(tmp_path, tunnels):
     import imageio.v3 as iio
-
-    from train.cnn_data import generate, label_folder, load_shards, save_shards
+    from jaxheading.train.cnn_data import generate, label_folder, load_shards, save_shards
 
     data = generate(tunnels, SMALL_DATA, jax.random.key(5), 5, chunk=5)
     save_shards(tmp_path / "shards", data, shard=2)

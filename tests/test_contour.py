@@ -610,7 +610,7 @@ def test_too_small_raises(shape):
                                 {"alpha": -1.0}])
 def test_bad_params_raise(kw):
     name = next(iter(kw))
-    with pytest.raises(ValueError, match=f"ContourParams.{name} must be > 0"):
+    with pytest.raises(ValueError, match=f"ContourParams.{name} must be a number > 0"):
         ContourParams(**kw)
 
 

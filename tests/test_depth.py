@@ -303,14 +303,14 @@ def test_grey_input_accepted():
 
 
 @pytest.mark.parametrize("kw,match", [
-    ({"patch": 4}, "patch must be an odd int"),
-    ({"patch": 0}, "patch must be an odd int"),
-    ({"closing_size": 2}, "closing_size must be an odd int"),
-    ({"k": 1}, "k must be an int >= 2"),
-    ({"iterations": 0}, "iterations must be an int >= 1"),
-    ({"beta": 0.0}, "beta must be > 0"),
-    ({"t_min": -0.1}, "t_min must be > 0"),
-    ({"airlight_fraction": 0.0}, "airlight_fraction must be in"),
+    ({"patch": 4}, "patch must be an odd integer"),
+    ({"patch": 0}, "patch must be an odd integer"),
+    ({"closing_size": 2}, "closing_size must be an odd integer"),
+    ({"k": 1}, "k must be an integer >= 2"),
+    ({"iterations": 0}, "iterations must be an integer >= 1"),
+    ({"beta": 0.0}, "beta must be a number > 0"),
+    ({"t_min": -0.1}, "t_min must be a number > 0"),
+    ({"airlight_fraction": 0.0}, "airlight_fraction must be a number in"),
 ])
 def test_bad_params_raise(kw, match):
     with pytest.raises(ValueError, match=match):

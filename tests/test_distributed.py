@@ -18,9 +18,15 @@ import time
 from pathlib import Path
 
 import pytest
+from jaxheading.train.sweep import (
+    SweepSettings,
+    _check_settings,
+    chunk_owner,
+    chunk_slices,
+    owned_items,
+)
 
-from jaxheading import cli
-from train.sweep import SweepSettings, _check_settings, chunk_owner, chunk_slices, owned_items
+from jaxheading.app import cli
 
 REPO = Path(__file__).resolve().parents[1]
 # 2x2 cells x 2 episodes = 8 items in chunks of 2: 4 chunks, 2 per process
@@ -44,7 +50,7 @@ def _start(out: Path, log: Path, *extra) -> subprocess.Popen:
     env["JAX_COMPILATION_CACHE_DIR"] = str(log.parent / "jax_cache")
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     with log.open("w") as handle:
-        return subprocess.Popen([sys.executable, "-m", "jaxheading.cli", *SWEEP, "--out",
+        return subprocess.Popen([sys.executable, "-m", "jaxheading.app.cli", *SWEEP, "--out",
                                  str(out), *extra], cwd=REPO, env=env, stdout=handle,
                                 stderr=subprocess.STDOUT)
 

@@ -13,7 +13,7 @@ from jaxheading.lidar import beam_angles
 from jaxheading.synthetic import tunnel_scan
 
 ANGLES = beam_angles(360)  # 1 degree steps from -pi, as a 360-beam RPLidar A2
-PAPER = jh.LidarParams()
+PAPER = jh.LidarParams(median_window=1)  # the bare geometry: the references have no filter
 # float32 atan2 and division: a few ulps around 1.0
 F32 = 1e-6
 

@@ -11,7 +11,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from jaxheading import cli
+from jaxheading.app import cli
 from jaxheading.runtime import (
     HeadingRuntime,
     compressed_image_array,

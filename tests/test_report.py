@@ -1,4 +1,5 @@
-"""sim.report: flight figures and videos, read back with imageio; metric summaries."""
+"""sim.plots, sim.video, sim.frames: flight figures and videos, read back with imageio;
+sim.metrics: metric summaries."""
 
 import dataclasses
 import math
@@ -7,12 +8,15 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 import pytest
+from jaxheading.sim import metrics as sim_metrics
+from jaxheading.sim import plots, video
+from jaxheading.sim.camera import CameraParams
+from jaxheading.sim.frames import lidar_line_x
+from jaxheading.sim.rollout import FlightConfig, Metrics, Trace, fly_chunked, timing
+from jaxheading.sim.tunnel import TunnelSpec
+from jaxheading.sim.world import make_world
 
-from sim import report
-from sim.camera import CameraParams
-from sim.rollout import FlightConfig, Gains, Metrics, Trace, _timing, fly_chunked, paper_gains
-from sim.tunnel import TunnelSpec
-from sim.world import make_world
+from jaxheading.params import default_params
 
 SMALL = CameraParams(width=64, height=48)
 N_DRONES = 3
@@ -29,7 +33,7 @@ def flight(world):
     config = FlightConfig(method="lidar", duration=5.0, trace=True, yaw_sign=-1.0,
                           camera=SMALL)
     keys = jax.random.split(jax.random.PRNGKey(0), N_DRONES)
-    metrics, trace = fly_chunked(world, config, paper_gains("lidar"), keys, chunk_s=10.0)
+    metrics, trace = fly_chunked(world, config, default_params("lidar"), keys, chunk_s=10.0)
     assert np.any(metrics.crashed), "these tests need at least one crash"
     return config, metrics, trace
 
@@ -56,7 +60,7 @@ def _read_png(path):
 
 def test_per_drone_and_aggregate_match_numpy(flight):
     _, metrics, _ = flight
-    rows = report.per_drone(metrics)
+    rows = sim_metrics.per_drone(metrics)
     names = [f.name for f in dataclasses.fields(Metrics)]
     assert len(rows) == N_DRONES and all(list(r) == names for r in rows)
     for r in rows:
@@ -64,7 +68,7 @@ def test_per_drone_and_aggregate_match_numpy(flight):
         assert all(type(v) is float for k, v in r.items() if k not in
                    ("crashed", "reached_end", "success"))
     col = lambda k: np.array([r[k] for r in rows], np.float64)
-    agg = report.aggregate(metrics)
+    agg = sim_metrics.aggregate(metrics)
     expected = {
         "success_rate": col("success").mean(), "crash_rate": col("crashed").mean(),
         "mean_progress": col("progress").mean(),
@@ -85,7 +89,7 @@ def test_per_drone_and_aggregate_match_numpy(flight):
 
 def test_topdown_draws_crashes_red_and_successes_green(world, flight, tmp_path):
     _, metrics, trace = flight
-    img = _read_png(report.save_topdown(tmp_path / "top.png", world, trace, metrics))
+    img = _read_png(plots.save_topdown(tmp_path / "top.png", world, trace, metrics))
     h, w = img.shape[:2]
     assert w > h > 200  # the tunnel runs along x, equal aspect
     assert _red(img).sum() > 30
@@ -93,13 +97,13 @@ def test_topdown_draws_crashes_red_and_successes_green(world, flight, tmp_path):
     n = len(metrics.crashed)
     good = metrics.replace(crashed=np.zeros(n, bool), success=np.ones(n, bool),
                            reached_end=np.ones(n, bool))
-    img = _read_png(report.save_topdown(tmp_path / "good.png", world, trace, good))
+    img = _read_png(plots.save_topdown(tmp_path / "good.png", world, trace, good))
     assert _red(img).sum() == 0 and _green(img).sum() > 30
 
 
 def test_yaw_rate_plot(flight, tmp_path):
     _, _, trace = flight
-    img = _read_png(report.save_yaw_rates(tmp_path / "yaw.png", trace, 0.1, "lidar"))
+    img = _read_png(plots.save_yaw_rates(tmp_path / "yaw.png", trace, 0.1, "lidar"))
     h, w = img.shape[:2]
     assert w > h > 200
 
@@ -109,10 +113,10 @@ def test_camera_strip(world, flight, method, tmp_path):
     # The lidar flight's poses serve the camera methods too: the strip re-renders them.
     config, _, trace = flight
     config = config.replace(method=method)
-    gains = paper_gains(method)
+    gains = default_params(method)
     if method == "depth":  # gains as fly() holds them: one per drone
         gains = jax.tree.map(lambda g: np.full(N_DRONES, g, np.float32), gains)
-    img = _read_png(report.save_camera_strip(tmp_path / "strip.png", world, config, gains,
+    img = _read_png(plots.save_camera_strip(tmp_path / "strip.png", world, config, gains,
                                              trace, drone=1, n_frames=6))
     h, w = img.shape[:2]
     assert w > h > 200
@@ -140,8 +144,8 @@ def test_lidar_strip_line_points_to_the_open_side(world, flight, yaw_offset, tmp
     # image -> d_sum has a negative (rightward) heading -> the red line right of centre.
     config, _, _ = flight
     trace = _one_pose_trace(world, 1.5, yaw_offset)
-    img = _read_png(report.save_camera_strip(tmp_path / "lidar.png", world, config,
-                                             Gains(), trace, n_frames=1))
+    img = _read_png(plots.save_camera_strip(tmp_path / "lidar.png", world, config,
+                                             default_params("lidar"), trace, n_frames=1))
     cols = np.nonzero(_red(img))[1]
     assert cols.size > 50  # a vertical line over the frame's height
     # The frame is centred in the figure; 4 % of the figure is ~3 px of the 64 px image.
@@ -154,11 +158,11 @@ def test_lidar_strip_line_points_to_the_open_side(world, flight, yaw_offset, tmp
 
 def test_lidar_line_projection():
     fov = math.radians(75.0)
-    assert report._lidar_line_x(0.0, 64, fov) == pytest.approx(32.0)
+    assert lidar_line_x(0.0, 64, fov) == pytest.approx(32.0)
     f = 32 / math.tan(fov / 2)
-    assert report._lidar_line_x(-0.2, 64, fov) == pytest.approx(32 + f * math.tan(0.2))
-    assert report._lidar_line_x(1.2, 64, fov) == 0.0  # outside the field of view: clipped
-    assert report._lidar_line_x(-2.5, 64, fov) == 64.0  # behind, to the right
+    assert lidar_line_x(-0.2, 64, fov) == pytest.approx(32 + f * math.tan(0.2))
+    assert lidar_line_x(1.2, 64, fov) == 0.0  # outside the field of view: clipped
+    assert lidar_line_x(-2.5, 64, fov) == 64.0  # behind, to the right
 
 
 # ---------------------------------------------------------------- video
@@ -169,7 +173,7 @@ def test_video_has_one_frame_per_alive_tick(world, flight, tmp_path):
     config, _, trace = flight
     config = config.replace(method="contour")
     calls = []
-    path = report.write_video(tmp_path / "v.mp4", world, config, paper_gains("contour"), trace,
+    path = video.write_video(tmp_path / "v.mp4", world, config, default_params("contour"), trace,
                               drone=0, progress=calls.append)
     assert path.exists() and path.stat().st_size > 1000
     n_alive = int(np.asarray(trace.alive[0]).sum())
@@ -178,5 +182,5 @@ def test_video_has_one_frame_per_alive_tick(world, flight, tmp_path):
     h, w = frames.shape[1:3]
     assert h % 2 == 0 and w % 2 == 0 and w > h >= 2 * SMALL.height
     assert _red(frames[n_alive // 2]).sum() > 30  # the estimator's overlay survives H.264
-    tick_dt = _timing(world, config)[3]
+    tick_dt = timing(world, config)[3]
     assert iio.immeta(path)["fps"] == pytest.approx(1.0 / tick_dt)

@@ -8,12 +8,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from jaxheading.sim import tunnel as tn
+from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
+from jaxheading.sim.rollout import FlightConfig, fly, rollout
+from jaxheading.sim.world import check_materials, export_xml, initial_data, make_world
 from mujoco import mjx
 
-from sim import tunnel as tn
-from sim.lidar import LidarSensor, beam_angles, lidar_scan
-from sim.rollout import FlightConfig, fly, paper_gains, rollout
-from sim.world import check_materials, initial_data, make_world
+import jaxheading as jh
 
 _forward = jax.jit(mjx.forward)
 
@@ -121,7 +122,7 @@ def test_parse_tunnel_json_and_errors(tmp_path):
 
 
 def test_export_xml_loads_back_in_mujoco(tmp_path):
-    path = tn.export_xml(tn.PRESETS["mjolkudd"], tmp_path / "mjolkudd.xml")
+    path = export_xml(tn.PRESETS["mjolkudd"], tmp_path / "mjolkudd.xml")
     model = mujoco.MjModel.from_xml_path(str(path))
     original = make_world(tn.PRESETS["mjolkudd"]).model
     assert (model.ngeom, model.nbody, model.nu, model.nmat) == (
@@ -176,7 +177,7 @@ def test_lidar_equals_mj_ray(mjolkudd, pose):
 def test_ray_caster_equals_mj_ray_on_boxes_and_pipes():
     """Random rays in a cluttered random tunnel (boxes, crates and capsule pipes), many of
     them cast from beside the pipes, against MuJoCo's C mj_ray (float64)."""
-    from sim.rays import cast_rays, scene_of
+    from jaxheading.sim.rays import cast_rays, scene_of
 
     world = make_world(tn.random_tunnel(3))
     scene = scene_of(world)
@@ -241,7 +242,7 @@ def test_hover_holds_altitude(straight):
     # vx = 0 and no yaw command: the MAV must hold 1 m within +-5 cm for 10 s.
     config = FlightConfig(method="lidar", duration=10.0, vx=0.0, max_offset=0.0, max_yaw=0.0,
                           trace=True, lidar=LidarSensor(noise=0.0, dropout=0.0))
-    _, trace = _one(straight, config, paper_gains("lidar").replace(theta_geom=1e6))
+    _, trace = _one(straight, config, jh.LidarParams().replace(theta_geom=1e6))
     z = np.asarray(trace.pos[:, 2])
     assert np.abs(z - 1.0).max() < 0.05
     drift = np.linalg.norm(np.asarray(trace.pos[-1, :2] - trace.pos[0, :2]))
@@ -250,10 +251,10 @@ def test_hover_holds_altitude(straight):
 
 def test_lidar_method_flies_mjolkudd_and_the_flipped_sign_crashes(mjolkudd):
     centred = FlightConfig(method="lidar", duration=70.0, max_offset=0.0, max_yaw=0.0)
-    good, _ = _one(mjolkudd, centred, paper_gains("lidar"))
+    good, _ = _one(mjolkudd, centred, jh.LidarParams())
     assert bool(good.success) and not bool(good.crashed)
     assert float(good.progress) > 27.0 and float(good.min_clearance) > 0.5
-    flipped, _ = _one(mjolkudd, centred.replace(yaw_sign=-1.0), paper_gains("lidar"))
+    flipped, _ = _one(mjolkudd, centred.replace(yaw_sign=-1.0), jh.LidarParams())
     assert bool(flipped.crashed) and not bool(flipped.success)
     assert float(flipped.progress) < 10.0
 
@@ -261,7 +262,7 @@ def test_lidar_method_flies_mjolkudd_and_the_flipped_sign_crashes(mjolkudd):
 def test_same_key_same_metrics_and_batch_equals_loop(mjolkudd):
     config = FlightConfig(method="lidar", duration=8.0)
     keys = jax.random.split(jax.random.key(3), 3)
-    gains = paper_gains("lidar")
+    gains = jh.LidarParams()
     run = jax.jit(lambda k: fly(mjolkudd, config, gains, k))
     batch, _ = run(keys)
     again, _ = run(keys)
@@ -280,7 +281,7 @@ def test_same_key_same_metrics_and_batch_equals_loop(mjolkudd):
 def test_straight_tunnel_mean_yaw_rate_near_zero(straight):
     config = FlightConfig(method="lidar", duration=42.0, max_offset=0.0, max_yaw=0.0,
                           trace=True)
-    metrics, trace = _one(straight, config, paper_gains("lidar"))
+    metrics, trace = _one(straight, config, jh.LidarParams())
     rates = np.asarray(trace.yaw_rate)[np.asarray(trace.alive)]
     assert abs(rates.mean()) < 0.01 and bool(metrics.success)
     assert float(metrics.rms_lateral) < 0.1
@@ -293,7 +294,7 @@ def test_gains_vmap_and_no_retrace(mjolkudd):
     @jax.jit
     def run(theta):
         traces.append(1)
-        gains = paper_gains("lidar").replace(theta_geom=theta)
+        gains = jh.LidarParams().replace(theta_geom=theta)
         return fly(mjolkudd, config, gains, jax.random.split(jax.random.key(0), 4))[0]
 
     m = run(jnp.linspace(0.5, 2.0, 4))
@@ -310,11 +311,11 @@ def test_bad_flight_config():
 
 
 def test_chunked_flight_equals_one_shot(mjolkudd):
-    from sim.rollout import fly_chunked
+    from jaxheading.sim.rollout import fly_chunked
 
     config = FlightConfig(method="lidar", duration=3.0, trace=True)
     keys = jax.random.split(jax.random.key(5), 2)
-    gains = paper_gains("lidar")
+    gains = jh.LidarParams()
     whole, whole_trace = jax.jit(lambda k: fly(mjolkudd, config, gains, k))(keys)
     ticks = []
     parts, part_trace = fly_chunked(mjolkudd, config, gains, keys, chunk_s=1.3,
@@ -332,9 +333,10 @@ def test_chunked_flight_equals_one_shot(mjolkudd):
 def test_camera_estimators_follow_a_bend(mjolkudd, s, side):
     # mjolkudd's S bends right before x = 7.5 m and left before x = 22.5 m: a MAV on the
     # centreline facing the local tangent sees the far end on that side of the image.
+    from jaxheading.sim.camera import CameraParams, render
+    from jaxheading.sim.truth import farthest_visible_x
+
     import jaxheading as jh
-    from sim.camera import CameraParams, render
-    from sim.truth import farthest_visible_x
 
     meta = mjolkudd.meta
     i = int(np.argmin(np.abs(meta.s - s)))
@@ -353,7 +355,7 @@ def test_camera_estimators_follow_a_bend(mjolkudd, s, side):
 
 
 def test_potential_field_pushes_away_from_the_near_wall():
-    from sim.rollout import _potential_field
+    from jaxheading.sim.rollout import _potential_field
 
     config = FlightConfig(avoid_walls=True)
     angles = beam_angles(360)

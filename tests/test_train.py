@@ -23,33 +23,36 @@ import textwrap
 
 import jax
 import jax.numpy as jnp
+import jaxheading.train.cmaes
+import jaxheading.train.sweep
 import numpy as np
 import pytest
+from jaxheading.sim.lidar import LidarSensor
+from jaxheading.sim.rollout import FlightConfig, Metrics
+from jaxheading.sim.tunnel import TunnelSpec
+from jaxheading.sim.world import make_world
+from jaxheading.train.batch import BatchRunner
+from jaxheading.train.cmaes import CmaesSettings, run_cmaes
+from jaxheading.train.cost import CostWeights, evaluate, hard_cost, smooth_cost
+from jaxheading.train.grad import GradSettings, grad_config, run_grad, smooth_loss
+from jaxheading.train.space import axes, decode, encode, grid_points
+from jaxheading.train.sweep import SweepSettings, episode_keys, run_sweep, sweep_table
 
-import train.cmaes
-import train.sweep
-from sim.lidar import LidarSensor
-from sim.rollout import FlightConfig, Metrics, paper_gains
-from sim.tunnel import TunnelSpec
-from sim.world import make_world
-from train.batch import BatchRunner
-from train.cmaes import CmaesSettings, run_cmaes
-from train.cost import CostWeights, evaluate, hard_cost, smooth_cost
-from train.grad import GradSettings, grad_config, run_grad, smooth_loss
-from train.space import grid_points, space, to_gains, to_unit
-from train.sweep import SweepSettings, episode_keys, run_sweep, sweep_table
+import jaxheading as jh
+from jaxheading.params import default_params
 
 # A 2 m wide tunnel with one bend: wide enough for the paper's gains, narrow enough that
 # weak turning (theta_geom near its upper bound, a 0.1 rad/s rate limit) from the wider
 # initial spread below hits a wall on some episodes (checked in the CMA-ES test).
 SPEC = dict(length=6.0, width=2.0, s_amplitude=0.5, s_wavelength=12.0)
-BASE = dict(method="lidar", duration=3.0, median_window=1, remat=True)
+BASE = dict(method="lidar", duration=3.0, remat=True)
+PARAMS = jh.LidarParams(median_window=1)  # the raw scan: the tiny tunnel needs no filter
 CONFIG = FlightConfig(**BASE, max_yaw=1.2, max_offset=0.3)
 SMOOTH = FlightConfig(**BASE, lidar=LidarSensor(noise=0.0, dropout=0.0))  # for the FD check
 # 12 cells x 3 episodes = 36 items: a full chunk of 32 and a padded one of 4; cell 10 is
 # split across the two chunks. 32 = the CMA-ES population x episodes: one runner for both.
 SETTINGS = SweepSettings(method="lidar", tunnel="tiny", cells=(3, 4), episodes=3, seed=0,
-                         chunk=32, duration=CONFIG.duration)
+                         chunk=32, duration=CONFIG.duration, estimator={"median_window": 1})
 EPISODES = 32  # every `evaluate` below flies (3 candidates, 32 episodes): one compile
 BAD = (0.97, 0.03)  # unit coords: theta_geom ~3.7 rad, max_yaw_rate ~0.11 rad/s
 CRASH_ONLY = CostWeights(crash=1.0, progress=0.0, lateral=0.0, oscillation=0.0)
@@ -84,8 +87,8 @@ class SharedRunners:
 def runners():
     shared = SharedRunners()
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train.sweep, "BatchRunner", shared)
-        mp.setattr(train.cmaes, "BatchRunner", shared)
+        mp.setattr(jaxheading.train.sweep, "BatchRunner", shared)
+        mp.setattr(jaxheading.train.cmaes, "BatchRunner", shared)
         yield shared
 
 
@@ -97,7 +100,7 @@ def evaluate_jit():
 @pytest.fixture(scope="module")
 def loss_and_grad(world):
     return jax.jit(jax.value_and_grad(
-        lambda u, keys, config: smooth_loss(world, config, "lidar", u, keys)))
+        lambda u, keys, config: smooth_loss(world, config, PARAMS, u, keys)))
 
 
 @pytest.fixture(scope="module")
@@ -122,25 +125,33 @@ def _unit(*points):
 @pytest.mark.parametrize("method", ["lidar", "depth", "contour"])
 def test_unit_coordinates_round_trip_and_clip(method):
     u = jax.random.uniform(jax.random.key(0), (64, 2))
-    np.testing.assert_allclose(to_unit(method, to_gains(method, u)), u, atol=1e-6)
-    (a0, a1) = space(method)
-    out = to_gains(method, _unit((-0.5, 1.5), (2.0, -3.0)))  # outside: clipped to the bounds
-    np.testing.assert_allclose(getattr(out, a0.name), [a0.low, a0.high], rtol=1e-6)
-    np.testing.assert_allclose(getattr(out, a1.name), [a1.high, a1.low], rtol=1e-6)
+    paper = default_params(method)
+    np.testing.assert_allclose(encode(decode(paper, u)), u, atol=1e-6)
+    (a0, a1) = axes(method)
+    out = decode(paper, _unit((-0.5, 1.5), (2.0, -3.0)))  # outside: clipped to the bounds
+    np.testing.assert_allclose(getattr(out, a0.name), [a0.search.low, a0.search.high],
+                               rtol=1e-6)
+    np.testing.assert_allclose(getattr(out, a1.name), [a1.search.high, a1.search.low],
+                               rtol=1e-6)
     # the paper's own settings are inside the search space ...
-    paper = paper_gains(method)
     for axis in (a0, a1):
-        assert axis.low < getattr(paper, axis.name) < axis.high
-    # ... and the gains a search does not vary keep the paper's values
-    other = ({"beta", "theta_geom", "max_yaw_rate"} - {a0.name, a1.name}).pop()
-    assert float(getattr(to_gains(method, _unit((0.2, 0.7))[0]), other)) == pytest.approx(
-        getattr(paper, other))
+        assert axis.search.low < getattr(paper, axis.name) < axis.search.high
+    # ... and the settings a search does not vary keep the base's values, batched alike
+    point = decode(paper, _unit((0.2, 0.7), (0.1, 0.1)))
+    gains = {a0.name, a1.name}
+    for field in dataclasses.fields(paper):
+        if field.name in gains or field.metadata.get("static"):
+            continue
+        for got, want in zip(jax.tree.leaves(getattr(point, field.name)),
+                             jax.tree.leaves(getattr(paper, field.name)), strict=True):
+            np.testing.assert_allclose(got, [want, want], rtol=1e-7, err_msg=field.name)
 
 
 def test_unknown_method_has_no_space():
-    with pytest.raises(ValueError, match="no search space"):
-        space("sonar")
-    assert [a.name for a in space("cnn")] == ["beta", "max_yaw_rate"]
+    with pytest.raises(ValueError, match="unknown method 'sonar'"):
+        axes("sonar")
+    assert [a.name for a in axes("cnn")] == ["beta", "max_yaw_rate"]
+    assert [a.name for a in axes("lidar")] == ["theta_geom", "max_yaw_rate"]
 
 
 def test_grid_points_are_cell_centres_axis_0_slowest():
@@ -180,7 +191,7 @@ def test_a_crash_costs_more_than_a_success():
 
 def test_evaluate_scores_each_candidate_on_common_episodes(world, evaluate_jit):
     keys = episode_keys(3, EPISODES)
-    cost = evaluate_jit(world, CONFIG, to_gains("lidar", _unit((0.4, 0.6), (0.4, 0.6), BAD)),
+    cost = evaluate_jit(world, CONFIG, decode(PARAMS, _unit((0.4, 0.6), (0.4, 0.6), BAD)),
                         keys)
     assert cost.shape == (3,)
     assert np.all(np.isfinite(cost))
@@ -227,13 +238,14 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(world, runners,
 _SHARDED = """
 import json, sys
 import jax
-import train.sweep
-from sim.rollout import FlightConfig
-from sim.tunnel import TunnelSpec
-from sim.world import make_world
-from train.batch import BatchRunner
-from train.space import grid_points, to_gains
-from train.sweep import SweepSettings, episode_keys, run_sweep
+import jaxheading.train.sweep
+from jaxheading.sim.rollout import FlightConfig
+from jaxheading.sim.tunnel import TunnelSpec
+from jaxheading.sim.world import make_world
+from jaxheading.train.batch import BatchRunner
+import jaxheading as jh
+from jaxheading.train.space import decode, grid_points
+from jaxheading.train.sweep import SweepSettings, episode_keys, run_sweep
 
 assert len(jax.devices()) == 8, jax.devices()
 made = []
@@ -241,7 +253,7 @@ class Recorded(BatchRunner):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         made.append(self)
-train.sweep.BatchRunner = Recorded
+jaxheading.train.sweep.BatchRunner = Recorded
 world = make_world(TunnelSpec(**{spec}))
 config = FlightConfig(**{config})
 settings = SweepSettings(**{settings})
@@ -250,7 +262,7 @@ assert run_sweep(world, config, settings, sys.argv[1]) == 2
 # the jitted rollout's own output (before the runner copies it to the host) is spread
 # over all 8 devices, 32 / 8 = 4 episodes on each
 sharding = runner.sharding
-gains = to_gains("lidar", grid_points(4, 8))
+gains = decode(jh.LidarParams(median_window=1), grid_points(4, 8))
 keys = episode_keys(0, 32)
 out = runner._run(jax.device_put(gains, sharding), jax.device_put(keys, sharding))
 for leaf in jax.tree.leaves(out):
@@ -296,17 +308,17 @@ def test_sharded_sweep_matches_one_device(reference_sweep, tmp_path):
 
 def test_cmaes_improves_on_a_bad_start_without_recompiling(world, runners, evaluate_jit):
     keys = episode_keys(7, EPISODES)  # common episodes, none of which CMA-ES flew
-    paper = to_unit("lidar", paper_gains("lidar"))
+    paper = encode(PARAMS)
     start = _unit(BAD)[0]
     # the premise: the bad start crashes often on these episodes, the paper's gains less
-    crash = evaluate_jit(world, CONFIG, to_gains("lidar", jnp.stack([start, paper, start])),
+    crash = evaluate_jit(world, CONFIG, decode(PARAMS, jnp.stack([start, paper, start])),
                          keys, CRASH_ONLY)
     assert float(crash[0]) >= 0.2 and float(crash[0]) > float(crash[1]), crash
 
     requests = runners.requests
     settings = CmaesSettings("lidar", population=8, episodes=4, generations=4, sigma=0.4,
                              seed=0)
-    best, mean, history = run_cmaes(world, CONFIG, settings, to_gains("lidar", start))
+    best, mean, history = run_cmaes(world, CONFIG, settings, decode(PARAMS, start))
     assert runners.requests == requests + 1  # one runner for the whole search ...
     runner = runners.cache[runners.key(world, CONFIG, 32)]
     assert runner.traces == 1  # ... compiled once, not once per generation
@@ -315,7 +327,7 @@ def test_cmaes_improves_on_a_bad_start_without_recompiling(world, runners, evalu
     assert best.shape == mean.shape == (2,)
     assert np.all((0 <= best) & (best <= 1)) and np.all((0 <= mean) & (mean <= 1))
 
-    cost = evaluate_jit(world, CONFIG, to_gains("lidar", jnp.stack([start, best, mean])), keys)
+    cost = evaluate_jit(world, CONFIG, decode(PARAMS, jnp.stack([start, best, mean])), keys)
     assert float(cost[1]) < float(cost[0]), (cost, best)
     assert float(cost[2]) < float(cost[0]), (cost, mean)
 
@@ -368,7 +380,7 @@ def test_gradient_is_finite_from_starts_that_crash(world, loss_and_grad, evaluat
              (CONFIG.replace(yaw_sign=-1.0), (0.3, 0.9))]  # steering at the walls: both do
     for config, point in cases:
         u = _unit(point)[0]
-        crashed = evaluate_jit(world, config, to_gains("lidar", jnp.stack([u] * 3)),
+        crashed = evaluate_jit(world, config, decode(PARAMS, jnp.stack([u] * 3)),
                                jnp.concatenate([keys] * (EPISODES // 2)), CRASH_ONLY)
         assert float(crashed[0]) > 0, point  # the premise: these episodes crash
         loss, grad = loss_and_grad(u, keys, config)
@@ -381,7 +393,7 @@ def test_gradient_is_finite_in_a_cluttered_tunnel():
     clutter = make_world(TunnelSpec(**SPEC, clutter=4))
     assert len(clutter.meta.capsule_radius) == 2 and len(clutter.meta.box_half) == 2
     value_and_grad = jax.jit(jax.value_and_grad(
-        lambda u, keys, config: smooth_loss(clutter, config, "lidar", u, keys)))
+        lambda u, keys, config: smooth_loss(clutter, config, PARAMS, u, keys)))
     config = CONFIG.replace(start_spread=1.5)  # starts at 1-2.5 m; the clutter (4-6 m) is
     # in the lidar's view all along
     for point in ((0.3, 0.9), (0.3, 0.5), BAD):
@@ -399,13 +411,13 @@ def test_gradient_descent_improves_on_a_bad_start(world, loss_and_grad):
         return float(np.mean([loss_and_grad(jnp.asarray(u), k, path)[0] for k in fixed]))
 
     start = _unit(BAD)[0]
-    final, history = run_grad(world, CONFIG, settings, to_gains("lidar", start))
+    final, history = run_grad(world, CONFIG, settings, decode(PARAMS, start))
     assert len(history) == settings.steps
     assert all(math.isfinite(h["loss"]) and math.isfinite(h["grad_norm"]) for h in history)
     assert np.all((0 <= final) & (final <= 1))
     assert loss(final) < loss(start), (final, [h["loss"] for h in history])
     # each step records the hard cost of the point it flew; best_iterate returns that point
-    from train.grad import best_iterate
+    from jaxheading.train.grad import best_iterate
 
     best = min(history, key=lambda h: h["hard_cost"])
     np.testing.assert_array_equal(best_iterate(history), np.float32(best["u"]))
@@ -417,8 +429,8 @@ def test_gradient_descent_improves_on_a_bad_start(world, loss_and_grad):
 def test_camera_methods_have_a_finite_surrogate_gradient(method):
     # The real camera estimators are discrete; the soft dark-centroid surrogate carries
     # the gradient (FlightConfig.surrogate, switched on by grad_config for camera methods).
-    from sim.camera import CameraParams
-    from train.grad import GradSettings, grad_config, smooth_loss
+    from jaxheading.sim.camera import CameraParams
+    from jaxheading.train.grad import GradSettings, grad_config, smooth_loss
 
     world = make_world(TunnelSpec(length=8.0, s_amplitude=0.5, s_wavelength=16.0))
     config = FlightConfig(method=method, camera=CameraParams(width=24, height=18))

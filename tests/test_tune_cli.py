@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from jaxheading import cli
+from jaxheading.app import cli
 from jaxheading.runtime import read_bundle
 
 TINY = {"length": 6.0, "s_amplitude": 0.3, "s_wavelength": 12.0}
@@ -67,7 +67,7 @@ def test_sweep_report_and_resume(tunnel, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["tune", "--budget", "0"], "budget must be"),
-    (["tune", "--method", "sonar"], "unknown method"),
+    (["tune", "--method", "sonar"], "unknown method 'sonar'"),
     (["tune", "--population", "2"], "population"),
     (["sweep", "--cells", "3by3"], "cells must look like"),
     (["tune", "--tunnel", "nowhere"], "unknown tunnel"),

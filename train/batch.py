@@ -1,6 +1,7 @@
 """Run many episodes at once, sharded over every visible JAX device.
 
-A batch is a flat list of (gains, key) work items. It is padded to a multiple of the
+A batch is a flat list of (params, key) work items: the method's params pytree with a
+leading axis, one candidate per episode. It is padded to a multiple of the
 device count, placed with a `NamedSharding` over a 1-D mesh of all devices, and flown by
 one jitted, vmapped rollout, so the same code runs on one CPU, on 8 forced host devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=8`) and on several GPUs.
@@ -12,8 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-from sim.rollout import FlightConfig, Gains, Metrics, rollout
+from jaxheading.sim.rollout import FlightConfig, Metrics, rollout
 
 __all__ = ["BatchRunner"]
 
@@ -21,7 +21,7 @@ __all__ = ["BatchRunner"]
 class BatchRunner:
     """Flies fixed-size batches of episodes; compiles once per (world, config, size).
 
-    `runner(gains, keys)` takes gains leaves of shape (N,) and keys (N,), N <= size, and
+    `runner(params, keys)` takes params leaves of shape (N,) and keys (N,), N <= size, and
     returns host-side Metrics of shape (N,).
     """
 
@@ -33,13 +33,13 @@ class BatchRunner:
         self.sharding = NamedSharding(mesh, PartitionSpec("episodes"))
         self.traces = 0  # compilations, for the no-recompile test
 
-        def run(gains, keys):
+        def run(params, keys):
             self.traces += 1
-            return jax.vmap(lambda g, k: rollout(world, config, g, k)[0])(gains, keys)
+            return jax.vmap(lambda p, k: rollout(world, config, p, k)[0])(params, keys)
 
         self._run = jax.jit(run, out_shardings=self.sharding)
 
-    def __call__(self, gains: Gains, keys) -> Metrics:
+    def __call__(self, params, keys) -> Metrics:
         n = keys.shape[0]
         if n > self.size:
             raise ValueError(f"batch of {n} episodes exceeds the runner's {self.size}")
@@ -51,5 +51,5 @@ class BatchRunner:
                 x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
             return jax.device_put(x, self.sharding)
 
-        out = self._run(jax.tree.map(padded, gains), padded(keys))
+        out = self._run(jax.tree.map(padded, params), padded(keys))
         return jax.tree.map(lambda a: np.asarray(a)[:n], out)

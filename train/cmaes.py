@@ -16,11 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from evosax.algorithms import CMA_ES
-
-from sim.rollout import FlightConfig
-from train.batch import BatchRunner
-from train.cost import DEFAULT_WEIGHTS, hard_cost
-from train.space import to_gains, to_unit
+from jaxheading.sim.rollout import FlightConfig
+from jaxheading.train import space
+from jaxheading.train.batch import BatchRunner
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
 
 __all__ = ["CmaesSettings", "run_cmaes"]
 
@@ -41,9 +40,11 @@ class CmaesSettings:
         return self.population * self.episodes * self.generations
 
 
-def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start_gains,
+def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start,
               weights=DEFAULT_WEIGHTS, progress=None, devices=None):
-    """Minimise the mean hard cost; returns (best point, final mean, history), unit coords.
+    """Minimise the mean hard cost from the params `start` (its gains are the first mean;
+    its other settings are flown throughout); returns (best point, final mean, history),
+    in unit coordinates of `train.space`.
 
     The best point is the lowest-cost candidate seen (optimistic: its episodes may have
     been kind), the mean is where the distribution ended; re-evaluate both on common
@@ -53,11 +54,12 @@ def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start_gains,
     std in gains, and the best point so far.
     """
     pop, reps = settings.population, settings.episodes
-    es = CMA_ES(population_size=pop, solution=jnp.zeros(2))
+    n_gains = len(space.axes(start.method))
+    es = CMA_ES(population_size=pop, solution=jnp.zeros(n_gains))
     params = es.default_params.replace(std_init=jnp.float32(settings.sigma))
     key = jax.random.key(settings.seed)
     k_init, k_run = jax.random.split(key)
-    mean0 = jnp.clip(to_unit(settings.method, start_gains), 0.0, 1.0)
+    mean0 = jnp.clip(space.encode(start), 0.0, 1.0)
     state = es.init(k_init, mean0, params)
     runner = BatchRunner(world, config, pop * reps, devices)
     history = []
@@ -67,21 +69,21 @@ def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start_gains,
         inside = jnp.clip(u, 0.0, 1.0)
         penalty = _PENALTY * ((u - inside) ** 2).sum(-1)
         keys = jax.random.split(k_eval, reps)
-        gains = to_gains(settings.method, jnp.repeat(inside, reps, axis=0))
-        metrics = runner(gains, jnp.tile(keys, pop))
+        candidates = space.decode(start, jnp.repeat(inside, reps, axis=0))
+        metrics = runner(candidates, jnp.tile(keys, pop))
         cost = np.asarray(hard_cost(metrics, weights)).reshape(pop, reps).mean(-1)
         fitness = jnp.asarray(cost) + penalty
         state, _ = es.tell(k_tell, u, fitness, state, params)
-        mean_gains = to_gains(settings.method, state.mean)
         best = int(np.argmin(np.asarray(fitness)))
+        mean_gains = space.gains_of(space.decode(start, state.mean))
+        best_gains = space.gains_of(space.decode(start, inside[best]))
         history.append({
             "generation": gen, "rollouts": (gen + 1) * pop * reps,
             "best": float(fitness[best]), "mean": float(np.mean(fitness)),
             "worst": float(np.max(fitness)), "std": float(state.std),
             "success_rate": float(np.asarray(metrics.success).mean()),
-            **{f"mean_{k}": float(v) for k, v in vars(mean_gains).items()},
-            **{f"best_{k}": float(v) for k, v in vars(to_gains(settings.method,
-                                                               inside[best])).items()},
+            **{f"mean_{k}": v for k, v in mean_gains.items()},
+            **{f"best_{k}": v for k, v in best_gains.items()},
             "best_so_far": float(state.best_fitness),
         })
         if progress:

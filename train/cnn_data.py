@@ -26,14 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+from jaxheading.sim.camera import CameraParams, render_scene
+from jaxheading.sim.truth import farthest_visible_x_in, random_pose_in, stack_tunnels
+from jaxheading.sim.tunnel import random_tunnel
+from jaxheading.sim.world import make_world
 
 import jaxheading as jh
 from jaxheading.cnn import INPUT_SIZE, preprocess
 from jaxheading.runtime.resize import area_weights
-from sim.camera import CameraParams, render_scene
-from sim.truth import farthest_visible_x_in, random_pose_in, stack_tunnels
-from sim.tunnel import random_tunnel
-from sim.world import make_world
+from jaxheading.runtime.schema import PAPER
 
 __all__ = ["DataSettings", "TunnelSet", "tunnel_set", "sample", "sample_batch", "generate",
            "save_shards", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
@@ -46,8 +47,8 @@ FIELDS = ("x", "label", "truth", "truth_ok")
 class DataSettings:
     """How frames are made. The render is what the camera delivers before resizing."""
 
-    width: int = 640  # the PS Eye's native 640x480
-    height: int = 480
+    width: int = PAPER.image_width  # the PS Eye's native 640x480
+    height: int = PAPER.image_height
     max_yaw: float = 0.5  # rad off the tangent
     margin: float = 0.6  # m kept from the walls
     label_size: int = LABEL_SIZE

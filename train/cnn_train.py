@@ -32,10 +32,10 @@ import numpy as np
 import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
-from train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
 __all__ = ["TrainSettings", "mape", "make_optimizer", "make_step", "replicate", "evaluate", "train",
            "CPU_DEFAULTS"]
@@ -257,7 +257,7 @@ def _restore(manager, params, opt_state, key):
 
 def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_dir=None):
     """(train pool or None, validation set, held-out set, training TunnelSet)."""
-    from train.cnn_data import label_folder, load_shards, save_shards
+    from jaxheading.train.cnn_data import label_folder, load_shards, save_shards
 
     key = jax.random.key(settings.seed)
     train_tunnels = tunnel_set(settings.train_seeds)

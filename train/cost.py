@@ -17,9 +17,9 @@ differences between candidates are differences of gains, not of luck.
 from __future__ import annotations
 
 import jax
+from jaxheading.sim.rollout import FlightConfig, Metrics, rollout, timing
 
-from jaxheading._pytree import pytree_dataclass
-from sim.rollout import FlightConfig, Gains, Metrics, _timing, rollout
+from jaxheading.pytree import pytree_dataclass
 
 __all__ = ["CostWeights", "DEFAULT_WEIGHTS", "hard_cost", "smooth_cost", "evaluate",
            "population_metrics"]
@@ -48,20 +48,20 @@ def smooth_cost(m: Metrics, horizon: float, tick_dt: float, w: CostWeights = DEF
             + w.lateral * m.smooth_lateral + w.oscillation * m.smooth_oscillation / tick_dt)
 
 
-def population_metrics(world, config: FlightConfig, gains: Gains, keys) -> Metrics:
-    """Metrics of shape (P, R): P candidates (leading axis of the gains) x R episodes.
+def population_metrics(world, config: FlightConfig, params, keys) -> Metrics:
+    """Metrics of shape (P, R): P candidates (leading axis of the params) x R episodes.
 
     The same R keys for every candidate: common random numbers.
     """
     per_episode = jax.vmap(lambda g, k: rollout(world, config, g, k)[0], in_axes=(None, 0))
-    return jax.vmap(per_episode, in_axes=(0, None))(gains, keys)
+    return jax.vmap(per_episode, in_axes=(0, None))(params, keys)
 
 
-def evaluate(world, config: FlightConfig, gains: Gains, keys, w: CostWeights = DEFAULT_WEIGHTS,
+def evaluate(world, config: FlightConfig, params, keys, w: CostWeights = DEFAULT_WEIGHTS,
              smooth: bool = False):
     """Mean cost per candidate, shape (P,), over the R episodes of `keys`."""
-    m = population_metrics(world, config, gains, keys)
+    m = population_metrics(world, config, params, keys)
     if smooth:
-        tick_dt = _timing(world, config)[3]
+        tick_dt = timing(world, config)[3]
         return smooth_cost(m, config.duration, tick_dt, w).mean(-1)
     return hard_cost(m, w).mean(-1)

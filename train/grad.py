@@ -24,10 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-
-from sim.rollout import FlightConfig, _timing, rollout
-from train.cost import DEFAULT_WEIGHTS, hard_cost, smooth_cost
-from train.space import to_gains, to_unit
+from jaxheading.sim.rollout import FlightConfig, rollout, timing
+from jaxheading.train import space
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, smooth_cost
 
 __all__ = ["GradSettings", "run_grad", "grad_config", "smooth_loss", "best_iterate"]
 
@@ -55,15 +54,16 @@ def grad_config(config: FlightConfig, settings: GradSettings, tunnel_length: flo
                           surrogate=config.method != "lidar", start_spread=spread)
 
 
-def smooth_loss(world, config: FlightConfig, method: str, u, keys, weights=DEFAULT_WEIGHTS,
+def smooth_loss(world, config: FlightConfig, base, u, keys, weights=DEFAULT_WEIGHTS,
                 with_hard: bool = False):
-    """Mean smooth cost of gains `u` (unit coords, (2,)) over the episodes `keys`; with
-    `with_hard`, (that, the mean hard cost of the same flights) for `has_aux`."""
-    gains = to_gains(method, u)
-    tick_dt = _timing(world, config)[3]
+    """Mean smooth cost of the params `base` with gains at `u` (unit coords, (n,)) over the
+    episodes `keys`; with `with_hard`, (that, the mean hard cost of the same flights) for
+    `has_aux`."""
+    params = space.decode(base, u)
+    tick_dt = timing(world, config)[3]
 
     def one(key):
-        m, _ = rollout(world, config, gains, key)
+        m, _ = rollout(world, config, params, key)
         return smooth_cost(m, config.duration, tick_dt, weights), hard_cost(m, weights)
 
     smooth, hard = jax.vmap(one)(keys)
@@ -72,16 +72,17 @@ def smooth_loss(world, config: FlightConfig, method: str, u, keys, weights=DEFAU
     return smooth.mean()
 
 
-def run_grad(world, config: FlightConfig, settings: GradSettings, start_gains,
+def run_grad(world, config: FlightConfig, settings: GradSettings, start,
              weights=DEFAULT_WEIGHTS, progress=None):
-    """Adam on the smooth cost from `start_gains`; returns (final unit point, history)."""
+    """Adam on the smooth cost from the params `start` (its gains are the first point, its
+    other settings are flown throughout); returns (final unit point, history)."""
     config = grad_config(config, settings, float(world.meta.length))
     value_and_grad = jax.jit(jax.value_and_grad(
-        lambda u, keys: smooth_loss(world, config, settings.method, u, keys, weights, True),
+        lambda u, keys: smooth_loss(world, config, start, u, keys, weights, True),
         has_aux=True))
     optimiser = optax.chain(optax.clip_by_global_norm(settings.clip),
                             optax.adam(settings.learning_rate))
-    u = jnp.clip(to_unit(settings.method, start_gains), 0.0, 1.0)
+    u = jnp.clip(space.encode(start), 0.0, 1.0)
     opt_state = optimiser.init(u)
     key = jax.random.key(settings.seed)
     history = []
@@ -94,11 +95,10 @@ def run_grad(world, config: FlightConfig, settings: GradSettings, start_gains,
             raise FloatingPointError(f"non-finite gradient at step {step}: {grad}")
         updates, opt_state = optimiser.update(grad, opt_state, u)
         u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)
-        gains = to_gains(settings.method, u)
         history.append({"step": step, "rollouts": (step + 1) * settings.episodes,
                         "loss": float(loss), "hard_cost": float(hard), "u": point.tolist(),
                         "grad_norm": float(jnp.linalg.norm(grad)),
-                        **{k: float(v) for k, v in vars(gains).items()}})
+                        **space.gains_of(space.decode(start, u))})
         if progress:
             progress(history[-1])
     return np.asarray(u), history

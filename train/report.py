@@ -58,36 +58,23 @@ def write_csv(path, rows: list[dict]) -> Path:
     return path
 
 
-def _flown_settings(method: str) -> dict:
-    """The estimator settings the closed loop flew with besides the gains (its defaults:
-    `FlightConfig()` and its lidar), so the bundle runs the estimator that was tuned."""
-    from sim.rollout import FlightConfig
+def write_bundle(out, params, metrics: dict, prov: dict, model=None) -> Path:
+    """`OUT/bundle/`: the runtime bundle of the flown `params`; returns its manifest.
 
-    config = FlightConfig()
-    if method == "lidar":
-        return {"median_window": config.median_window, "range_min": config.lidar.range_min,
-                "range_max": config.lidar.range_max}
-    if method == "contour":
-        return {"mode": config.contour_mode}
-    return {}
-
-
-def write_bundle(out, method: str, gains, metrics: dict, prov: dict, model=None) -> Path:
-    """`OUT/bundle/`: the runtime bundle of `gains` for `method`; returns its manifest.
-
-    The estimator settings are the method's (via `jaxheading.export`), the gains and the
-    metrics go into the provenance beside `prov` (tunnel, seed, versions, devices).
-    Method cnn carries its network, `model`.
+    The bundle holds exactly the settings that were flown (`jaxheading.export`); the gains
+    and the metrics go into the provenance beside `prov` (tunnel, seed, versions, devices).
+    A learned method carries its network, `model`.
     """
+    from jaxheading.train.space import gains_of
+
     from jaxheading import __version__
     from jaxheading.export import export_bundle
 
-    gains_dict = {k: float(v) for k, v in vars(gains).items()}
     provenance = {**prov, "created": prov.get("date") or datetime.datetime.now(
                       datetime.timezone.utc).isoformat(timespec="seconds"),
-                  "jaxheading_version": __version__, "gains": gains_dict, "metrics": metrics}
-    path = export_bundle(Path(out) / "bundle", method, gains=gains, model=model,
-                         provenance=provenance, **_flown_settings(method))
+                  "jaxheading_version": __version__, "gains": gains_of(params),
+                  "metrics": metrics}
+    path = export_bundle(Path(out) / "bundle", params, model=model, provenance=provenance)
     return path / "manifest.json"
 
 

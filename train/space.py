@@ -1,69 +1,54 @@
-"""The search space: each method's two gains, mapped to and from the unit square.
+"""The search space: each method's gains, mapped to and from the unit cube.
 
-Every search (grid, CMA-ES, gradient) works in u in [0, 1]^2, log-scaled between bounds:
+Every search (grid, CMA-ES, gradient) works in u in [0, 1]^n, one axis per gain of the
+method, in the schema's order and with its declared transform (`Setting.search`: log-scaled
+between bounds). For the paper's methods that is
 
-    lidar           theta_geom in [0.3, 4.0] rad,  max_yaw_rate in [0.1, 1.5] rad/s
-    depth, contour, cnn  beta  in [0.3, 8.0],      max_yaw_rate in [0.1, 1.5] rad/s
+    lidar                 theta_geom in [0.3, 4.0] rad,  max_yaw_rate in [0.1, 1.5] rad/s
+    depth, contour, cnn   beta in [0.3, 8.0],            max_yaw_rate in [0.1, 1.5] rad/s
 
 theta_geom (method d) and beta (methods a-c) are the paper's divisors; the yaw-rate limit
 is its other knob (psi_dot_min/max, section 4.1). The paper's own settings sit inside.
+A point decodes onto a base params pytree: the other settings are the base's.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sim.rollout import Gains, paper_gains
+from jaxheading import methods
+from jaxheading.runtime.schema import Setting
 
-__all__ = ["Axis", "space", "to_gains", "to_unit", "grid_points"]
-
-
-@dataclasses.dataclass(frozen=True)
-class Axis:
-    name: str
-    low: float
-    high: float
-
-    def decode(self, u):
-        return jnp.exp(math.log(self.low) + u * (math.log(self.high) - math.log(self.low)))
-
-    def encode(self, value):
-        return (jnp.log(value) - math.log(self.low)) / (math.log(self.high) - math.log(self.low))
+__all__ = ["axes", "decode", "encode", "gains_of", "grid_points"]
 
 
-_RATE = Axis("max_yaw_rate", 0.1, 1.5)
-_SPACES = {
-    "lidar": (Axis("theta_geom", 0.3, 4.0), _RATE),
-    "depth": (Axis("beta", 0.3, 8.0), _RATE),
-    "contour": (Axis("beta", 0.3, 8.0), _RATE),
-    "cnn": (Axis("beta", 0.3, 8.0), _RATE),
-}
+def axes(method: str) -> tuple[Setting, ...]:
+    """The gains of `method`, in search order (ValueError for an unknown method)."""
+    return methods.get(method).spec.gains
 
 
-def space(method: str) -> tuple[Axis, Axis]:
-    if method not in _SPACES:
-        raise ValueError(f"no search space for method {method!r}; choose from {sorted(_SPACES)}")
-    return _SPACES[method]
-
-
-def to_gains(method: str, u) -> Gains:
-    """Gains for unit coordinates u of shape (..., 2); other fields keep the paper's values."""
+def decode(base, u):
+    """`base` (a params pytree) with its gains set from unit coordinates u of shape (..., n)."""
     u = jnp.clip(jnp.asarray(u, jnp.float32), 0.0, 1.0)
-    base = paper_gains(method)
-    values = {axis.name: axis.decode(u[..., i]) for i, axis in enumerate(space(method))}
+    gains = axes(base.method)
     shape = u.shape[:-1]
-    fill = {k: jnp.full(shape, v, jnp.float32) for k, v in vars(base).items()}
-    return Gains(**{**fill, **values})
+    values = {a.name: a.search.decode(u[..., i], jnp) for i, a in enumerate(gains)}
+    if shape:  # a batch: every other traced setting repeated to the same leading shape
+        base = jax.tree.map(lambda v: jnp.full(shape, v, jnp.float32), base)
+    return base.replace(**values)
 
 
-def to_unit(method: str, gains: Gains):
-    """Unit coordinates (..., 2) of `gains`."""
-    return jnp.stack([axis.encode(jnp.asarray(getattr(gains, axis.name), jnp.float32))
-                      for axis in space(method)], -1)
+def encode(params):
+    """Unit coordinates (..., n) of the gains of `params`."""
+    return jnp.stack([a.search.encode(jnp.asarray(getattr(params, a.name), jnp.float32), jnp)
+                      for a in axes(params.method)], -1)
+
+
+def gains_of(params) -> dict:
+    """{gain name: float} of (unbatched) params, for tables and logs."""
+    return {a.name: float(getattr(params, a.name)) for a in axes(params.method)}
 
 
 def grid_points(n0: int, n1: int) -> np.ndarray:

@@ -24,11 +24,13 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jaxheading.sim.rollout import FlightConfig, Metrics
+from jaxheading.train import space
+from jaxheading.train.batch import BatchRunner
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
+from jaxheading.train.space import grid_points
 
-from sim.rollout import FlightConfig, Metrics
-from train.batch import BatchRunner
-from train.cost import DEFAULT_WEIGHTS, hard_cost
-from train.space import grid_points, space, to_gains
+from jaxheading.params import params_from_settings
 
 __all__ = ["SweepSettings", "run_sweep", "sweep_table", "episode_keys", "chunk_slices",
            "chunk_owner", "owned_items", "missing_chunks", "gather_from_processes"]
@@ -49,6 +51,11 @@ class SweepSettings:
     chunk: int = 64  # episodes per batch: fits memory, one compile
     duration: float = 0.0  # s; 0 = long enough for the tunnel
     weights: str | None = None  # method cnn: the network flown (a resume must match)
+    estimator: dict = dataclasses.field(default_factory=dict)  # settings off the defaults
+
+    def base_params(self):
+        """The params every cell flies, its gains aside: the defaults with `estimator`."""
+        return params_from_settings(self.method, self.estimator)
 
 
 def episode_keys(seed: int, episodes: int):
@@ -150,7 +157,8 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
     cell, episode = _work_items(settings)
     u = grid_points(*settings.cells)
     keys = episode_keys(settings.seed, settings.episodes)
-    axes = space(settings.method)
+    base = settings.base_params()
+    axes = space.axes(settings.method)
     devices = devices or jax.local_devices()
     runner = None
     flown = 0
@@ -165,13 +173,13 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
         if max_chunks is not None and flown >= max_chunks:
             break
         runner = runner or BatchRunner(world, config, settings.chunk, devices)
-        gains = to_gains(settings.method, u[cell[items]])
-        metrics = runner(gains, keys[episode[items]])
+        candidates = space.decode(base, u[cell[items]])
+        metrics = runner(candidates, keys[episode[items]])
         cost = np.asarray(hard_cost(metrics, weights))
         rows = []
         for j, (ci, ei) in enumerate(zip(cell[items], episode[items], strict=True)):
             row = {"cell": int(ci), "episode": int(ei)}
-            row.update({a.name: float(getattr(gains, a.name)[j]) for a in axes})
+            row.update({a.name: float(getattr(candidates, a.name)[j]) for a in axes})
             row.update({f: float(getattr(metrics, f)[j]) for f in METRIC_FIELDS})
             row["cost"] = float(cost[j])
             rows.append(row)
@@ -212,7 +220,7 @@ def sweep_table(out, settings: SweepSettings) -> list[dict]:
     for path in sorted((Path(out) / "chunks").glob("chunk_*.csv")):
         with path.open() as handle:
             rows.extend(csv.DictReader(handle))
-    axes = [a.name for a in space(settings.method)]
+    axes = [a.name for a in space.axes(settings.method)]
     by_cell: dict[int, list[dict]] = {}
     for row in rows:
         by_cell.setdefault(int(row["cell"]), []).append(row)

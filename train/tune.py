@@ -11,28 +11,28 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jaxheading.sim.rollout import FlightConfig, tunnel_duration
+from jaxheading.sim.tunnel import parse_tunnel
+from jaxheading.sim.world import make_world
+from jaxheading.train import report, space
+from jaxheading.train.batch import BatchRunner
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
 
-from sim.rollout import FlightConfig, paper_gains, tunnel_duration
-from sim.tunnel import parse_tunnel
-from sim.world import make_world
-from train import report
-from train.batch import BatchRunner
-from train.cost import DEFAULT_WEIGHTS, hard_cost
-from train.space import space, to_gains
+from jaxheading import methods
+from jaxheading.params import params_from_settings, settings_of
 
 __all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "check_settings", "run_tune", "run_sweep_report"]
 
 TUNE_DEFAULTS = {
     "tunnel": "mjolkudd", "method": "lidar", "search": "cmaes", "budget": 192, "seed": 0,
     "out": "reports/tune", "population": 8, "episodes": 4, "eval_episodes": 16,
-    "duration": 0.0, "horizon": 12.0, "learning_rate": 0.08, "weights": None,
+    "duration": 0.0, "horizon": 12.0, "learning_rate": 0.08, "weights": None, "estimator": {},
 }
 SWEEP_DEFAULTS = {
     "tunnel": "mjolkudd", "method": "lidar", "cells": "8x8", "episodes": 8, "seed": 0,
     "out": "reports/sweep", "chunk": 64, "duration": 0.0, "eval_episodes": 32,
-    "weights": None,
+    "weights": None, "estimator": {},
 }
-METHODS = ("lidar", "depth", "contour", "cnn")
 
 
 def check_settings(settings: dict, defaults: dict) -> dict:
@@ -41,10 +41,10 @@ def check_settings(settings: dict, defaults: dict) -> dict:
     if unknown:
         raise ValueError(f"unknown settings {unknown}; known: {sorted(defaults)}")
     s = {**defaults, **{k: v for k, v in settings.items() if v is not None}}
-    if s["method"] not in METHODS:
-        raise ValueError(f"unknown method {s['method']!r}; choose from {METHODS}")
+    spec = methods.get(s["method"]).spec  # ValueError naming the methods
     parse_tunnel(s["tunnel"])  # raises with its own message
-    if (s["method"] == "cnn") != bool(s.get("weights")):
+    s["estimator"] = _fixed_settings(spec, s["estimator"])
+    if bool(spec.weights) != bool(s.get("weights")):
         raise ValueError("method cnn needs --weights (a bundle, a train-cnn folder or a .npz)"
                          if s["method"] == "cnn" else "--weights applies to method cnn only")
     for key in ("budget", "population", "episodes", "eval_episodes", "chunk"):
@@ -62,6 +62,21 @@ def check_settings(settings: dict, defaults: dict) -> dict:
         if key in s and not s[key] > 0:
             raise ValueError(f"{key} must be > 0, got {s[key]!r}")
     return s
+
+
+def _fixed_settings(spec, estimator) -> dict:
+    """The estimator settings a tuning run holds fixed (its gains are searched), checked."""
+    if not isinstance(estimator, dict):
+        raise ValueError(f"estimator must be an object of settings, got {estimator!r}")
+    gains = {g.name for g in spec.gains}
+    searched = sorted(gains & set(estimator))
+    if searched:
+        raise ValueError(f"{searched[0]} is searched by the tuner; it cannot be fixed")
+    unknown = sorted(set(estimator) - {x.name for x in spec.settings})
+    if unknown:
+        raise ValueError(f"method {spec.name} has no setting {unknown[0]!r}")
+    params_from_settings(spec.name, estimator)  # ValueError naming a bad value
+    return dict(estimator)
 
 
 def _cells(text) -> tuple[int, int]:
@@ -87,25 +102,23 @@ def _world_and_config(s: dict):
 
 
 def _summary(metrics, weights=DEFAULT_WEIGHTS) -> dict:
-    from sim.report import aggregate
+    from jaxheading.sim.metrics import aggregate
 
     out = aggregate(metrics)
     out["cost"] = float(np.mean(np.asarray(hard_cost(metrics, weights))))
     return out
 
 
-def _evaluate(runner: BatchRunner, method: str, gains, keys) -> dict:
+def _evaluate(runner: BatchRunner, params, keys) -> dict:
     n = keys.shape[0]
-    batch = jax.tree.map(lambda v: np.full((n,), float(v), np.float32), gains)
+    batch = jax.tree.map(lambda v: np.full((n,), float(v), np.float32), params)
     return _summary(runner(batch, keys))
 
 
 def run_tune(s: dict, say=print) -> dict:
     """CMA-ES or Adam from the paper's gains; before/after on common evaluation episodes."""
+    from jaxheading.train.sweep import episode_keys
     from tqdm import tqdm
-
-    from sim.report import aggregate  # noqa: F401 (fail early if plotting deps are missing)
-    from train.sweep import episode_keys
 
     out = Path(s["out"])
     spec, world, config = _world_and_config(s)
@@ -116,11 +129,11 @@ def run_tune(s: dict, say=print) -> dict:
     start = time.perf_counter()
     eval_keys = episode_keys(s["seed"] + 1, s["eval_episodes"])  # never searched on
     evaluator = BatchRunner(world, config, s["eval_episodes"])
-    paper = paper_gains(method)
-    before = _evaluate(evaluator, method, paper, eval_keys)
+    paper = params_from_settings(method, s["estimator"])  # the paper's gains
+    before = _evaluate(evaluator, paper, eval_keys)
     say(f"paper gains: cost {before['cost']:.3f}, success {before['success_rate']:.0%}")
     if s["search"] == "cmaes":
-        from train.cmaes import CmaesSettings, run_cmaes
+        from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 
         generations = max(1, s["budget"] // (s["population"] * s["episodes"]))
         cs = CmaesSettings(method=method, population=s["population"], episodes=s["episodes"],
@@ -135,7 +148,7 @@ def run_tune(s: dict, say=print) -> dict:
         candidates = {"best": best_u, "mean": mean_u}
         rollouts = cs.rollouts
     else:
-        from train.grad import GradSettings, best_iterate, run_grad
+        from jaxheading.train.grad import GradSettings, best_iterate, run_grad
 
         gs = GradSettings(method=method, steps=max(1, s["budget"] // s["episodes"]),
                           episodes=s["episodes"], horizon=s["horizon"],
@@ -148,20 +161,20 @@ def run_tune(s: dict, say=print) -> dict:
             final_u, history = run_grad(world, config, gs, paper, progress=log)
         candidates = {"final": final_u, "best": best_iterate(history)}
         rollouts = gs.rollouts
-    scored = {name: _evaluate(evaluator, method, to_gains(method, u), eval_keys)
+    scored = {name: _evaluate(evaluator, space.decode(paper, u), eval_keys)
               for name, u in candidates.items()}
     chosen = min(scored, key=lambda n: scored[n]["cost"])
-    tuned = to_gains(method, candidates[chosen])
+    tuned = space.decode(paper, candidates[chosen])
     after = scored[chosen]
     if after["cost"] > before["cost"]:  # never export something worse than the paper
         chosen, tuned, after = "paper", paper, before
     elapsed = time.perf_counter() - start
     table = report.before_after_table(before, after)
-    tuned_dict = {k: float(v) for k, v in vars(tuned).items()}
+    tuned_dict = space.gains_of(tuned)
     summary = {"command": "tune", "search": s["search"], "method": method,
                "search_rollouts": rollouts, "eval_episodes": s["eval_episodes"],
-               "paper_gains": {k: float(v) for k, v in vars(paper).items()},
-               "tuned_gains": tuned_dict, "chosen": chosen, "before": before,
+               "paper_gains": space.gains_of(paper), "tuned_gains": tuned_dict,
+               "flown": settings_of(tuned), "chosen": chosen, "before": before,
                "after": after, "candidates": scored, "seconds": elapsed,
                "provenance": prov}
     report.write_json(out / "summary.json", summary)
@@ -171,9 +184,9 @@ def run_tune(s: dict, say=print) -> dict:
              ("" if key == "best" else ": smooth loss"))
     report.plot_convergence(out, history, key, title,
                             reference=before["cost"] if key == "best" else None)
-    report.write_bundle(out, method, tuned, after, prov, model=config.cnn)
+    report.write_bundle(out, tuned, after, prov, model=config.cnn)
     say(table)
-    axes = space(method)
+    axes = space.axes(method)
     say("tuned: " + ", ".join(f"{a.name} {tuned_dict[a.name]:.3f}" for a in axes) +
         f"  ({rollouts} search rollouts, {elapsed:.0f} s); report in {out}/")
     return summary
@@ -187,9 +200,7 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     share of the chunks, all wait for the last one, and process 0 alone writes the report
     from the chunk files in the shared OUT folder; the others return a short summary.
     """
-    from tqdm import tqdm
-
-    from train.sweep import (
+    from jaxheading.train.sweep import (
         SweepSettings,
         gather_from_processes,
         missing_chunks,
@@ -197,12 +208,14 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
         run_sweep,
         sweep_table,
     )
+    from tqdm import tqdm
 
     out = Path(s["out"])
     spec, world, config = _world_and_config(s)
     settings = SweepSettings(method=s["method"], tunnel=s["tunnel"], cells=s["cells_shape"],
                              episodes=s["episodes"], seed=s["seed"], chunk=s["chunk"],
-                             duration=config.duration, weights=s.get("weights"))
+                             duration=config.duration, weights=s.get("weights"),
+                             estimator=s["estimator"])
     lead = process_index == 0
     if lead:
         report.write_json(out / "config.json", {"command": "sweep", **{
@@ -229,11 +242,11 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
                            f"{missing[0]}): is {out} on a filesystem every process shares? "
                            f"Running the sweep again flies them")
     table = sweep_table(out, settings)
-    axes = space(s["method"])
+    axes = space.axes(s["method"])
     report.write_csv(out / "sweep.csv", table)
     report.plot_heatmaps(out, table, axes, settings.cells)
     best = min(table, key=lambda r: r["cost"])
-    gains = paper_gains(s["method"]).replace(**{a.name: best[a.name] for a in axes})
+    gains = settings.base_params().replace(**{a.name: best[a.name] for a in axes})
     prov = report.provenance(s["tunnel"], spec, s["seed"])
     summary = {"command": "sweep", "method": s["method"], "cells": list(settings.cells),
                "episodes_per_cell": settings.episodes, "rollouts": total,
@@ -242,7 +255,7 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
                "rollouts_per_s": (flown * settings.chunk) / elapsed if flown else None,
                "best": best, "provenance": prov}
     report.write_json(out / "summary.json", summary)
-    report.write_bundle(out, s["method"], gains, best, prov, model=config.cnn)
+    report.write_bundle(out, gains, best, prov, model=config.cnn)
     say("best cell: " + ", ".join(f"{a.name} {best[a.name]:.3f}" for a in axes) +
         f"  cost {best['cost']:.3f}  success {best['success_rate']:.0%}  "
         f"({total} rollouts, {flown} chunks flown now, {elapsed:.0f} s); report in {out}/")

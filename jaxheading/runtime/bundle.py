@@ -36,7 +36,6 @@ import datetime
 import hashlib
 import json
 import math
-import numbers
 import os
 import re
 import shutil
@@ -47,14 +46,16 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxheading.runtime import schema
+
 __all__ = ["SCHEMA_VERSION", "METHODS", "ESTIMATOR_KEYS", "Bundle", "BundleError",
            "default_estimator", "cnn_weight_shapes", "check_estimator", "check_weights",
            "read_bundle", "write_bundle"]
 
 SCHEMA_VERSION = 1
-METHODS = ("lidar", "depth", "contour", "cnn")
-CAMERA_METHODS = ("depth", "contour", "cnn")
-CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour.MODES, no JAX
+METHODS = schema.method_names()
+CAMERA_METHODS = schema.camera_methods()
+ESTIMATOR_KEYS = {name: m.keys for name, m in schema.METHODS.items()}
 MANIFEST = "manifest.json"
 _TOP_KEYS = ("schema_version", "method", "estimator", "weights", "provenance")
 _PROVENANCE_REQUIRED = ("created", "jaxheading_version")
@@ -66,155 +67,20 @@ class BundleError(ValueError):
     """A bundle that cannot be used; the message names the file and key at fault."""
 
 
-class _Bad(Exception):
-    """A value check failed; carries the expectation ('an odd integer >= 1')."""
-
-
-# ------------------------------------------------------------------ value checks
-# Each takes a JSON value and returns it normalised (ints as int, floats as float,
-# sectors as [lo, hi]) or raises _Bad with what was expected.
-
-
-def _real(value) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise _Bad("a number")
-    value = float(value)
-    if not math.isfinite(value):
-        raise _Bad("a finite number")
-    return value
-
-
-def _positive(value) -> float:
-    value = _real(value)
-    if not value > 0:
-        raise _Bad("a number > 0")
-    return value
-
-
-def _non_negative(value) -> float:
-    value = _real(value)
-    if value < 0:
-        raise _Bad("a number >= 0")
-    return value
-
-
-def _alpha(value):
-    return None if value is None else _positive(value)
-
-
-def _fraction(value) -> float:
-    value = _real(value)
-    if not 0 < value <= 1:
-        raise _Bad("a number in (0, 1]")
-    return value
-
-
-def _int(value, least: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise _Bad(f"an integer >= {least}")
-    if value < least:
-        raise _Bad(f"an integer >= {least}")
-    return int(value)
-
-
-def _odd(value) -> int:
-    value = _int(value)
-    if value % 2 == 0:
-        raise _Bad("an odd integer >= 1")
-    return value
-
-
-def _sector(value) -> list:
-    if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise _Bad("[lo, hi] in radians")
-    lo, hi = _real(value[0]), _real(value[1])
-    if not lo < hi:
-        raise _Bad("[lo, hi] with lo < hi")
-    return [lo, hi]
-
-
-def _mode(value) -> str:
-    if value not in CONTOUR_MODES:
-        raise _Bad(f"one of {', '.join(CONTOUR_MODES)}")
-    return value
-
-
-_ARCH_CHECKS = {"widths": None, "dense": _int, "kernel": _int,
-                "dropout": None, "size": _int}
-
-
-def _arch(value) -> dict:
-    """The CNN's shape, `jaxheading.cnn.Architecture.to_dict()`."""
-    if not isinstance(value, dict):
-        raise _Bad("an object with keys " + ", ".join(_ARCH_CHECKS))
-    missing = [k for k in _ARCH_CHECKS if k not in value]
-    unknown = sorted(set(value) - set(_ARCH_CHECKS))
-    if missing or unknown:
-        raise _Bad(f"an object with keys {', '.join(_ARCH_CHECKS)} (missing {missing}, "
-                   f"unknown {unknown})")
-    widths = value["widths"]
-    if not isinstance(widths, (list, tuple)) or not widths:
-        raise _Bad("an arch whose widths is a non-empty list of integers >= 1")
-    try:
-        out = {"widths": [_int(w) for w in widths], "dense": _int(value["dense"]),
-               "kernel": _int(value["kernel"]), "dropout": _real(value["dropout"]),
-               "size": _int(value["size"])}
-    except _Bad as bad:
-        raise _Bad(f"an arch of integers >= 1 and a dropout in [0, 1) ({bad} expected)") \
-            from None
-    if not 0 <= out["dropout"] < 1:
-        raise _Bad("an arch whose dropout is in [0, 1)")
-    if _feature_side(out) < 1:
-        raise _Bad(f"an arch whose {out['size']} px input survives {len(out['widths'])} "
-                   f"conv + pool blocks")
-    return out
-
-
-# Every setting of each method, in the order of its JAX params dataclass
-# (LidarParams, DepthParams, ContourParams, CnnParams + arch); tests keep them in step.
-_CHECKS = {
-    "lidar": {"theta_geom": _positive, "centre_sector": _sector, "left_sector": _sector,
-              "right_sector": _sector, "range_min": _non_negative, "range_max": _positive,
-              "max_yaw_rate": _positive, "median_window": _odd},
-    "depth": {"beta": _positive, "alpha": _alpha, "max_yaw_rate": _positive,
-              "omega": _fraction, "t_min": _positive, "scattering": _positive,
-              "patch": _odd, "closing_size": _odd, "k": lambda v: _int(v, 2),
-              "iterations": _int, "airlight_fraction": _fraction},
-    "contour": {"beta": _positive, "alpha": _alpha, "max_yaw_rate": _positive,
-                "mode": _mode, "band": _fraction},
-    "cnn": {"beta": _positive, "max_yaw_rate": _positive, "size": _int, "arch": _arch},
-}
-ESTIMATOR_KEYS = {method: tuple(checks) for method, checks in _CHECKS.items()}
-
-# The paper's presets (jaxheading.rate), spelled out here because the runtime cannot import
-# the JAX modules; tests/test_bundle.py checks them against the dataclasses' defaults.
-_DEFAULTS = {
-    "lidar": {"theta_geom": math.pi / 3, "centre_sector": [-math.pi / 4, math.pi / 4],
-              "left_sector": [math.pi / 4, math.pi / 2],
-              "right_sector": [-math.pi / 2, -math.pi / 4], "range_min": 0.15,
-              "range_max": 12.0, "max_yaw_rate": 1.0, "median_window": 1},
-    "depth": {"beta": 1.25, "alpha": None, "max_yaw_rate": 1.0, "omega": 0.95, "t_min": 0.1,
-              "scattering": 1.0, "patch": 15, "closing_size": 15, "k": 3, "iterations": 10,
-              "airlight_fraction": 0.001},
-    "contour": {"beta": 2.5, "alpha": None, "max_yaw_rate": 1.0, "mode": "otsu2",
-                "band": 1 / 3},
-    "cnn": {"beta": 2.5, "max_yaw_rate": 1.0, "size": 128,
-            "arch": {"widths": [32, 64], "dense": 128, "kernel": 3, "dropout": 0.5,
-                     "size": 128}},
-}
+# ------------------------------------------------------------------ settings
+# The settings themselves (keys, types, defaults, constraints) are the schema's.
 
 
 def default_estimator(method: str) -> dict:
-    """The paper's settings for `method` as a fresh estimator dict (a deep copy)."""
-    _check_method(method, "default_estimator")
-    return json.loads(json.dumps(_DEFAULTS[method]))
+    """The paper's settings for `method` as a fresh estimator dict."""
+    return _spec(method, "default_estimator").defaults()
 
 
-def _check_method(method, where: str) -> str:
-    if method not in METHODS:
-        raise BundleError(f"{where}: unknown method {method!r}; expected one of "
-                          f"{', '.join(METHODS)}")
-    return method
+def _spec(method, where: str) -> schema.Method:
+    try:
+        return schema.method(method)
+    except schema.SettingError as err:
+        raise BundleError(f"{where}: {err}") from None
 
 
 def check_estimator(method: str, estimator, where: str = "estimator") -> dict:
@@ -222,44 +88,14 @@ def check_estimator(method: str, estimator, where: str = "estimator") -> dict:
 
     `where` prefixes the message (the manifest's path when reading a bundle).
     """
-    _check_method(method, where)
-    if not isinstance(estimator, dict):
-        raise BundleError(f"{where}: estimator must be an object, got "
-                          f"{type(estimator).__name__}")
-    checks = _CHECKS[method]
-    missing = [k for k in checks if k not in estimator]
-    if missing:
-        raise BundleError(f"{where}: missing key estimator.{missing[0]} (method {method} "
-                          f"needs {', '.join(checks)})")
-    unknown = sorted(set(estimator) - set(checks))
-    if unknown:
-        raise BundleError(f"{where}: unknown key estimator.{unknown[0]} for method {method} "
-                          f"(known: {', '.join(checks)})")
-    out = {}
-    for key, check in checks.items():
-        try:
-            out[key] = check(estimator[key])
-        except _Bad as bad:
-            raise BundleError(f"{where}: estimator.{key} must be {bad}, got "
-                              f"{estimator[key]!r}") from None
-    if method == "lidar" and not out["range_min"] < out["range_max"]:
-        raise BundleError(f"{where}: estimator.range_min {out['range_min']} must be below "
-                          f"estimator.range_max {out['range_max']}")
-    if method == "cnn" and out["size"] != out["arch"]["size"]:
-        raise BundleError(f"{where}: estimator.size {out['size']} differs from "
-                          f"estimator.arch.size {out['arch']['size']}")
-    return out
+    spec = _spec(method, where)
+    try:
+        return spec.check(estimator)
+    except schema.SettingError as err:
+        raise BundleError(f"{where}: {err}") from None
 
 
 # ------------------------------------------------------------------ weights
-
-
-def _feature_side(arch: dict) -> int:
-    """Side of the last feature map: each block is a 'valid' conv then a 2x2 pool."""
-    side = arch["size"]
-    for _ in arch["widths"]:
-        side = (side - arch["kernel"] + 1) // 2
-    return side
 
 
 def cnn_weight_shapes(arch: dict) -> dict[str, tuple]:
@@ -270,7 +106,7 @@ def cnn_weight_shapes(arch: dict) -> dict[str, tuple]:
     for i, (cin, cout) in enumerate(zip(chans[:-1], chans[1:], strict=True)):
         shapes[f"convs.{i}.kernel"] = (k, k, cin, cout)
         shapes[f"convs.{i}.bias"] = (cout,)
-    flat = _feature_side(arch) ** 2 * widths[-1]
+    flat = schema.feature_side(arch) ** 2 * widths[-1]
     shapes.update({"dense.kernel": (flat, arch["dense"]), "dense.bias": (arch["dense"],),
                    "head.kernel": (arch["dense"], 1), "head.bias": (1,)})
     return shapes
@@ -553,7 +389,7 @@ def read_bundle(path) -> Bundle:
     if unknown:
         raise BundleError(f"{where}: unknown key {unknown[0]} (schema_version {version} has "
                           f"{', '.join(_TOP_KEYS)})")
-    method = _check_method(manifest["method"], where)
+    method = _spec(manifest["method"], where).name
     estimator = check_estimator(method, manifest["estimator"], where)
     provenance = _check_provenance(manifest["provenance"], where)
     index = manifest["weights"]

@@ -31,19 +31,17 @@ import operator
 
 import numpy as np
 
+from jaxheading.runtime import conventions, schema
 from jaxheading.runtime.resize import resize_area
 
 __all__ = ["grey_levels", "centroid_to_yaw_rate", "lidar_yaw_rate", "depth_centroid",
+           "depth_step", "contour_step", "cnn_step", "lidar_step",
            "contour_centroid", "cnn_centroid"]
 
 _F32 = np.float32
-# BT.601 luma in 15-bit fixed point, as OpenCV >= 5 (and jaxheading._image, which imports JAX).
-_GREY_WEIGHTS = (9798, 19235, 3735)
-_GREY_SHIFT = 15
-_TINY = 1e-12  # jaxheading.rate: keeps divisors positive
-_EDGE_TOL = 1e-5  # jaxheading.lidar: a beam this close to a sector edge is on it
-_BIG = 1e9  # jaxheading.lidar: sorts excluded beams to the end of a median window
-_CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour.MODES
+_GREY_WEIGHTS, _GREY_SHIFT = conventions.GREY_WEIGHTS, conventions.GREY_SHIFT
+_TINY, _EDGE_TOL, _BIG = conventions.TINY, conventions.EDGE_TOL, conventions.BIG
+_CONTOUR_MODES = schema.CONTOUR_MODES
 
 
 def _fma(a, b, c):
@@ -117,7 +115,7 @@ def _channel_min(x):
 # --------------------------------------------------------------------------- yaw rate
 
 
-def centroid_to_yaw_rate(sx, alpha=640, beta=2.5, max_yaw_rate=1.0):
+def centroid_to_yaw_rate(sx, alpha, beta, max_yaw_rate):
     """Yaw rate (rad/s, REP-103: + turns left) from a centroid x, as `jaxheading.rate`.
 
     psi_dot = clip(-(sx / alpha - 0.5) / beta, +-max_yaw_rate), float32, any shape of sx;
@@ -499,3 +497,47 @@ def cnn_centroid(image, weights: dict, arch: dict):
     e = math.exp(-abs(z))  # the stable sigmoid: math.exp overflows for z < -709
     sx = 1.0 / (1.0 + e) if z >= 0 else e / (1.0 + e)
     return sx, {"sx": sx * width, "valid": math.isfinite(sx)}
+
+
+# --------------------------------------------------------------------------- steps
+# One signature for the registry (`schema.Method.numpy`): (reading, settings, weights) ->
+# {"yaw_rate", "valid", "sx" | "heading", "diagnostics"}; the rate is 0 when not valid.
+
+
+def _camera_step(sx_px: float, centroid: float, alpha: float, settings: dict, diag: dict):
+    valid = bool(diag.get("valid", True)) and math.isfinite(sx_px)
+    rate = float(centroid_to_yaw_rate(centroid, alpha, settings["beta"],
+                                      settings["max_yaw_rate"]))
+    return {"yaw_rate": rate if valid else 0.0, "valid": valid, "sx": sx_px,
+            "diagnostics": dict(diag)}
+
+
+def _image_alpha(image, settings: dict) -> float:
+    return float(image.shape[1] if settings["alpha"] is None else settings["alpha"])
+
+
+def depth_step(image, settings: dict, weights=None) -> dict:
+    sx, diag = depth_centroid(image, settings)
+    return _camera_step(float(sx), float(sx), _image_alpha(image, settings), settings, diag)
+
+
+def contour_step(image, settings: dict, weights=None) -> dict:
+    sx, diag = contour_centroid(image, settings)
+    return _camera_step(float(sx), float(sx), _image_alpha(image, settings), settings, diag)
+
+
+def cnn_step(image, settings: dict, weights: dict) -> dict:
+    # The CNN's output is already normalised to [0, 1]: alpha = 1 (paper 2.2.4).
+    unit, diag = cnn_centroid(image, weights["cnn"], settings["arch"])
+    unit = float(unit)
+    return _camera_step(unit * image.shape[1], unit, 1.0, settings, {**diag, "sx_unit": unit})
+
+
+def lidar_step(scan, settings: dict, weights=None) -> dict:
+    ranges, angles = scan
+    rate, diag = lidar_yaw_rate(ranges, angles, settings)
+    rate = float(rate)
+    valid = bool(diag.get("valid", True)) and math.isfinite(rate)
+    heading = diag.get("heading")
+    return {"yaw_rate": rate if valid else 0.0, "valid": valid,
+            "heading": None if heading is None else float(heading), "diagnostics": dict(diag)}

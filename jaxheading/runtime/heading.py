@@ -17,14 +17,13 @@ estimator's diagnostics and the method.
 from __future__ import annotations
 
 import dataclasses
-import math
+import importlib
 from pathlib import Path
 
 import numpy as np
 
-from jaxheading.runtime import estimators, ros
+from jaxheading.runtime import ros, schema
 from jaxheading.runtime.bundle import (
-    CAMERA_METHODS,
     Bundle,
     _as_arrays,
     check_estimator,
@@ -103,9 +102,12 @@ class HeadingRuntime:
         self.estimator = check_estimator(method, estimator)
         self.weights = _as_weight_sets(weights)
         check_weights(method, self.estimator, self.weights)
+        spec = schema.method(method)
         self.method = method
         self.provenance = dict(provenance or {})
-        self.sensor = "camera" if method in CAMERA_METHODS else "lidar"
+        self.sensor = spec.sensor
+        module, name = spec.numpy.split(":")
+        self._twin = getattr(importlib.import_module(module), name)
 
     @classmethod
     def from_bundle(cls, path) -> HeadingRuntime:
@@ -118,6 +120,12 @@ class HeadingRuntime:
 
     def __repr__(self) -> str:
         return f"HeadingRuntime(method={self.method!r}, sensor={self.sensor!r})"
+
+    def _step(self, reading, settings: dict | None = None) -> HeadingResult:
+        out = self._twin(reading, self.estimator if settings is None else settings,
+                         self.weights)
+        return HeadingResult(self.method, out["yaw_rate"], out["valid"], sx=out.get("sx"),
+                             heading=out.get("heading"), diagnostics=out["diagnostics"])
 
     def _need(self, sensor: str, call: str) -> None:
         if self.sensor != sensor:
@@ -139,24 +147,7 @@ class HeadingRuntime:
             None takes RGB(A) for colour shapes.
         """
         self._need("camera", "step_image")
-        image = _image_rgb(image, encoding)
-        s, width = self.estimator, image.shape[1]
-        if self.method == "cnn":
-            # The CNN's output is already normalised to [0, 1]: alpha = 1 (paper 2.2.4).
-            unit, diag = estimators.cnn_centroid(image, self.weights["cnn"], s["arch"])
-            centroid, alpha = float(unit), 1.0
-            sx, diag = centroid * width, {**diag, "sx_unit": centroid}
-        else:
-            fn = (estimators.depth_centroid if self.method == "depth"
-                  else estimators.contour_centroid)
-            sx, diag = fn(image, s)
-            centroid = sx = float(sx)
-            alpha = float(width if s["alpha"] is None else s["alpha"])
-        valid = bool(diag.get("valid", True)) and math.isfinite(sx)
-        rate = float(estimators.centroid_to_yaw_rate(centroid, alpha, s["beta"],
-                                                     s["max_yaw_rate"]))
-        return HeadingResult(self.method, rate if valid else 0.0, valid, sx=sx,
-                             diagnostics=dict(diag))
+        return self._step(_image_rgb(image, encoding))
 
     def step_image_msg(self, msg) -> HeadingResult:
         """A `sensor_msgs/Image` or `CompressedImage` (one with a `format` field)."""
@@ -190,13 +181,7 @@ class HeadingRuntime:
             settings["range_min"] = float(range_min)
         if range_max is not None:
             settings["range_max"] = float(range_max)
-        rate, diag = estimators.lidar_yaw_rate(ranges, angles, settings)
-        rate = float(rate)
-        valid = bool(diag.get("valid", True)) and math.isfinite(rate)
-        heading = diag.get("heading")
-        return HeadingResult(self.method, rate if valid else 0.0, valid,
-                             heading=None if heading is None else float(heading),
-                             diagnostics=dict(diag))
+        return self._step((ranges, angles), settings)
 
     def step_laserscan(self, msg, clockwise: bool = False) -> HeadingResult:
         """A `sensor_msgs/LaserScan` (object or dict with its fields) -> yaw-rate command.

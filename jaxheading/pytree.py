@@ -19,7 +19,11 @@ def static_field(default, **kwargs):
 
 def pytree_dataclass(cls):
     """Turn `cls` into a frozen dataclass registered as a pytree; adds `.replace(**kw)`."""
-    cls = dataclasses.dataclass(frozen=True)(cls)
+    return register(dataclasses.dataclass(frozen=True)(cls))
+
+
+def register(cls):
+    """Register a frozen dataclass as a pytree (static fields as metadata); adds `.replace`."""
     fields = dataclasses.fields(cls)
     data = [f.name for f in fields if not f.metadata.get("static", False)]
     meta = [f.name for f in fields if f.metadata.get("static", False)]

@@ -1,0 +1,50 @@
+"""The `jaxheading` command line.
+
+    jaxheading estimate {lidar,depth,contour,cnn} INPUT... [--json] [--overlay DIR]
+                        [--SETTING VALUE ...] [--weights W]
+    jaxheading demo [--yaw DEG] [--offset M] [--out DIR]
+    jaxheading fly --tunnel T --method M --drones N [--SETTING VALUE ...] [--seed S]
+                   [--duration S] [--json] [--out DIR] [--video FILE.mp4]
+    jaxheading tunnel T [--xml FILE]
+    jaxheading sweep [--tunnel T] [--method M] [--cells 8x8] [--episodes R] [--out DIR] ...
+                     [--coordinator HOST:PORT --num-processes P --process-id I | --distributed]
+    jaxheading tune [--search {cmaes,grad}] [--tunnel T] [--method M] [--budget N] ...
+    jaxheading train-cnn [--epochs E --steps S --batch B --tunnels N --out DIR] [--paper]
+    jaxheading export --method M [--SETTING VALUE ...] [--set KEY=VALUE]...
+                      [--weights W.npz | --bundle B] --out DIR
+    jaxheading replay BAG --bundle B [--scan-topic /scan] [--image-topic TOPIC]
+                      [--clockwise] --out DIR
+
+The estimator flags (--theta-geom, --beta, --median-window, --contour-mode, ...) are
+generated from the settings schema (`jaxheading.app.flags`). The top floor: it may import
+every layer; nothing imports it. JAX loads only inside the commands, so `jaxheading --help`
+is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from jaxheading.app import bundles, estimate, experiments, flight
+from jaxheading.app.common import parse_tunnel
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxheading", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for group in (estimate, flight, experiments, bundles):
+        group.add_parsers(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "tunnel_arg", False):
+        parse_tunnel(parser, args)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

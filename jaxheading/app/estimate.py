@@ -1,0 +1,166 @@
+"""`jaxheading estimate` and `jaxheading demo`: the estimators on files and on an analytic scene."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+from jaxheading.app.common import add_weights, check_weights_flag
+from jaxheading.app.flags import add_setting_flags, settings_from_flags
+from jaxheading.runtime import schema
+
+
+def _estimators(args):
+    """(params, estimate(params, reading)) for the chosen method; imports JAX."""
+    import jax
+
+    from jaxheading import methods
+    from jaxheading.params import params_from_settings
+
+    estimator = methods.get(args.method)
+    settings = settings_from_flags(args, args.method)
+    model = None
+    if estimator.spec.weights:
+        from jaxheading.cnn import load_model
+
+        model = load_model(args.weights)
+        settings["size"] = model.arch.size  # the network fixes its input size
+    params = params_from_settings(args.method, settings)
+    run = jax.jit(lambda p, reading: estimator.run(p, reading, model))
+    return params, run
+
+
+def _image_record(path, image, result, method):
+    h, w = image.shape[:2]
+    sy = float(result.sy) if hasattr(result, "sy") else h / 2  # the CNN gives sx only
+    record = {
+        "file": str(path), "method": method,
+        "sx": float(result.sx) / w, "sy": sy / h, "sx_px": float(result.sx), "sy_px": sy,
+        "yaw_rate": float(result.yaw_rate), "valid": bool(result.valid),
+    }
+    if method == "contour":
+        record["threshold"] = int(result.threshold)
+    return record
+
+
+def _scan_record(path, result):
+    return {
+        "file": str(path), "method": "lidar", "sx": None, "sy": None, "sx_px": None,
+        "sy_px": None, "yaw_rate": float(result.yaw_rate), "valid": bool(result.valid),
+        "heading": float(result.heading), "n_beams": int(result.n_beams),
+    }
+
+
+def _estimate_one(args, params, estimate, path: Path):
+    from jaxheading import io, overlay
+
+    if args.method == "lidar":
+        scan = io.load_scan(path)
+        p = params.replace(**{k: scan[k] for k in ("range_min", "range_max") if k in scan})
+        if p.median_window > scan["ranges"].size:
+            raise io.InputError(f"median window {p.median_window} is longer than the "
+                                f"{scan['ranges'].size}-beam scan")
+        result = estimate(p, (scan["ranges"], scan["angles"]))
+        if args.overlay:
+            overlay.save_lidar_overlay(Path(args.overlay) / f"{path.stem}_lidar.png",
+                                       scan["ranges"], scan["angles"], result, p.range_max)
+        return _scan_record(path, result)
+    image = io.load_image(path)
+    result = estimate(params, image)
+    if args.overlay and args.method != "cnn":
+        depth = args.method == "depth"
+        save = overlay.save_depth_overlay if depth else overlay.save_contour_overlay
+        save(Path(args.overlay) / f"{path.stem}_{args.method}.png", image, result)
+    return _image_record(path, image, result, args.method)
+
+
+def _print_table(records):
+    print(f"{'file':<40} {'sx':>6} {'sy':>6} {'yaw rate':>9} {'valid':>5}")
+    for r in records:
+        sx = "-" if r["sx"] is None else f"{r['sx']:.3f}"
+        sy = "-" if r["sy"] is None else f"{r['sy']:.3f}"
+        print(f"{r['file'][-40:]:<40} {sx:>6} {sy:>6} {r['yaw_rate']:>+9.4f} {str(r['valid']):>5}")
+
+
+def cmd_estimate(args) -> int:
+    from tqdm import tqdm
+
+    from jaxheading.io import InputError
+
+    try:
+        check_weights_flag(args.method, args.weights)
+        params, estimate = _estimators(args)
+    except ValueError as err:
+        print(f"jaxheading: {err}", file=sys.stderr)
+        return 2
+    failed, records = 0, []
+    quiet = args.json or len(args.inputs) < 4
+    for name in tqdm(args.inputs, desc=f"estimate {args.method}", disable=quiet, unit="file"):
+        path = Path(name)
+        try:
+            record = _estimate_one(args, params, estimate, path)
+        except (InputError, ValueError, TypeError) as err:
+            failed += 1
+            print(f"jaxheading: {path}: {err}", file=sys.stderr)
+            continue
+        if args.json:
+            print(json.dumps(record), flush=True)
+        else:
+            records.append(record)
+    if records:
+        _print_table(records)
+    return 1 if failed else 0
+
+
+def cmd_demo(args) -> int:
+    """Render the analytic tunnel, run every estimator on it and compare the turn directions."""
+    import jax
+
+    import jaxheading as jh
+    from jaxheading import overlay, synthetic
+
+    yaw = math.radians(args.yaw)
+    image = synthetic.tunnel_frame(yaw=yaw, offset=args.offset, seed=args.seed)
+    ranges, angles = synthetic.tunnel_scan(yaw=yaw, offset=args.offset, noise=0.01,
+                                           seed=args.seed)
+    truth_x = synthetic.vanishing_point_x(image.shape[1], yaw=yaw)
+    results = {
+        "depth": jax.jit(jh.depth_heading)(jh.DepthParams(), image),
+        "contour": jax.jit(jh.contour_heading)(jh.ContourParams(), image),
+        "lidar": jax.jit(jh.lidar_heading)(jh.LidarParams(), ranges, angles),
+    }
+    print(f"MAV yawed {args.yaw:+.1f} deg (+ = left), {args.offset:+.2f} m off the axis "
+          f"(+ = left); the tunnel's far end is at x = {truth_x:.0f} px of 640.")
+    print(f"{'method':<8} {'sx px':>7} {'yaw rate':>9}  turns")
+    for name, r in results.items():
+        sx = "-" if name == "lidar" else f"{float(r.sx):.1f}"
+        rate = float(r.yaw_rate)
+        print(f"{name:<8} {sx:>7} {rate:>+9.4f}  {'left' if rate > 0 else 'right'}")
+    out = Path(args.out)
+    overlay.save_depth_overlay(out / "demo_depth.png", image, results["depth"])
+    overlay.save_contour_overlay(out / "demo_contour.png", image, results["contour"])
+    overlay.save_lidar_overlay(out / "demo_lidar.png", ranges, angles, results["lidar"],
+                               jh.LidarParams().range_max)
+    print(f"overlays written to {out}/")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    est = sub.add_parser("estimate", help="yaw-rate commands from image or scan files")
+    est.add_argument("method", choices=schema.method_names())
+    est.add_argument("inputs", nargs="+", metavar="INPUT",
+                     help="PNG/JPEG images, or .npz/.csv/.json scans for lidar")
+    est.add_argument("--json", action="store_true", help="one JSON object per input line")
+    est.add_argument("--overlay", metavar="DIR", help="write overlay PNGs here")
+    add_weights(est)
+    add_setting_flags(est)
+    est.set_defaults(func=cmd_estimate)
+
+    demo = sub.add_parser("demo", help="all estimators on an analytic tunnel frame and scan")
+    demo.add_argument("--yaw", type=float, default=12.0, help="MAV yaw off the axis, deg")
+    demo.add_argument("--offset", type=float, default=0.3, help="lateral offset, m")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--out", default="out/demo", help="folder for the overlay PNGs")
+    demo.set_defaults(func=cmd_demo)

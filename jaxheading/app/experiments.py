@@ -1,0 +1,254 @@
+"""`jaxheading sweep`, `tune` and `train-cnn`: tuning the gains and training the CNN."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from jaxheading.app.common import add_weights, count, positive
+from jaxheading.app.flags import add_setting_flags, settings_from_flags
+from jaxheading.runtime import schema
+
+
+def _experiment_settings(args, defaults: dict) -> dict:
+    """--config FILE, then the flags given on the command line, over the defaults."""
+    settings = {}
+    if args.config:
+        try:
+            settings = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"--config {args.config}: {err}") from None
+        settings.pop("command", None)
+    for key in defaults:
+        value = getattr(args, key, None)
+        if value is not None:
+            settings[key] = value
+    method = settings.get("method", defaults["method"])
+    flags = settings_from_flags(args, method) if method in schema.METHODS else {}
+    if flags:
+        settings["estimator"] = {**settings.get("estimator", {}), **flags}
+    from jaxheading.train.tune import check_settings
+
+    return check_settings(settings, defaults)
+
+
+def _run_experiment(args, name: str) -> int:
+    """Settings from --config and the flags, checked before anything compiles, then run."""
+    from jaxheading.train import tune
+
+    defaults = tune.TUNE_DEFAULTS if name == "tune" else tune.SWEEP_DEFAULTS
+    try:
+        settings = _experiment_settings(args, defaults)
+        cluster = _distributed_spec(args)
+    except ValueError as err:
+        print(f"jaxheading {name}: {err}", file=sys.stderr)
+        return 2
+    if name == "tune":
+        tune.run_tune(settings)
+        return 0
+    share = {}
+    if cluster is not None:
+        import jax
+
+        jax.distributed.initialize(**cluster)  # before any other JAX use: it sets the devices
+        share = dict(process_index=jax.process_index(), process_count=jax.process_count())
+        # under Slurm or Open MPI, JAX gives a process one GPU unless JAX_LOCAL_DEVICE_IDS
+        # says otherwise: show what each process got
+        local = jax.local_devices()
+        print(f"jaxheading sweep: process {share['process_index']} of {share['process_count']}"
+              f", {len(local)} local devices ({local[0].device_kind})", file=sys.stderr)
+    tune.run_sweep_report(settings, **share)
+    return 0
+
+
+def _distributed_spec(args) -> dict | None:
+    """`jax.distributed.initialize` arguments from the sweep's flags; None for one process.
+
+    The three flags go together; `--distributed` alone is {} (JAX reads Slurm, Open MPI or
+    JAX_COORDINATOR_ADDRESS from the environment itself). ValueError names a bad flag.
+    """
+    flags = {"--coordinator": getattr(args, "coordinator", None),
+             "--num-processes": getattr(args, "num_processes", None),
+             "--process-id": getattr(args, "process_id", None)}
+    given = [flag for flag, value in flags.items() if value is not None]
+    if not given:
+        return {} if getattr(args, "distributed", False) else None
+    if len(given) < len(flags):
+        raise ValueError(f"{', '.join(flags)} go together; got only {', '.join(given)}")
+    address, count, index = flags.values()
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--coordinator must look like HOST:PORT, got {address!r}")
+    if count < 1:
+        raise ValueError(f"--num-processes must be >= 1, got {count}")
+    if not 0 <= index < count:
+        raise ValueError(f"--process-id must be in 0..{count - 1}, got {index}")
+    return {"coordinator_address": address, "num_processes": count, "process_id": index}
+
+
+def _add_distributed_args(parser):
+    """One sweep over several processes (one per node): see README, "Scaling out"."""
+    group = parser.add_argument_group("several processes (jax.distributed)")
+    group.add_argument("--coordinator", metavar="HOST:PORT",
+                       help="process 0's address, the same for every process")
+    group.add_argument("--num-processes", type=int, metavar="P", help="processes in all")
+    group.add_argument("--process-id", type=int, metavar="I", help="this process, 0..P-1")
+    group.add_argument("--distributed", action="store_true",
+                       help="jax.distributed.initialize() from the environment (Slurm, "
+                            "Open MPI, JAX_COORDINATOR_ADDRESS)")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH such as 640x480, got {text!r}") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"frames must be at least 16x16, got {text}")
+    return w, h
+
+
+def _train_cnn_settings(args):
+    """TrainSettings: CPU-sized defaults (or --paper's recipe), then the flags."""
+    import dataclasses
+
+    from jaxheading.cnn import Architecture
+    from jaxheading.train.cnn_data import DataSettings
+    from jaxheading.train.cnn_train import CPU_DEFAULTS, TrainSettings
+
+    base = {} if args.paper else dict(CPU_DEFAULTS)
+    flags = {k: getattr(args, k) for k in ("epochs", "steps", "batch", "images", "seed", "lr",
+                                           "decay", "eval_images")}
+    base.update({k: v for k, v in flags.items() if v is not None})
+    if args.tunnels is not None:
+        base["train_seeds"] = tuple(range(100, 100 + args.tunnels))
+    if args.test_tunnels is not None:
+        base["test_seeds"] = tuple(range(900, 900 + args.test_tunnels))
+    data = base.get("data", DataSettings())
+    if args.render:
+        data = dataclasses.replace(data, width=args.render[0], height=args.render[1])
+    base["data"] = data
+    arch = Architecture()
+    if args.widths:
+        arch = dataclasses.replace(arch, widths=tuple(int(w) for w in args.widths.split(",")))
+    if args.dense:
+        arch = dataclasses.replace(arch, dense=args.dense)
+    base["arch"] = arch
+    return TrainSettings(**base)
+
+
+def cmd_train_cnn(args) -> int:
+    """Train the heading CNN on sim frames; write weights, curves and a runtime bundle."""
+    import datetime
+
+    from tqdm import tqdm
+
+    try:
+        settings = _train_cnn_settings(args)
+    except ValueError as err:
+        print(f"jaxheading train-cnn: {err}", file=sys.stderr)
+        return 2
+    from jaxheading import __version__
+    from jaxheading.cnn import CnnParams
+    from jaxheading.export import export_bundle
+    from jaxheading.train import cnn_train
+
+    out = Path(args.out)
+    n_eval = settings.eval_images * (1 if settings.images else 2)
+    bars = {"data": tqdm(total=settings.images + n_eval, desc="render frames", unit="frame"),
+            "step": tqdm(total=settings.epochs * settings.steps, desc="train", unit="step")}
+    try:
+        result = cnn_train.train(settings, out, lambda kind, n: bars[kind].update(n),
+                                 log=tqdm.write, data_dir=args.data, real_dir=args.real)
+    except ValueError as err:
+        print(f"jaxheading train-cnn: {err}", file=sys.stderr)
+        return 2
+    finally:
+        for bar in bars.values():
+            bar.close()
+    summary = result["summary"]
+    provenance = {"command": "train-cnn", "settings": settings.to_dict(),
+                  "created": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                      timespec="seconds"),
+                  "jaxheading_version": __version__, "metrics": summary["final"]}
+    export_bundle(out / "bundle", CnnParams(size=result["model"].arch.size),
+                  model=result["model"], provenance=provenance)
+    final = summary["final"] or {}
+    print(f"held-out tunnels: MAPE {final.get('test_mape', float('nan')):.2f}% vs label (i) "
+          f"(paper validation 12.9%), MAE {final.get('test_mae', float('nan')):.4f}, "
+          f"vs truth (ii) MAE {final.get('test_truth_mae', float('nan')):.4f}")
+    print(f"{summary['images_per_second']} images/s; weights, curves and bundle in {out}/")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    """Tune a method's gains by CMA-ES or gradient descent; print paper vs tuned."""
+    return _run_experiment(args, "tune")
+
+
+def cmd_sweep(args) -> int:
+    """Grid-sweep a method's two gains; resumable; heatmaps and the best cell's bundle."""
+    return _run_experiment(args, "sweep")
+
+
+def _add_experiment_args(parser):
+    """Flags shared by sweep and tune; None means 'from --config, else the default'."""
+    parser.add_argument("--config", metavar="FILE",
+                        help="a report's config.json: re-run that experiment")
+    parser.add_argument("--tunnel", metavar="T",
+                        help="preset, random:SEED or JSON file (default mjolkudd)")
+    parser.add_argument("--method", help=f"{', '.join(schema.method_names())} "
+                        f"(default lidar)")
+    add_weights(parser)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--out", metavar="DIR", help="report folder")
+    parser.add_argument("--episodes", type=int, help="episodes per candidate")
+    parser.add_argument("--eval-episodes", type=int, dest="eval_episodes",
+                        help="episodes for the before/after evaluation")
+    parser.add_argument("--duration", type=float, help="s per episode (0: fly the tunnel)")
+
+
+def add_parsers(sub) -> None:
+    tc = sub.add_parser("train-cnn", help="train the heading CNN on rendered tunnel frames")
+    tc.add_argument("--paper", action="store_true",
+                    help="the paper's recipe (200 epochs x 150 steps, streamed 640x480 frames, "
+                         "16 tunnels): GPU-sized; the default is CPU-sized (~10 min)")
+    tc.add_argument("--epochs", type=count)
+    tc.add_argument("--steps", type=count, help="steps per epoch")
+    tc.add_argument("--batch", type=count)
+    tc.add_argument("--images", type=int, help="pool of N rendered frames; 0 streams fresh "
+                    "frames every step")
+    tc.add_argument("--tunnels", type=count, help="training tunnels (random:100 on)")
+    tc.add_argument("--test-tunnels", type=count, dest="test_tunnels",
+                    help="held-out tunnels (random:900 on)")
+    tc.add_argument("--eval-images", type=count, dest="eval_images")
+    tc.add_argument("--render", type=_size, metavar="WxH", help="frame size before resizing")
+    tc.add_argument("--widths", help="conv filters per block, e.g. 32,64 (the default)")
+    tc.add_argument("--dense", type=count, help="dense units (default 128)")
+    tc.add_argument("--lr", type=positive)
+    tc.add_argument("--decay", type=float)
+    tc.add_argument("--seed", type=int)
+    tc.add_argument("--data", metavar="DIR", help="train on .npz shards from this folder")
+    tc.add_argument("--real", metavar="DIR", help="add real images, labelled by method a")
+    tc.add_argument("--out", default="reports/cnn", metavar="DIR")
+    tc.set_defaults(func=cmd_train_cnn)
+
+    sweep = sub.add_parser("sweep", help="grid sweep over a method's gains (resumable)")
+    _add_experiment_args(sweep)
+    sweep.add_argument("--cells", help="grid size, e.g. 8x8 (default)")
+    sweep.add_argument("--chunk", type=int, help="episodes per batch (default 64)")
+    _add_distributed_args(sweep)
+    add_setting_flags(sweep, gains=False, title="estimator settings held fixed")
+    sweep.set_defaults(func=cmd_sweep)
+
+    tune = sub.add_parser("tune", help="tune a method's gains (the main job)")
+    _add_experiment_args(tune)
+    tune.add_argument("--search", choices=("cmaes", "grad"), help="default cmaes")
+    tune.add_argument("--budget", type=int, help="search rollouts (default 192)")
+    tune.add_argument("--population", type=int, help="CMA-ES population (default 8)")
+    tune.add_argument("--horizon", type=float, help="gradient horizon, s (default 12)")
+    tune.add_argument("--learning-rate", type=float, dest="learning_rate")
+    add_setting_flags(tune, gains=False, title="estimator settings held fixed")
+    tune.set_defaults(func=cmd_tune)

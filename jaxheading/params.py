@@ -1,0 +1,95 @@
+"""The JAX params pytrees, generated from the settings schema (`jaxheading.runtime.schema`).
+
+    LidarParams, DepthParams, ContourParams, CnnParams = (params_class(m) for m in METHODS)
+
+Each is a frozen dataclass registered as a pytree: traced settings (the gains, ranges,
+sectors) are leaves you can `vmap` or `grad` over; static ones (sizes, modes, the median
+window) are part of the `jit` key. A Python value is checked against the schema when the
+params are made (ValueError naming the field); arrays and tracers pass unchecked, since
+under `jit`/`vmap` their values are not known and the estimators make divisors safe.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import numbers
+
+from jaxheading.pytree import register
+from jaxheading.runtime import schema
+
+__all__ = ["params_class", "default_params", "params_from_settings", "settings_of"]
+
+
+def _is_concrete(value) -> bool:
+    """A plain Python value the schema can check (not an array, a tracer or None)."""
+    if isinstance(value, (str, numbers.Number)):
+        return True
+    return isinstance(value, (tuple, list)) and all(isinstance(v, numbers.Number)
+                                                    for v in value)
+
+
+def _doc(spec: schema.Method) -> str:
+    lines = [f"Settings of method {spec.name} (paper {spec.paper}): {spec.summary}.", "",
+             "Generated from jaxheading.runtime.schema; defaults are the paper's.", ""]
+    for s in spec.settings:
+        tags = ", ".join(t for t in ("static" if s.static else "traced",
+                                     "gain" if s.gain else "", s.unit) if t)
+        lines.append(f"  {s.name} = {s.default!r} ({tags}): {s.doc}")
+    return "\n".join(lines)
+
+
+@functools.cache
+def params_class(method: str) -> type:
+    """The params pytree class of `method`, one per method (cached)."""
+    spec = schema.method(method)
+
+    def __post_init__(self):
+        for s in spec.settings:
+            value = getattr(self, s.name)
+            if s.static or _is_concrete(value):
+                try:
+                    s.check(value)
+                except schema.SettingError as bad:
+                    raise ValueError(f"{spec.params}.{s.name} must be {bad}, got "
+                                     f"{value!r}") from None
+
+    fields = [(s.name, object, dataclasses.field(default=s.default,
+                                                 metadata={"static": s.static}))
+              for s in spec.settings]
+    cls = dataclasses.make_dataclass(spec.params, fields, frozen=True, namespace={
+        "__post_init__": __post_init__, "__doc__": _doc(spec), "method": spec.name})
+    cls.__module__ = spec.jax.split(":")[0]
+    return register(cls)
+
+
+def default_params(method: str):
+    """The paper's settings of `method` as its params pytree."""
+    return params_class(method)()
+
+
+def params_from_settings(method: str, settings: dict):
+    """Params from a bundle's estimator dict (bundle-only keys such as the CNN's arch are
+    dropped; sectors become tuples, as the defaults are)."""
+    spec = schema.method(method)
+    names = {s.name for s in spec.settings}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()
+              if k in names}
+    return params_class(method)(**values)
+
+
+def settings_of(params) -> dict:
+    """The JSON-ready settings of a params pytree (0-d arrays to numbers, tuples to lists)."""
+    import numpy as np
+
+    def plain(value):
+        if isinstance(value, (tuple, list)):
+            return [plain(v) for v in value]
+        if value is None or isinstance(value, (str, bool, int, float)):
+            return value
+        array = np.asarray(value)
+        if array.ndim != 0:
+            raise ValueError(f"expected a scalar setting, got an array of shape {array.shape}")
+        return array.item()
+
+    return {f.name: plain(getattr(params, f.name)) for f in dataclasses.fields(params)}

@@ -1,0 +1,405 @@
+"""The settings schema and the method registry: every setting and paper value, written once.
+
+Standard library only, so the onboard runtime (NumPy) and every layer above it read the
+same table. Per method it lists each setting's type, default (the paper's), unit,
+constraint, whether it is static (a size: part of the `jit` key) or traced, whether it is a
+tunable gain (with its search transform) and a one-line doc. Generated from it:
+
+    jaxheading.params           the JAX params pytrees (LidarParams, DepthParams, ...)
+    jaxheading.runtime.bundle   the manifest's validation and defaults
+    jaxheading.app              the estimator flags of estimate / fly / export / tune
+    train.space                 the search space of every tuner
+
+A method is one `Method` entry in `METHODS`: name, sensor, settings, and the dotted names of
+its JAX function and its NumPy twin (resolved lazily by the layers that may import them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from collections.abc import Callable
+
+__all__ = ["PAPER", "SENSORS", "CONTOUR_MODES", "Search", "Setting", "Method", "METHODS",
+           "SettingError", "method", "method_names", "camera_methods"]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Paper:
+    """The paper's platform and sensors (sections 2.2.4, 2.3 and 4), SI units."""
+
+    image_width: int = 640  # alpha: the PlayStation Eye's width, px
+    image_height: int = 480
+    camera_fov: float = math.radians(75.0)  # horizontal
+    camera_hz: float = 20.0
+    lidar_beams: int = 360  # RPLidar A2
+    lidar_hz: float = 10.0
+    range_min: float = 0.15  # m
+    range_max: float = 12.0  # m
+    vx: float = 0.5  # m/s forward
+    altitude: float = 1.0  # m above the floor
+    mass: float = 1.5  # kg
+    cnn_mape_train: float = 10.4  # %, the CNN's reported error against label (i)
+    cnn_mape_validation: float = 12.9
+
+
+PAPER = _Paper()
+SENSORS = ("camera", "lidar")
+CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour's docstring
+
+
+class SettingError(ValueError):
+    """A setting value outside its declared type or constraint; the text says what it needs."""
+
+
+# ------------------------------------------------------------------ value kinds
+# Each takes a value and returns it normalised (ints as int, floats as float, sectors as
+# [lo, hi], architectures as dicts) or raises SettingError with what was expected.
+
+
+def _real(value) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise SettingError("a number")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SettingError("a finite number")
+    return value
+
+
+def _positive(value) -> float:
+    value = _real(value)
+    if not value > 0:
+        raise SettingError("a number > 0")
+    return value
+
+
+def _non_negative(value) -> float:
+    value = _real(value)
+    if value < 0:
+        raise SettingError("a number >= 0")
+    return value
+
+
+def _fraction(value) -> float:
+    value = _real(value)
+    if not 0 < value <= 1:
+        raise SettingError("a number in (0, 1]")
+    return value
+
+
+def _integer(value, least: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+        raise SettingError(f"an integer >= {least}")
+    return int(value)
+
+
+def _odd(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1 \
+            or value % 2 == 0:
+        raise SettingError("an odd integer >= 1")
+    return int(value)
+
+
+def _sector(value) -> list:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise SettingError("[lo, hi] in radians")
+    lo, hi = _real(value[0]), _real(value[1])
+    if not lo < hi:
+        raise SettingError("[lo, hi] with lo < hi")
+    return [lo, hi]
+
+
+ARCH_DEFAULT = {"widths": [32, 64], "dense": 128, "kernel": 3, "dropout": 0.5, "size": 128}
+
+
+def feature_side(arch: dict) -> int:
+    """Side of the CNN's last feature map: each block is a 'valid' conv then a 2x2 pool."""
+    side = arch["size"]
+    for _ in arch["widths"]:
+        side = (side - arch["kernel"] + 1) // 2
+    return side
+
+
+def _arch(value) -> dict:
+    """The CNN's shape, `jaxheading.cnn.Architecture.to_dict()`."""
+    keys = ", ".join(ARCH_DEFAULT)
+    if not isinstance(value, dict):
+        raise SettingError(f"an object with keys {keys}")
+    missing = [k for k in ARCH_DEFAULT if k not in value]
+    unknown = sorted(set(value) - set(ARCH_DEFAULT))
+    if missing or unknown:
+        raise SettingError(f"an object with keys {keys} (missing {missing}, unknown {unknown})")
+    widths = value["widths"]
+    if not isinstance(widths, (list, tuple)) or not widths:
+        raise SettingError("an arch whose widths is a non-empty list of integers >= 1")
+    try:
+        out = {"widths": [_integer(w, 1) for w in widths], "dense": _integer(value["dense"], 1),
+               "kernel": _integer(value["kernel"], 1), "dropout": _real(value["dropout"]),
+               "size": _integer(value["size"], 1)}
+    except SettingError as bad:
+        raise SettingError(f"an arch of integers >= 1 and a dropout in [0, 1) ({bad} "
+                           f"expected)") from None
+    if not 0 <= out["dropout"] < 1:
+        raise SettingError("an arch whose dropout is in [0, 1)")
+    if feature_side(out) < 1:
+        raise SettingError(f"an arch whose {out['size']} px input survives "
+                           f"{len(out['widths'])} conv + pool blocks")
+    return out
+
+
+# ------------------------------------------------------------------ settings
+
+
+@dataclasses.dataclass(frozen=True)
+class Search:
+    """How a tuner moves a gain: u in [0, 1] maps to [low, high], log-scaled.
+
+    `xp` is the array namespace (math for scalars, numpy or jax.numpy for arrays).
+    """
+
+    low: float
+    high: float
+
+    def decode(self, u, xp=math):
+        lo, hi = math.log(self.low), math.log(self.high)
+        return xp.exp(lo + u * (hi - lo))
+
+    def encode(self, value, xp=math):
+        lo, hi = math.log(self.low), math.log(self.high)
+        return (xp.log(value) - lo) / (hi - lo)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One estimator setting. `check(value)` returns it normalised or raises SettingError."""
+
+    name: str
+    default: object
+    unit: str
+    doc: str
+    kind: Callable = _real
+    static: bool = False  # a size or mode: part of the jit key, never traced
+    search: Search | None = None  # set for the gains the tuners move
+    optional: bool = False  # None allowed (alpha: "the image width")
+    flag: str | None = None  # CLI flag when it is not --NAME (mode: --contour-mode)
+    choices: tuple = ()
+
+    @property
+    def gain(self) -> bool:
+        return self.search is not None
+
+    @property
+    def cli_flag(self) -> str:
+        return "--" + (self.flag or self.name.replace("_", "-"))
+
+    def check(self, value):
+        if value is None and self.optional:
+            return None
+        if self.choices:
+            if value not in self.choices:
+                raise SettingError(f"one of {', '.join(self.choices)}")
+            return value
+        return self.kind(value)
+
+    def expectation(self) -> str:
+        """What a value must be, for help texts and messages."""
+        try:
+            self.check(object())
+        except SettingError as bad:
+            return str(bad) + (" or null" if self.optional else "")
+        return "any value"
+
+
+def _gain_rate() -> Setting:
+    return Setting("max_yaw_rate", 1.0, "rad/s", "symmetric clip of the command (paper 2.3: "
+                   "[-1, 1])", _positive, search=Search(0.1, 1.5))
+
+
+def _beta(default: float, span: str) -> Setting:
+    return Setting("beta", default, "", f"gain divisor: psi_dot = -(sx/alpha - 0.5)/beta "
+                   f"(paper 2.2.4; {span})", _positive, search=Search(0.3, 8.0))
+
+
+def _alpha() -> Setting:
+    return Setting("alpha", None, "px", "normaliser of sx; null = the image width (paper: 640)",
+                   _positive, optional=True)
+
+
+def _lidar_consistent(s: dict) -> str | None:
+    if not s["range_min"] < s["range_max"]:
+        return f"range_min {s['range_min']} must be below estimator.range_max {s['range_max']}"
+    return None
+
+
+def _cnn_consistent(s: dict) -> str | None:
+    if s["size"] != s["arch"]["size"]:
+        return f"size {s['size']} differs from estimator.arch.size {s['arch']['size']}"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A heading method: its settings and where its two implementations live.
+
+    `jax` is "module:function" of the JAX estimator, `numpy` of its NumPy twin (a
+    `(reading, settings, weights) -> dict` step); `bundle_only` settings go into the bundle
+    but are no params field (the CNN's arch comes with its weights).
+    """
+
+    name: str
+    sensor: str
+    paper: str
+    summary: str
+    params: str  # the JAX params class name
+    jax: str
+    numpy: str
+    settings: tuple[Setting, ...]
+    bundle_only: tuple[Setting, ...] = ()
+    weights: tuple[str, ...] = ()  # weight sets a bundle must hold
+    consistent: Callable[[dict], str | None] = lambda s: None
+
+    @property
+    def all_settings(self) -> tuple[Setting, ...]:
+        return self.settings + self.bundle_only
+
+    def setting(self, name: str) -> Setting:
+        for s in self.all_settings:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.all_settings)
+
+    @property
+    def gains(self) -> tuple[Setting, ...]:
+        return tuple(s for s in self.settings if s.gain)
+
+    def defaults(self) -> dict:
+        """Every setting's default, as fresh JSON-ready values."""
+        return {s.name: _fresh(s.check(s.default)) for s in self.all_settings}
+
+    def check(self, estimator: dict) -> dict:
+        """A complete, normalised copy of `estimator`, or SettingError naming the key."""
+        if not isinstance(estimator, dict):
+            raise SettingError(f"estimator must be an object, got {type(estimator).__name__}")
+        missing = [k for k in self.keys if k not in estimator]
+        if missing:
+            raise SettingError(f"missing key estimator.{missing[0]} (method {self.name} needs "
+                               f"{', '.join(self.keys)})")
+        unknown = sorted(set(estimator) - set(self.keys))
+        if unknown:
+            raise SettingError(f"unknown key estimator.{unknown[0]} for method {self.name} "
+                               f"(known: {', '.join(self.keys)})")
+        out = {}
+        for s in self.all_settings:
+            try:
+                out[s.name] = s.check(estimator[s.name])
+            except SettingError as bad:
+                raise SettingError(f"estimator.{s.name} must be {bad}, got "
+                                   f"{estimator[s.name]!r}"[:300]) from None
+        problem = self.consistent(out)
+        if problem:
+            raise SettingError(f"estimator.{problem}")
+        return out
+
+
+def _fresh(value):
+    return [_fresh(v) for v in value] if isinstance(value, (list, tuple)) else (
+        {k: _fresh(v) for k, v in value.items()} if isinstance(value, dict) else value)
+
+
+_LIDAR = Method(
+    name="lidar", sensor="lidar", paper="2.3", params="LidarParams",
+    summary="2D lidar vector geometry: psi_dot = angle(d_l + d_c + d_r) / theta_geom",
+    jax="jaxheading.lidar:lidar_heading", numpy="jaxheading.runtime.estimators:lidar_step",
+    settings=(
+        Setting("theta_geom", math.pi / 3, "rad", "divisor of the heading (paper 2.3: pi/3)",
+                _positive, search=Search(0.3, 4.0)),
+        Setting("centre_sector", (-math.pi / 4, math.pi / 4), "rad", "[lo, hi] CCW from +x",
+                _sector),
+        Setting("left_sector", (math.pi / 4, math.pi / 2), "rad", "[lo, hi] CCW from +x",
+                _sector),
+        Setting("right_sector", (-math.pi / 2, -math.pi / 4), "rad", "[lo, hi] CCW from +x",
+                _sector),
+        Setting("range_min", PAPER.range_min, "m", "closer returns are excluded (RPLidar A2)",
+                _non_negative),
+        Setting("range_max", PAPER.range_max, "m", "farther returns count as open space",
+                _positive),
+        _gain_rate(),
+        Setting("median_window", 5, "beams", "median filter over neighbouring beams (paper "
+                "4.4; odd, 1 = off)", _odd, static=True),
+    ),
+    consistent=_lidar_consistent,
+)
+
+_DEPTH = Method(
+    name="depth", sensor="camera", paper="2.2.1", params="DepthParams",
+    summary="dark-channel depth -> grey closing -> K-means -> darkest cluster's centroid",
+    jax="jaxheading.depth:depth_heading", numpy="jaxheading.runtime.estimators:depth_step",
+    settings=(
+        _beta(1.25, "+-0.4 rad/s"), _alpha(), _gain_rate(),
+        Setting("omega", 0.95, "", "haze kept by the dark channel prior (He et al.)", _fraction),
+        Setting("t_min", 0.1, "", "lower clip of the transmission: keeps -ln(T) finite",
+                _positive),
+        Setting("scattering", 1.0, "1/m", "theta of eq. 2; scales D only", _positive),
+        Setting("patch", 15, "px", "dark-channel min filter (odd)", _odd, static=True),
+        Setting("closing_size", 15, "px", "square structuring element of the closing (odd)",
+                _odd, static=True),
+        Setting("k", 3, "", "K-means clusters", lambda v: _integer(v, 2), static=True),
+        Setting("iterations", 10, "", "Lloyd iterations", lambda v: _integer(v, 1),
+                static=True),
+        Setting("airlight_fraction", 0.001, "", "share of pixels that set the airlight",
+                _fraction, static=True),
+    ),
+)
+
+_CONTOUR = Method(
+    name="contour", sensor="camera", paper="2.2.2", params="ContourParams",
+    summary="Otsu -> largest dark 8-connected region -> bounding-box centre",
+    jax="jaxheading.contour:contour_heading",
+    numpy="jaxheading.runtime.estimators:contour_step",
+    settings=(
+        _beta(2.5, "+-0.2 rad/s"), _alpha(), _gain_rate(),
+        # otsu2 scored best against the sim's geometric truth (BENCHMARKS.md); "paper" is the
+        # method as published.
+        Setting("mode", "otsu2", "", "variant: paper (the literal box centre), moments, otsu2, "
+                "band", static=True, flag="contour-mode", choices=CONTOUR_MODES),
+        Setting("band", 1 / 3, "", "band mode: band height as a fraction of the image height",
+                _fraction, static=True),
+    ),
+)
+
+_CNN = Method(
+    name="cnn", sensor="camera", paper="2.2.3", params="CnnParams",
+    summary="a small CNN regresses the centroid from 128x128 grey",
+    jax="jaxheading.cnn:cnn_heading", numpy="jaxheading.runtime.estimators:cnn_step",
+    settings=(
+        _beta(2.5, "+-0.2 rad/s"), _gain_rate(),
+        Setting("size", ARCH_DEFAULT["size"], "px", "the network's square input",
+                lambda v: _integer(v, 1), static=True),
+    ),
+    bundle_only=(Setting("arch", ARCH_DEFAULT, "", "the network's shape (widths, dense, "
+                         "kernel, dropout, size)", _arch),),
+    weights=("cnn",),
+    consistent=_cnn_consistent,
+)
+
+METHODS: dict[str, Method] = {m.name: m for m in (_LIDAR, _DEPTH, _CONTOUR, _CNN)}
+
+
+def method_names() -> tuple[str, ...]:
+    return tuple(METHODS)
+
+
+def camera_methods() -> tuple[str, ...]:
+    return tuple(name for name, m in METHODS.items() if m.sensor == "camera")
+
+
+def method(name) -> Method:
+    """The registry entry of `name`; SettingError listing the methods otherwise."""
+    if name not in METHODS:
+        raise SettingError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+    return METHODS[name]
