@@ -23,15 +23,15 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
+
+import jaxheading as jh
+from jaxheading.contour import MODES
 from jaxheading.sim.camera import CameraParams, render
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
 from jaxheading.sim.truth import farthest_visible_x, random_pose
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.sim.world import initial_data, make_world
-from mujoco import mjx
-
-import jaxheading as jh
-from jaxheading.contour import MODES
 
 TUNNEL_SEED0 = 1000  # held apart from the seeds CNN training draws from
 

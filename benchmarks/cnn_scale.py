@@ -22,11 +22,11 @@ from benchmarks._timing import machine
 
 def _fly(world, method, model, drones, seed, duration=None, size=(640, 480)):
     import jax
+
+    from jaxheading.params import default_params
     from jaxheading.sim.camera import CameraParams
     from jaxheading.sim.metrics import aggregate
     from jaxheading.sim.rollout import FlightConfig, fly_chunked, tunnel_duration
-
-    from jaxheading.params import default_params
 
     config = FlightConfig(method=method, duration=duration or tunnel_duration(world), cnn=model,
                           camera=CameraParams(width=size[0], height=size[1]))
@@ -56,9 +56,8 @@ def main(argv=None):
     settings = cnn_train.TrainSettings(epochs=args.epochs, batch=args.batch,
                                        eval_images=args.eval_images)
     if args.smoke:
-        from jaxheading.train.cnn_data import DataSettings
-
         from jaxheading.cnn import Architecture
+        from jaxheading.train.cnn_data import DataSettings
 
         settings = cnn_train.TrainSettings(
             epochs=2, steps=2, batch=4, eval_images=4, train_seeds=(100,), test_seeds=(900,),

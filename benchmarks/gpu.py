@@ -349,11 +349,10 @@ class Run:
     def c_pool(self):
         """benchmarks/sim.py's MuJoCo C pool (one process per core), started once."""
         if self._c_pool is None:
-            from jaxheading.sim.rollout import FlightConfig
-            from jaxheading.sim.tunnel import PRESETS
-
             import benchmarks.sim as bsim
             from jaxheading.params import default_params
+            from jaxheading.sim.rollout import FlightConfig
+            from jaxheading.sim.tunnel import PRESETS
 
             self.log(f"starting {self.workers} MuJoCo C worker processes")
             pool = bsim.CBaseline(PRESETS["mjolkudd"], self.workers, "process", 16)
@@ -369,9 +368,8 @@ class Run:
         as `fly` draws them (benchmarks.sim.start_poses_np; every FlightConfig here has
         the default start distribution), computed once for the largest n asked."""
         if self._starts is None or len(self._starts[0]) < n:
-            from jaxheading.sim.rollout import FlightConfig
-
             import benchmarks.sim as bsim
+            from jaxheading.sim.rollout import FlightConfig
 
             self._starts = bsim.start_poses_np(self.world(), FlightConfig(method="lidar"),
                                                bsim.make_keys(7, max(n, 1024)))
@@ -782,9 +780,9 @@ class CameraCWorker:
 
     def run(self, task: dict) -> np.ndarray:
         import mujoco
-        from jaxheading.sim.world import CAMERA_OFFSET
 
         from benchmarks.sim import control_np, quat_to_mat_np
+        from jaxheading.sim.world import CAMERA_OFFSET
 
         w = self.base
         m, qpos0 = w.model, task["qpos"]
@@ -827,13 +825,12 @@ def _cam_task(task: dict) -> np.ndarray:
 
 
 def section_closed_loop(run: Run) -> None:
+    import benchmarks.sim as bsim
+    from jaxheading.params import default_params
     from jaxheading.sim.camera import CameraParams
     from jaxheading.sim.rays import scene_size
     from jaxheading.sim.rollout import FlightConfig, fly
     from jaxheading.sim.tunnel import PRESETS
-
-    import benchmarks.sim as bsim
-    from jaxheading.params import default_params
 
     p = run.plan
     world = run.world()
@@ -979,10 +976,10 @@ def _train_stepper(exe, params, opt_state, keys, xy_sets=None):
 def section_cnn(run: Run) -> None:
     from flax import nnx
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-    from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
-    from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
 
     from jaxheading.cnn import HeadingCNN
+    from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
+    from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
 
     p = run.plan
     data = DataSettings(width=p.cnn_size[0], height=p.cnn_size[1])
@@ -1125,12 +1122,11 @@ def section_cnn(run: Run) -> None:
 # ---------------------------------------------------------------- 5. CMA-ES generation
 
 def section_cmaes(run: Run) -> None:
+    import benchmarks.sim as bsim
+    from jaxheading.params import default_params
     from jaxheading.sim.rays import scene_size
     from jaxheading.sim.rollout import FlightConfig
     from jaxheading.train.cmaes import CmaesSettings, run_cmaes
-
-    import benchmarks.sim as bsim
-    from jaxheading.params import default_params
 
     p = run.plan
     world = run.world()
@@ -1189,14 +1185,13 @@ def section_cmaes(run: Run) -> None:
 # ---------------------------------------------------------------- 6. gradient memory
 
 def section_grad(run: Run) -> None:
+    from jaxheading.params import default_params
     from jaxheading.sim.rays import scene_size
     from jaxheading.sim.rollout import FlightConfig
     from jaxheading.sim.tunnel import PRESETS
     from jaxheading.sim.world import make_world
     from jaxheading.train.grad import GradSettings, grad_config, smooth_loss
     from jaxheading.train.space import encode
-
-    from jaxheading.params import default_params
 
     p = run.plan
     world = run.world()

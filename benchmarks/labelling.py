@@ -179,13 +179,12 @@ def pipelines():
 
 def loop_rows(batch: int, min_time: float) -> list:
     """Method b's closed loop with the labelling before and after: drone-steps/s."""
+    from benchmarks.sim import episode_steps, make_keys
+    from jaxheading.params import default_params
     from jaxheading.sim.camera import CameraParams
     from jaxheading.sim.rollout import FlightConfig, fly
     from jaxheading.sim.tunnel import PRESETS
     from jaxheading.sim.world import make_world
-
-    from benchmarks.sim import episode_steps, make_keys
-    from jaxheading.params import default_params
 
     world = make_world(PRESETS["mjolkudd"])
     config = FlightConfig(method="contour", duration=2.0, camera=CameraParams())

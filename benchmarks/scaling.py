@@ -23,15 +23,15 @@ import time
 
 import jax
 import numpy as np
+
+from benchmarks._timing import machine, progress, time_calls
+from jaxheading.params import default_params
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.sim.world import make_world
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.space import decode, grid_points
 from jaxheading.train.sweep import episode_keys
-
-from benchmarks._timing import machine, progress, time_calls
-from jaxheading.params import default_params
 
 
 def device_counts(available: int, wanted=(1, 2, 4, 8)) -> list[int]:

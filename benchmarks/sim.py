@@ -70,6 +70,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax import lax
+from mujoco import mjx
+
+from benchmarks._timing import machine, print_machine_header, time_calls
+from benchmarks._timing import progress as _progress
+from jaxheading.params import default_params
 from jaxheading.sim import rollout as _rollout
 from jaxheading.sim import world as _world
 from jaxheading.sim.controller import Command, ControllerParams, G, control
@@ -77,11 +82,6 @@ from jaxheading.sim.lidar import LidarSensor
 from jaxheading.sim.metrics import WINDOW, locate, tunnel_arrays
 from jaxheading.sim.rollout import FlightConfig, fly
 from jaxheading.sim.tunnel import PRESETS, WALL_GROUP, TunnelSpec, tunnel_meta
-from mujoco import mjx
-
-from benchmarks._timing import machine, print_machine_header, time_calls
-from benchmarks._timing import progress as _progress
-from jaxheading.params import default_params
 
 DEFAULT_BATCHES = {"cpu": "1,16,64,256", "accel": "1,64,256,1024,4096"}
 DEFAULT_CAMERA_BATCHES = {"cpu": "1,4", "accel": "1,16,64"}

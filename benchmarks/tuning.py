@@ -25,6 +25,8 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxheading.params import default_params
 from jaxheading.sim.rollout import FlightConfig, tunnel_duration
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.sim.world import make_world
@@ -34,8 +36,6 @@ from jaxheading.train.cost import hard_cost
 from jaxheading.train.grad import GradSettings, best_iterate, run_grad
 from jaxheading.train.space import axes, decode, encode, gains_of
 from jaxheading.train.sweep import SweepSettings, episode_keys, run_sweep, sweep_table
-
-from jaxheading.params import default_params
 
 
 def _score(runner, method, u, keys) -> float:

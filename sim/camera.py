@@ -55,12 +55,12 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxheading.sim.lidar import sensor_pose
-from jaxheading.sim.rays import scene_normals, scene_of, trace_scene
-from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
+from jaxheading.sim.lidar import sensor_pose
+from jaxheading.sim.rays import scene_normals, scene_of, trace_scene
+from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
 __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear", "expose",
            "render", "render_scene"]

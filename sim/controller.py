@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxheading.sim import world as _world
 
 from jaxheading.pytree import pytree_dataclass
+from jaxheading.sim import world as _world
 
 __all__ = ["ControllerParams", "Command", "control", "euler_zyx"]
 

@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jaxheading.sim.camera import render
-from jaxheading.sim.lidar import beam_angles, lidar_scan
-from jaxheading.sim.tunnel import PRESETS
 from mujoco import mjx
 
 from jaxheading import methods
+from jaxheading.sim.camera import render
+from jaxheading.sim.lidar import beam_angles, lidar_scan
+from jaxheading.sim.tunnel import PRESETS
 
 __all__ = ["trace_arrays", "alive_ticks", "tunnel_name", "tick_dt", "static_data", "drone_params",
            "frames", "lidar_line_x", "MARK_TEXT"]

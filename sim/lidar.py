@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxheading.sim.rays import trace_rays
 from mujoco import mjx
 
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
+from jaxheading.sim.rays import trace_rays
 
 __all__ = ["LidarSensor", "beam_angles", "lidar_scan", "sensor_pose"]
 

@@ -19,6 +19,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from jaxheading.runtime.moore import moore_boundary
 from jaxheading.sim.frames import (
     MARK_TEXT,
     alive_ticks,
@@ -30,8 +32,6 @@ from jaxheading.sim.frames import (
 )
 from jaxheading.sim.metrics import metrics_arrays
 from jaxheading.sim.tunnel import CRATE_RGBA, PIPE_RGBA
-
-from jaxheading.runtime.moore import moore_boundary
 
 __all__ = ["save_topdown", "save_yaw_rates", "save_camera_strip", "new_figure", "draw_plan",
            "plan_span"]
@@ -100,8 +100,9 @@ def _box_outline(centre, rot, half):
 
 def draw_plan(ax, world, lw=1.6):
     """Tunnel floor, walls, back wall, finish line and clutter footprints on `ax`."""
-    from jaxheading.sim.rollout import FINISH_MARGIN
     from matplotlib.patches import Polygon
+
+    from jaxheading.sim.rollout import FINISH_MARGIN
 
     meta = world.meta
     c, n, hw = meta.centre[:, :2], meta.normal[:, :2], meta.half_width[:, None]

@@ -29,9 +29,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax import lax
-from jaxheading.sim.tunnel import WALL_GROUP
 
 from jaxheading.pytree import pytree_dataclass
+from jaxheading.sim.tunnel import WALL_GROUP
 
 __all__ = ["Scene", "scene_of", "stack_scenes", "cast_scene", "trace_scene", "scene_normals",
            "cast_rays", "trace_rays"]

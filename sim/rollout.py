@@ -23,11 +23,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxheading.sim import world as _world
-from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
-from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
-from jaxheading.sim.metrics import locate, tunnel_arrays
-from jaxheading.sim.tunnel import MAV_RADIUS
 from mujoco import mjx
 
 import jaxheading as jh
@@ -35,6 +30,11 @@ from jaxheading import methods
 from jaxheading import rate as _rate
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
+from jaxheading.sim import world as _world
+from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
+from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
+from jaxheading.sim.metrics import locate, tunnel_arrays
+from jaxheading.sim.tunnel import MAV_RADIUS
 
 __all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
            "init_state", "advance", "finish", "timing", "tunnel_duration", "FINISH_MARGIN",

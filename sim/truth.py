@@ -18,11 +18,11 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxheading.pytree import pytree_dataclass
 from jaxheading.sim.lidar import sensor_pose
 from jaxheading.sim.rays import cast_scene, scene_of, stack_scenes
 from jaxheading.sim.world import CAMERA_OFFSET
-
-from jaxheading.pytree import pytree_dataclass
 
 __all__ = ["Centreline", "centreline_of", "stack_centrelines", "stack_tunnels",
            "farthest_visible_x", "farthest_visible_x_in", "random_pose", "random_pose_in",

@@ -13,6 +13,8 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+
+from jaxheading.runtime.moore import moore_boundary
 from jaxheading.sim.frames import (
     MARK_TEXT,
     alive_ticks,
@@ -24,8 +26,6 @@ from jaxheading.sim.frames import (
     tunnel_name,
 )
 from jaxheading.sim.plots import draw_plan, new_figure, plan_span
-
-from jaxheading.runtime.moore import moore_boundary
 
 __all__ = ["write_video"]
 
@@ -175,6 +175,7 @@ def write_video(path, world, config, params, trace, drone=0, fps=None, progress=
     """mp4 (H.264) of drone `drone`'s onboard camera at every alive tick, estimator drawn in
     red, beside a top-down view of its path so far; `progress(n)` after each batch of n."""
     import imageio.v2 as iio2
+
     from jaxheading.sim.rollout import camera_params
 
     tr = trace_arrays(trace)

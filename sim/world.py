@@ -17,10 +17,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jaxheading.sim.tunnel import TunnelMeta, TunnelSpec, build_tunnel, tunnel_meta
 from mujoco import mjx
 
 from jaxheading.runtime.schema import PAPER
+from jaxheading.sim.tunnel import TunnelMeta, TunnelSpec, build_tunnel, tunnel_meta
 
 __all__ = ["World", "make_world", "build_world_spec", "export_xml", "MAV_MASS", "TIMESTEP"]
 

@@ -7,13 +7,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
+
 from jaxheading.sim.camera import CameraParams, expose, pixel_rays, render, render_linear
 from jaxheading.sim.lidar import sensor_pose
 from jaxheading.sim.rays import cast_rays
 from jaxheading.sim.tunnel import PRESETS, WALL_GROUP
 from jaxheading.sim.world import CAMERA_OFFSET, initial_data, make_world
-from mujoco import mjx
-
 from jaxheading.synthetic import _camera_rays, vanishing_point_x
 
 SMALL = CameraParams(width=64, height=48)

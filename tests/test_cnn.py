@@ -13,8 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from jaxheading.train import cnn_train
-from jaxheading.train.cnn_data import DataSettings, paper_label, sample_batch, tunnel_set
 
 import jaxheading as jh
 from jaxheading.cnn import (
@@ -25,6 +23,8 @@ from jaxheading.cnn import (
     preprocess,
     weights_dict,
 )
+from jaxheading.train import cnn_train
+from jaxheading.train.cnn_data import DataSettings, paper_label, sample_batch, tunnel_set
 
 TINY = Architecture(widths=(4, 8), dense=8)
 SMALL_DATA = DataSettings(width=64, height=48)
@@ -255,6 +255,7 @@ def test_cnn_method_needs_weights_and_resume_refuses_other_settings(tmp_path):
 
 def test_shards_round_trip_and_real_images_are_labelled_by_method_a(tmp_path, tunnels):
     import imageio.v3 as iio
+
     from jaxheading.train.cnn_data import generate, label_folder, load_shards, save_shards
 
     data = generate(tunnels, SMALL_DATA, jax.random.key(5), 5, chunk=5)

@@ -18,15 +18,15 @@ import time
 from pathlib import Path
 
 import pytest
+
+from jaxheading.app import cli
 from jaxheading.train.sweep import (
     SweepSettings,
-    _check_settings,
+    check_sweep,
     chunk_owner,
     chunk_slices,
     owned_items,
 )
-
-from jaxheading.app import cli
 
 REPO = Path(__file__).resolve().parents[1]
 # 2x2 cells x 2 episodes = 8 items in chunks of 2: 4 chunks, 2 per process
@@ -138,7 +138,7 @@ def test_processes_creating_the_same_sweep_at_once_agree(tmp_path):
     def claim():
         start.wait()
         try:
-            _check_settings(out, settings)
+            check_sweep(out, settings)
         except Exception as err:  # noqa: BLE001 (collected, asserted below)
             errors.append(err)
 
@@ -151,7 +151,7 @@ def test_processes_creating_the_same_sweep_at_once_agree(tmp_path):
     assert [p.name for p in out.iterdir()] == ["sweep.json"]  # no temporary file left
     assert json.loads((out / "sweep.json").read_text())["chunk"] == 2
     with pytest.raises(ValueError, match="different sweep"):
-        _check_settings(out, dataclasses.replace(settings, episodes=3))
+        check_sweep(out, dataclasses.replace(settings, episodes=3))
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -8,6 +8,8 @@ import imageio.v3 as iio
 import jax
 import numpy as np
 import pytest
+
+from jaxheading.params import default_params
 from jaxheading.sim import metrics as sim_metrics
 from jaxheading.sim import plots, video
 from jaxheading.sim.camera import CameraParams
@@ -15,8 +17,6 @@ from jaxheading.sim.frames import lidar_line_x
 from jaxheading.sim.rollout import FlightConfig, Metrics, Trace, fly_chunked, timing
 from jaxheading.sim.tunnel import TunnelSpec
 from jaxheading.sim.world import make_world
-
-from jaxheading.params import default_params
 
 SMALL = CameraParams(width=64, height=48)
 N_DRONES = 3

@@ -108,11 +108,12 @@ def _tunnel(rng, w, h, seed):
 def _sim_inputs(n: int = 8):
     """`n` MJX frames (120x160) and lidar scans along the S-shaped mjolkudd tunnel."""
     import mujoco
+    from mujoco import mjx
+
     from jaxheading.sim.camera import CameraParams, render
     from jaxheading.sim.lidar import LidarSensor, lidar_scan
     from jaxheading.sim.tunnel import PRESETS
     from jaxheading.sim.world import make_world
-    from mujoco import mjx
 
     world = make_world(PRESETS["mjolkudd"])
     meta = world.meta

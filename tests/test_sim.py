@@ -8,13 +8,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
+
+import jaxheading as jh
 from jaxheading.sim import tunnel as tn
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
 from jaxheading.sim.rollout import FlightConfig, fly, rollout
 from jaxheading.sim.world import check_materials, export_xml, initial_data, make_world
-from mujoco import mjx
-
-import jaxheading as jh
 
 _forward = jax.jit(mjx.forward)
 
@@ -333,10 +333,9 @@ def test_chunked_flight_equals_one_shot(mjolkudd):
 def test_camera_estimators_follow_a_bend(mjolkudd, s, side):
     # mjolkudd's S bends right before x = 7.5 m and left before x = 22.5 m: a MAV on the
     # centreline facing the local tangent sees the far end on that side of the image.
+    import jaxheading as jh
     from jaxheading.sim.camera import CameraParams, render
     from jaxheading.sim.truth import farthest_visible_x
-
-    import jaxheading as jh
 
     meta = mjolkudd.meta
     i = int(np.argmin(np.abs(meta.s - s)))

@@ -23,10 +23,13 @@ import textwrap
 
 import jax
 import jax.numpy as jnp
-import jaxheading.train.cmaes
-import jaxheading.train.sweep
 import numpy as np
 import pytest
+
+import jaxheading as jh
+import jaxheading.train.cmaes
+import jaxheading.train.sweep
+from jaxheading.params import default_params
 from jaxheading.sim.lidar import LidarSensor
 from jaxheading.sim.rollout import FlightConfig, Metrics
 from jaxheading.sim.tunnel import TunnelSpec
@@ -36,10 +39,13 @@ from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 from jaxheading.train.cost import CostWeights, evaluate, hard_cost, smooth_cost
 from jaxheading.train.grad import GradSettings, grad_config, run_grad, smooth_loss
 from jaxheading.train.space import axes, decode, encode, grid_points
-from jaxheading.train.sweep import SweepSettings, episode_keys, run_sweep, sweep_table
-
-import jaxheading as jh
-from jaxheading.params import default_params
+from jaxheading.train.sweep import (
+    SweepSettings,
+    episode_keys,
+    missing_chunks,
+    run_sweep,
+    sweep_table,
+)
 
 # A 2 m wide tunnel with one bend: wide enough for the paper's gains, narrow enough that
 # weak turning (theta_geom near its upper bound, a 0.1 rad/s rate limit) from the wider
@@ -211,17 +217,24 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(world, runners,
     partial = sweep_table(out, SETTINGS)
     assert [r["cell"] for r in partial] == list(range(11))
     assert [r["episodes"] for r in partial] == [3] * 10 + [2]  # cell 10 is split
-    # a kill during the next chunk's write leaves its temporary file half written
-    stray = out / "chunks" / "chunk_00001.tmp"
+    # a kill during the next chunk's write leaves its temporary file half written, and a
+    # chunk file cut short (a full disk, a copy interrupted) must not count as finished
+    stray = out / "chunks" / ".chunk_00001.csv.0badf00d.tmp"
     stray.write_text("cell,episode,theta_geom\n10,2,0.")
+    whole = (reference_sweep / "chunks" / "chunk_00001.csv").read_text()
+    (out / "chunks" / "chunk_00001.csv").write_text(whole[: len(whole) // 2])
     assert sweep_table(out, SETTINGS) == partial  # only whole chunks count
+    assert missing_chunks(out, SETTINGS) == [1]
     seen = []
     assert run_sweep(world, CONFIG, SETTINGS, out, progress=seen.append,
                      devices=one_device) == 1
     assert seen == [32, 4]  # the chunk on disk is reported too
     assert run_sweep(world, CONFIG, SETTINGS, out, devices=one_device) == 0  # all done
-    assert not stray.exists()
+    stray.unlink()  # ignored throughout: never read as a chunk
     assert _chunk_files(out) == _chunk_files(reference_sweep)
+    # a chunk of another sweep (another tunnel, the same file names) is never mixed in
+    other = dataclasses.replace(SETTINGS, tunnel_spec={"length": 7.0})
+    assert missing_chunks(out, other) == [0, 1]
     table = sweep_table(out, SETTINGS)
     assert table == sweep_table(reference_sweep, SETTINGS)  # exactly: the same floats
     assert [r["episodes"] for r in table] == [3] * 12

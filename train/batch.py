@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
 from jaxheading.sim.rollout import FlightConfig, Metrics, rollout
 
 __all__ = ["BatchRunner"]

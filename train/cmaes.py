@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from evosax.algorithms import CMA_ES
+
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner

@@ -18,6 +18,7 @@ device with no host round trip. `generate` draws N samples in fixed-size jitted 
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 from pathlib import Path
 
@@ -26,15 +27,16 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
-from jaxheading.sim.camera import CameraParams, render_scene
-from jaxheading.sim.truth import farthest_visible_x_in, random_pose_in, stack_tunnels
-from jaxheading.sim.tunnel import random_tunnel
-from jaxheading.sim.world import make_world
 
 import jaxheading as jh
 from jaxheading.cnn import INPUT_SIZE, preprocess
 from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import PAPER
+from jaxheading.sim.camera import CameraParams, render_scene
+from jaxheading.sim.truth import farthest_visible_x_in, random_pose_in, stack_tunnels
+from jaxheading.sim.tunnel import random_tunnel
+from jaxheading.sim.world import make_world
+from jaxheading.train.files import write_atomic
 
 __all__ = ["DataSettings", "TunnelSet", "tunnel_set", "sample", "sample_batch", "generate",
            "save_shards", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
@@ -151,9 +153,11 @@ def save_shards(out, data: dict, shard: int = 4096, meta: dict | None = None) ->
     paths = []
     for i, start in enumerate(range(0, n, shard)):
         path = out / f"shard_{i:05d}.npz"
-        np.savez_compressed(path, **{f: data[f][start:start + shard] for f in FIELDS})
-        paths.append(path)
-    (out / "meta.json").write_text(json.dumps({"samples": n, **(meta or {})}, indent=1))
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **{f: data[f][start:start + shard] for f in FIELDS})
+        paths.append(write_atomic(path, buffer.getvalue()))
+    # meta.json last: a cache without it (a kill while writing) is rendered again
+    write_atomic(out / "meta.json", json.dumps({"samples": n, **(meta or {})}, indent=1))
     return paths
 
 

@@ -32,10 +32,10 @@ import numpy as np
 import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
+from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
 __all__ = ["TrainSettings", "mape", "make_optimizer", "make_step", "replicate", "evaluate", "train",
            "CPU_DEFAULTS"]
@@ -228,6 +228,10 @@ def plot_history(out: Path, history: list[dict]) -> Path | None:
     return path
 
 
+class TrainingDiverged(FloatingPointError):
+    """The loss went non-finite; the run stops and exports nothing."""
+
+
 def _checkpointer(out: Path):
     import orbax.checkpoint as ocp
 
@@ -330,15 +334,18 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     history = []
     if start and (out / "history.csv").exists():
         with (out / "history.csv").open() as handle:
-            history = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+            history = [{k: int(v) if k == "epoch" else float(v) for k, v in row.items()}
+                       for row in csv.DictReader(handle)]
         history = [h for h in history if h["epoch"] <= start]
 
     step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh)
     batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    rng = np.random.default_rng([settings.seed, start])
     train_s, epoch_s = 0.0, []
     for epoch in range(start + 1, settings.epochs + 1):
         t_epoch = time.perf_counter()
+        # Batches drawn from (seed, epoch) alone: a run resumed after epoch k draws what an
+        # uninterrupted one does, so both end with the same weights, bit for bit.
+        rng = np.random.default_rng([settings.seed, epoch])
         losses = []
         for _ in range(settings.steps):
             key, k_step = jax.random.split(key)
@@ -352,6 +359,10 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
             if progress:
                 progress("step", 1)
         train_loss = float(np.mean(jax.device_get(losses)))
+        if not math.isfinite(train_loss):  # stop before a NaN reaches a checkpoint or export
+            raise TrainingDiverged(f"training diverged in epoch {epoch} (mean loss "
+                                   f"{train_loss}); nothing was exported: lower --lr "
+                                   f"(now {settings.lr:g}) and start again in a new --out")
         epoch_s.append(time.perf_counter() - t_epoch)
         train_s += epoch_s[-1]
         val_m = evaluate(_predict(graphdef, params, val["x"]), val)

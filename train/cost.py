@@ -17,9 +17,9 @@ differences between candidates are differences of gains, not of luck.
 from __future__ import annotations
 
 import jax
-from jaxheading.sim.rollout import FlightConfig, Metrics, rollout, timing
 
 from jaxheading.pytree import pytree_dataclass
+from jaxheading.sim.rollout import FlightConfig, Metrics, rollout, timing
 
 __all__ = ["CostWeights", "DEFAULT_WEIGHTS", "hard_cost", "smooth_cost", "evaluate",
            "population_metrics"]

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
 from jaxheading.sim.rollout import FlightConfig, rollout, timing
 from jaxheading.train import space
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, smooth_cost

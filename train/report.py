@@ -65,10 +65,9 @@ def write_bundle(out, params, metrics: dict, prov: dict, model=None) -> Path:
     and the metrics go into the provenance beside `prov` (tunnel, seed, versions, devices).
     A learned method carries its network, `model`.
     """
-    from jaxheading.train.space import gains_of
-
     from jaxheading import __version__
     from jaxheading.export import export_bundle
+    from jaxheading.train.space import gains_of
 
     provenance = {**prov, "created": prov.get("date") or datetime.datetime.now(
                       datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -2,8 +2,11 @@
 
 All cells x episodes are one flat list of work items flown in fixed-size chunks by a
 `BatchRunner`. Each finished chunk is written at once, atomically, as its own CSV under
-`OUT/chunks/`; a sweep that is interrupted (Ctrl-C, a kill) and started again with the
-same settings skips the chunks on disk and loses nothing. Every cell flies the same R
+`OUT/chunks/`, sealed with a checksum and the run's identity (`train.files`); a sweep
+that is interrupted (Ctrl-C, a kill) and started again with the same settings skips the
+chunks whose seal holds, flies the rest (a cut or foreign chunk among them) and loses
+nothing. The identity is a hash of the full settings, the tunnel's content and the CNN's
+weights included, so a resume never mixes two tunnels. Every cell flies the same R
 episodes (common random numbers).
 
 Several processes (`jax.distributed`, one per node) share one sweep without talking to each
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import uuid
@@ -24,16 +28,18 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from jaxheading.params import params_from_settings
 from jaxheading.sim.rollout import FlightConfig, Metrics
 from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
+from jaxheading.train.files import identity, sealed, unseal, write_atomic
 from jaxheading.train.space import grid_points
 
-from jaxheading.params import params_from_settings
-
 __all__ = ["SweepSettings", "run_sweep", "sweep_table", "episode_keys", "chunk_slices",
-           "chunk_owner", "owned_items", "missing_chunks", "gather_from_processes"]
+           "chunk_owner", "owned_items", "missing_chunks", "gather_from_processes", "check_sweep",
+           "chunk_path"]
 
 METRIC_FIELDS = [f.name for f in dataclasses.fields(Metrics)]
 BARRIER_TIMEOUT_S = 7 * 24 * 3600  # a finished process may wait long for the slowest one
@@ -52,6 +58,13 @@ class SweepSettings:
     duration: float = 0.0  # s; 0 = long enough for the tunnel
     weights: str | None = None  # method cnn: the network flown (a resume must match)
     estimator: dict = dataclasses.field(default_factory=dict)  # settings off the defaults
+    tunnel_spec: dict | None = None  # the tunnel's content (a file's text can change)
+    weights_sha256: str | None = None  # method cnn: a digest of the network's weights
+
+    @property
+    def identity(self) -> str:
+        """What makes a resume the same sweep: a hash of every field."""
+        return identity(_as_json(self))
 
     def base_params(self):
         """The params every cell flies, its gains aside: the defaults with `estimator`."""
@@ -93,23 +106,36 @@ def chunk_path(out, chunk: int) -> Path:
     return Path(out) / "chunks" / f"chunk_{chunk:05d}.csv"
 
 
+def _read_chunk(path: Path, settings: SweepSettings) -> list[dict] | None:
+    """A chunk's rows, or None if it is absent, cut, changed or from another sweep."""
+    try:
+        body = unseal(path.read_text(), settings.identity)
+    except (OSError, UnicodeDecodeError):
+        return None
+    return None if body is None else list(csv.DictReader(io.StringIO(body)))
+
+
 def missing_chunks(out, settings: SweepSettings) -> list[int]:
-    """Indices of the chunks not (yet) on disk."""
-    return [c for c in range(len(chunk_slices(settings))) if not chunk_path(out, c).exists()]
+    """Indices of the chunks not (yet) on disk whole, for this sweep."""
+    return [c for c in range(len(chunk_slices(settings)))
+            if _read_chunk(chunk_path(out, c), settings) is None]
 
 
-def _write_chunk(path: Path, rows: list[dict]):
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-        handle.flush()
-        os.fsync(handle.fileno())
-    tmp.replace(path)  # atomic: a chunk file is either whole or absent
+def _write_chunk(path: Path, rows: list[dict], settings: SweepSettings):
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(path, sealed(text.getvalue(), settings.identity))  # whole or absent
 
 
-def _check_settings(out: Path, settings: SweepSettings):
+def _as_json(settings: SweepSettings) -> dict:
+    mine = dataclasses.asdict(settings)
+    mine["cells"] = list(settings.cells)
+    return json.loads(json.dumps(mine))
+
+
+def check_sweep(out: Path, settings: SweepSettings):
     """Write OUT/sweep.json, or check the one there: a resume must be the same sweep.
 
     Several processes may start a sweep at the same moment: the file is written whole under
@@ -117,8 +143,7 @@ def _check_settings(out: Path, settings: SweepSettings):
     reads half a file and identical settings from a second writer are accepted.
     """
     meta = out / "sweep.json"
-    mine = dataclasses.asdict(settings)
-    mine["cells"] = list(settings.cells)
+    mine = {**_as_json(settings), "identity": settings.identity}
     if not meta.exists():
         out.mkdir(parents=True, exist_ok=True)
         tmp = out / f".sweep.json.{uuid.uuid4().hex}.tmp"  # unique across hosts, unlike a pid
@@ -152,7 +177,7 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
         raise ValueError(f"need 0 <= process_index < process_count, got {process_index} "
                          f"and {process_count}")
     out = Path(out)
-    _check_settings(out, settings)
+    check_sweep(out, settings)
     (out / "chunks").mkdir(exist_ok=True)
     cell, episode = _work_items(settings)
     u = grid_points(*settings.cells)
@@ -166,7 +191,7 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
         if chunk_owner(c, process_count) != process_index:
             continue
         path = chunk_path(out, c)
-        if path.exists():
+        if _read_chunk(path, settings) is not None:
             if progress:
                 progress(len(cell[items]))
             continue
@@ -183,7 +208,7 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
             row.update({f: float(getattr(metrics, f)[j]) for f in METRIC_FIELDS})
             row["cost"] = float(cost[j])
             rows.append(row)
-        _write_chunk(path, rows)
+        _write_chunk(path, rows, settings)
         flown += 1
         if progress:
             progress(len(rows))
@@ -217,9 +242,8 @@ def gather_from_processes(name: str, value: int, process_index: int, process_cou
 def sweep_table(out, settings: SweepSettings) -> list[dict]:
     """Per cell: gains, episodes, success rate, mean cost and metrics (from the chunk files)."""
     rows = []
-    for path in sorted((Path(out) / "chunks").glob("chunk_*.csv")):
-        with path.open() as handle:
-            rows.extend(csv.DictReader(handle))
+    for c in range(len(chunk_slices(settings))):
+        rows.extend(_read_chunk(chunk_path(out, c), settings) or [])
     axes = [a.name for a in space.axes(settings.method)]
     by_cell: dict[int, list[dict]] = {}
     for row in rows:

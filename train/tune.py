@@ -11,15 +11,15 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from jaxheading import methods
+from jaxheading.params import params_from_settings, settings_of
 from jaxheading.sim.rollout import FlightConfig, tunnel_duration
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.sim.world import make_world
 from jaxheading.train import report, space
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
-
-from jaxheading import methods
-from jaxheading.params import params_from_settings, settings_of
 
 __all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "check_settings", "run_tune", "run_sweep_report"]
 
@@ -101,6 +101,21 @@ def _world_and_config(s: dict):
     return spec, world, FlightConfig(method=s["method"], duration=duration, cnn=cnn)
 
 
+def _weights_digest(model) -> str | None:
+    """sha256 of a network's weights (names, shapes, bytes): part of a sweep's identity."""
+    if model is None:
+        return None
+    import hashlib
+
+    from jaxheading.cnn import weights_dict
+
+    digest = hashlib.sha256()
+    for name, array in sorted(weights_dict(model).items()):
+        digest.update(f"{name}{array.shape}{array.dtype}".encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
 def _summary(metrics, weights=DEFAULT_WEIGHTS) -> dict:
     from jaxheading.sim.metrics import aggregate
 
@@ -117,8 +132,9 @@ def _evaluate(runner: BatchRunner, params, keys) -> dict:
 
 def run_tune(s: dict, say=print) -> dict:
     """CMA-ES or Adam from the paper's gains; before/after on common evaluation episodes."""
-    from jaxheading.train.sweep import episode_keys
     from tqdm import tqdm
+
+    from jaxheading.train.sweep import episode_keys
 
     out = Path(s["out"])
     spec, world, config = _world_and_config(s)
@@ -200,23 +216,27 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     share of the chunks, all wait for the last one, and process 0 alone writes the report
     from the chunk files in the shared OUT folder; the others return a short summary.
     """
+    from tqdm import tqdm
+
     from jaxheading.train.sweep import (
         SweepSettings,
+        check_sweep,
         gather_from_processes,
         missing_chunks,
         owned_items,
         run_sweep,
         sweep_table,
     )
-    from tqdm import tqdm
 
     out = Path(s["out"])
     spec, world, config = _world_and_config(s)
     settings = SweepSettings(method=s["method"], tunnel=s["tunnel"], cells=s["cells_shape"],
                              episodes=s["episodes"], seed=s["seed"], chunk=s["chunk"],
                              duration=config.duration, weights=s.get("weights"),
-                             estimator=s["estimator"])
+                             estimator=s["estimator"], tunnel_spec=spec.to_dict(),
+                             weights_sha256=_weights_digest(config.cnn))
     lead = process_index == 0
+    check_sweep(out, settings)  # a different sweep in OUT is refused before anything is written
     if lead:
         report.write_json(out / "config.json", {"command": "sweep", **{
             k: v for k, v in s.items() if k != "cells_shape"}})
@@ -253,7 +273,7 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
                "chunks_flown_now": flown, "processes": process_count,
                "chunks_flown_by_process": flown_by, "seconds": elapsed,
                "rollouts_per_s": (flown * settings.chunk) / elapsed if flown else None,
-               "best": best, "provenance": prov}
+               "best": best, "identity": settings.identity, "provenance": prov}
     report.write_json(out / "summary.json", summary)
     report.write_bundle(out, gains, best, prov, model=config.cnn)
     say("best cell: " + ", ".join(f"{a.name} {best[a.name]:.3f}" for a in axes) +

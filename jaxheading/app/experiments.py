@@ -59,7 +59,11 @@ def _run_experiment(args, name: str) -> int:
         local = jax.local_devices()
         print(f"jaxheading sweep: process {share['process_index']} of {share['process_count']}"
               f", {len(local)} local devices ({local[0].device_kind})", file=sys.stderr)
-    tune.run_sweep_report(settings, **share)
+    try:
+        tune.run_sweep_report(settings, **share)
+    except ValueError as err:  # OUT holds another sweep: refused before anything is written
+        print(f"jaxheading sweep: {err}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -165,6 +169,9 @@ def cmd_train_cnn(args) -> int:
     except ValueError as err:
         print(f"jaxheading train-cnn: {err}", file=sys.stderr)
         return 2
+    except cnn_train.TrainingDiverged as err:
+        print(f"jaxheading train-cnn: {out}: {err}", file=sys.stderr)
+        return 1
     finally:
         for bar in bars.values():
             bar.close()

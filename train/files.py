@@ -1,0 +1,64 @@
+"""Files a run writes and a resume trusts: atomic writes, checksummed records, run identity.
+
+    write_atomic(path, data)        the whole file or none of it (temp file, fsync, rename)
+    sealed(text, identity) / unseal(text, identity)
+                                    a text record ending in a checksum line; unseal returns
+                                    None for a truncated, edited or foreign record
+    identity(config)                sha256 of a config's canonical JSON: what makes a run
+                                    the same run (resumes must match it exactly)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import uuid
+from pathlib import Path
+
+__all__ = ["write_atomic", "sealed", "unseal", "identity", "SEAL"]
+
+SEAL = "# jaxheading sha256="
+
+
+def write_atomic(path, data: bytes | str) -> Path:
+    """Write `data` to `path` so a reader (or a resume after a kill) sees all or nothing."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    raw = data.encode() if isinstance(data, str) else data
+    try:
+        with tmp.open("wb") as handle:
+            handle.write(raw)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def _digest(body: str, run: str) -> str:
+    return hashlib.sha256(f"{run}\n{body}".encode()).hexdigest()
+
+
+def sealed(body: str, run: str) -> str:
+    """`body` (ending in a newline) plus a last line sealing it to the run `run`."""
+    if not body.endswith("\n"):
+        body += "\n"
+    return f"{body}{SEAL}{_digest(body, run)} run={run}\n"
+
+
+def unseal(text: str, run: str) -> str | None:
+    """The body of a record `sealed` for run `run`; None if it is cut, changed or foreign."""
+    body, sep, last = text.rstrip("\n").rpartition("\n")
+    if not sep or not last.startswith(SEAL):
+        return None
+    body += "\n"
+    return body if last == f"{SEAL}{_digest(body, run)} run={run}" else None
+
+
+def identity(config: dict) -> str:
+    """A short, stable id of a run's full configuration (sorted-key JSON, sha256)."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
