@@ -163,18 +163,20 @@ def cmd_train_cnn(args) -> int:
     n_eval = settings.eval_images * (1 if settings.images else 2)
     bars = {"data": tqdm(total=settings.images + n_eval, desc="render frames", unit="frame"),
             "step": tqdm(total=settings.epochs * settings.steps, desc="train", unit="step")}
+    failure = None
     try:
         result = cnn_train.train(settings, out, lambda kind, n: bars[kind].update(n),
                                  log=tqdm.write, data_dir=args.data, real_dir=args.real)
     except ValueError as err:
-        print(f"jaxheading train-cnn: {err}", file=sys.stderr)
-        return 2
+        failure = (f"jaxheading train-cnn: {err}", 2)
     except cnn_train.TrainingDiverged as err:
-        print(f"jaxheading train-cnn: {out}: {err}", file=sys.stderr)
-        return 1
+        failure = (f"jaxheading train-cnn: {out}: {err}", 1)
     finally:
         for bar in bars.values():
             bar.close()
+    if failure:  # after the bars are closed, so the message stands on a line of its own
+        print(failure[0], file=sys.stderr)
+        return failure[1]
     summary = result["summary"]
     provenance = {"command": "train-cnn", "settings": settings.to_dict(),
                   "created": datetime.datetime.now(datetime.timezone.utc).isoformat(
