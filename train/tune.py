@@ -266,7 +266,7 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     report.write_csv(out / "sweep.csv", table)
     report.plot_heatmaps(out, table, axes, settings.cells)
     best = min(table, key=lambda r: r["cost"])
-    gains = settings.base_params().replace(**{a.name: best[a.name] for a in axes})
+    best_params = settings.base_params().replace(**{a.name: best[a.name] for a in axes})
     prov = report.provenance(s["tunnel"], spec, s["seed"])
     summary = {"command": "sweep", "method": s["method"], "cells": list(settings.cells),
                "episodes_per_cell": settings.episodes, "rollouts": total,
@@ -275,7 +275,7 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
                "rollouts_per_s": (flown * settings.chunk) / elapsed if flown else None,
                "best": best, "identity": settings.identity, "provenance": prov}
     report.write_json(out / "summary.json", summary)
-    report.write_bundle(out, gains, best, prov, model=config.cnn)
+    report.write_bundle(out, best_params, best, prov, model=config.cnn)
     say("best cell: " + ", ".join(f"{a.name} {best[a.name]:.3f}" for a in axes) +
         f"  cost {best['cost']:.3f}  success {best['success_rate']:.0%}  "
         f"({total} rollouts, {flown} chunks flown now, {elapsed:.0f} s); report in {out}/")
