@@ -1213,7 +1213,7 @@ def section_grad(run: Run) -> None:
         settings = GradSettings(method="lidar", episodes=batch, horizon=p.grad_horizon)
         config = grad_config(FlightConfig(method="lidar"), settings, float(w.meta.length))
         return jax.jit(jax.value_and_grad(
-            lambda u, keys: smooth_loss(w, config, "lidar", u, keys)))
+            lambda u, keys: smooth_loss(w, config, default_params("lidar"), u, keys)))
 
     def keys(batch, seed=0, device=None):
         k = jax.random.split(jax.random.key(seed), batch)
