@@ -33,11 +33,33 @@ def keep_workers_on_cpu() -> None:
 
 
 def spawn_pool(workers: int, initializer, initargs) -> ProcessPoolExecutor:
-    """Worker processes, spawned (forking a process that runs JAX is unsafe)."""
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+    """Worker processes, spawned (forking a process that runs JAX is unsafe), and started
+    before this returns (a few trivial tasks per worker), so that no timing pays for it."""
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=initializer, initargs=initargs)
+    try:
+        list(pool.map(_ready, range(4 * workers)))
+    except BaseException:
+        pool.shutdown(cancel_futures=True)
+        raise
+    return pool
 
 
+def c_lidar_rate(run, config, drones: int, steps: int, what: str, min_time: float,
+                 reps: int) -> tuple[float, dict]:
+    """(drone-steps/s, timing) of `drones` lidar episodes of `steps` physics steps flown
+    with the paper's lidar params in MuJoCo C on the run's pool (`Run.c_pool`:
+    benchmarks/sim.py's CBaseline, mj_step + mj_multiRay at 10 Hz), from the start states
+    `fly` draws; logs "C lidar loop, `what`" first."""
+    import benchmarks.sim as bsim
+    from jaxheading.params import default_params
+
+    pool = run.c_pool()
+    qpos, i0 = run.starts(drones)
+    run.log(f"C lidar loop, {what}")
+    task = bsim.lidar_task_params(config, default_params("lidar"))
+    timing, _ = bsim.bench_c(pool, qpos, i0, steps, task, config, 0, min_time, reps)
+    return drones * steps / timing["median_s"], timing
 
 
 _WORKER: dict = {}  # per worker process: frames, scans and the baseline functions
@@ -71,7 +93,8 @@ def cv_task(task) -> list:
     return [fn(frames[c]) for c in codes]
 
 
-def worker_ready(_) -> int:
+def _ready(_) -> int:
+    """A task that only makes its worker start: the worker's pid."""
     return os.getpid()
 
 

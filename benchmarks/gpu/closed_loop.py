@@ -21,7 +21,7 @@ from jaxheading.sim.tunnel import PRESETS
 import benchmarks.sim as bsim
 from benchmarks._timing import time_calls
 from benchmarks.gpu import harness
-from benchmarks.gpu.baselines import camera_init, camera_task, spawn_pool, worker_ready
+from benchmarks.gpu.baselines import c_lidar_rate, camera_init, camera_task, spawn_pool
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.params import default_params
 
@@ -30,7 +30,7 @@ def measure(run: Run) -> None:
     p = run.plan
     world = run.world()
     n_box, n_cap = scene_size(world)
-    test_ops = n_box * harness.BOX_TEST_OPS + n_cap * harness.CAPSULE_TEST_OPS  # one ray, all geoms
+    test_ops = harness.ray_ops(n_box, n_cap)  # one ray, all geoms
     camera = CameraParams(width=p.camera_size[0], height=p.camera_size[1])
     configs = {"lidar": FlightConfig(method="lidar", duration=p.loop_duration)}
     for method in ("depth", "contour"):
@@ -39,7 +39,7 @@ def measure(run: Run) -> None:
     steps = {m: bsim.episode_steps(p.loop_duration, hz[m]) for m in configs}
     # Ops per drone-step: a 360-beam scan every 10 steps, a W x H frame every 5 steps.
     pixels = camera.width * camera.height
-    ops_per_step = {"lidar": 360 * test_ops / 10,
+    ops_per_step = {"lidar": harness.lidar_ops_per_step(n_box, n_cap),
                     "depth": pixels * (test_ops + harness.SHADE_OPS_PER_PIXEL
                                        + harness.DEPTH_OPS_PER_PIXEL) / 5,
                     "contour": pixels * (test_ops + harness.SHADE_OPS_PER_PIXEL
@@ -102,15 +102,10 @@ def measure(run: Run) -> None:
         run.note("closed_loop", "C baselines skipped: budget")
         return
     nw = run.workers
-    gains = default_params("lidar")
     cfg = configs["lidar"]
-    cb = run.c_pool()
     drones = nw * p.c_lidar_per_worker
-    qpos, i0 = run.starts(drones)
-    run.log(f"C lidar loop, {drones} drones")
-    timing, _ = bsim.bench_c(cb, qpos, i0, steps["lidar"], bsim.lidar_task_params(cfg, gains),
-                             cfg, 0, p.min_time, 3)
-    c_rate = drones * steps["lidar"] / timing["median_s"]
+    c_rate, timing = c_lidar_rate(run, cfg, drones, steps["lidar"], f"{drones} drones",
+                                  p.min_time, 3)
     for (m, _), row in rows.items():
         if m == "lidar":
             row.set_baseline(f"MuJoCo C x{nw} proc", c_rate, baseline_drones=drones,
@@ -124,7 +119,6 @@ def measure(run: Run) -> None:
     run.log(f"C camera loops, {drones} drones, {cam_steps} steps")
     with spawn_pool(nw, camera_init, (PRESETS["mjolkudd"], camera.width, camera.height,
                                       camera.fov)) as pool:
-        list(pool.map(worker_ready, range(4 * nw)))
         for method in ("depth", "contour"):
             if not any(m == method for m, _ in rows):
                 continue

@@ -18,6 +18,7 @@ from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 
 import benchmarks.sim as bsim
 from benchmarks.gpu import harness
+from benchmarks.gpu.baselines import c_lidar_rate
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.params import default_params
 
@@ -55,7 +56,7 @@ def measure(run: Run) -> None:
                      "history": [{k: h[k] for k in ("best", "mean", "success_rate")}
                                  for h in history]})
     n_box, n_cap = scene_size(world)
-    ops = n * steps * 360 * (n_box * harness.BOX_TEST_OPS + n_cap * harness.CAPSULE_TEST_OPS) / 10
+    ops = n * steps * harness.lidar_ops_per_step(n_box, n_cap)
     row.set_floor(ops, run.ceil["f32"])
     run.add(row)
 
@@ -63,13 +64,9 @@ def measure(run: Run) -> None:
     if run.left() < 15:
         run.note("cmaes", "C baseline skipped: budget")
         return
-    cb = run.c_pool()
     drones = run.workers * p.c_cma_per_worker
-    qpos, i0 = run.starts(drones)
-    run.log(f"C lidar loop, {drones} episodes of {p.cma_duration:g} s")
-    timing, _ = bsim.bench_c(cb, qpos, i0, steps, bsim.lidar_task_params(config,
-                             default_params("lidar")), config, 0, 0.0, 2)
-    rate = drones * steps / timing["median_s"]
+    rate, _ = c_lidar_rate(run, config, drones, steps,
+                           f"{drones} episodes of {p.cma_duration:g} s", 0.0, 2)
     row.set_baseline(f"MuJoCo C x{run.workers} proc (scaled)", n * steps / rate,
                      baseline_measured_episodes=drones, baseline_drone_steps_per_s=rate,
                      baseline_note=f"C measured on {drones} episodes of the same length "

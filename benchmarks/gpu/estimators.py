@@ -24,7 +24,7 @@ import jaxheading
 from benchmarks._timing import time_calls
 from benchmarks.estimators import JAX_FNS, tunnel_frames
 from benchmarks.gpu import harness
-from benchmarks.gpu.baselines import cv_init, cv_task, spawn_pool, worker_ready
+from benchmarks.gpu.baselines import cv_init, cv_task, spawn_pool
 from benchmarks.gpu.harness import Row, Run
 from jaxheading import LidarParams
 from jaxheading import rate as _rate
@@ -131,7 +131,6 @@ def measure(run: Run) -> None:
     nw = run.workers
     run.log(f"OpenCV / NumPy baseline on {nw} processes")
     with spawn_pool(nw, cv_init, (frames, scans, lid)) as pool:
-        list(pool.map(worker_ready, range(4 * nw)))  # start every worker, untimed
 
         def call(method, size, codes):
             chunks = [c for c in np.array_split(np.asarray(codes), nw) if len(c)]

@@ -33,7 +33,7 @@ def measure(run: Run) -> None:
     u_cpu = jax.device_put(u, cpu)
     steps = int(round(p.grad_horizon * 100))
     n_box, n_cap = scene_size(world)
-    ops_per_step = 360 * (n_box * harness.BOX_TEST_OPS + n_cap * harness.CAPSULE_TEST_OPS) / 10
+    ops_per_step = harness.lidar_ops_per_step(n_box, n_cap)
 
     def grad_step(w, batch):
         """train.grad's value_and_grad of the smooth cost, as run_grad builds it."""

@@ -81,6 +81,17 @@ LIDAR_OPS_PER_BEAM = 140
 GRAD_PASSES = 4
 
 
+def ray_ops(n_box: int, n_cap: int) -> int:
+    """Float ops of one ray tested against every geom of a scene of `n_box` boxes and
+    `n_cap` capsules (sim.rays.scene_size)."""
+    return n_box * BOX_TEST_OPS + n_cap * CAPSULE_TEST_OPS
+
+
+def lidar_ops_per_step(n_box: int, n_cap: int) -> float:
+    """Ray-test ops per physics step of one lidar drone: a 360-beam scan every 10 steps."""
+    return 360 * ray_ops(n_box, n_cap) / 10
+
+
 def contour_ops_per_pixel(size: str) -> int:
     return CONTOUR_OPS_FIXED + CONTOUR_OPS_PER_ROUND * CONTOUR_ROUNDS.get(size, 5)
 
