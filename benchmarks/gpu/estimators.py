@@ -27,7 +27,6 @@ from benchmarks.gpu import harness
 from benchmarks.gpu.baselines import cv_init, cv_task, spawn_pool
 from benchmarks.gpu.harness import Row, Run
 from jaxheading import LidarParams
-from jaxheading import rate as _rate
 from jaxheading.synthetic import tunnel_scan
 
 
@@ -124,10 +123,12 @@ def measure(run: Run) -> None:
     if run.left() < 10:
         run.note("estimators", "CPU baseline skipped: budget")
         return
-    lid = {"range_max": float(lidar_params.range_max), "median_window": 5,
+    lid = {"range_max": float(lidar_params.range_max),
+           "median_window": lidar_params.median_window,
            "theta_geom": float(lidar_params.theta_geom),
-           "max_yaw_rate": float(lidar_params.max_yaw_rate), "centre": _rate.CENTRE_SECTOR,
-           "left": _rate.LEFT_SECTOR, "right": _rate.RIGHT_SECTOR}
+           "max_yaw_rate": float(lidar_params.max_yaw_rate),
+           "centre": tuple(lidar_params.centre_sector), "left": tuple(lidar_params.left_sector),
+           "right": tuple(lidar_params.right_sector)}
     nw = run.workers
     run.log(f"OpenCV / NumPy baseline on {nw} processes")
     with spawn_pool(nw, cv_init, (frames, scans, lid)) as pool:
