@@ -131,9 +131,9 @@ class CameraCWorker:
 
     def run(self, task: dict) -> np.ndarray:
         import mujoco
-        from jaxheading.sim.world import CAMERA_OFFSET
 
         from benchmarks.sim import control_np, quat_to_mat_np
+        from jaxheading.sim.world import CAMERA_OFFSET
 
         w = self.base
         m, qpos0 = w.model, task["qpos"]

@@ -13,10 +13,6 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from jaxheading.sim.camera import CameraParams
-from jaxheading.sim.rays import scene_size
-from jaxheading.sim.rollout import FlightConfig, fly
-from jaxheading.sim.tunnel import PRESETS
 
 import benchmarks.sim as bsim
 from benchmarks._timing import time_calls
@@ -24,6 +20,10 @@ from benchmarks.gpu import harness
 from benchmarks.gpu.baselines import c_lidar_rate, camera_init, camera_task, spawn_pool
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.params import default_params
+from jaxheading.sim.camera import CameraParams
+from jaxheading.sim.rays import scene_size
+from jaxheading.sim.rollout import FlightConfig, fly
+from jaxheading.sim.tunnel import PRESETS
 
 
 def measure(run: Run) -> None:

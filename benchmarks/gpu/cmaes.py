@@ -12,15 +12,15 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from jaxheading.sim.rays import scene_size
-from jaxheading.sim.rollout import FlightConfig
-from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 
 import benchmarks.sim as bsim
 from benchmarks.gpu import harness
 from benchmarks.gpu.baselines import c_lidar_rate
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.params import default_params
+from jaxheading.sim.rays import scene_size
+from jaxheading.sim.rollout import FlightConfig
+from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 
 
 def measure(run: Run) -> None:

@@ -20,12 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
-from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
 
 from benchmarks.gpu import harness
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.cnn import HeadingCNN
+from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
+from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
 
 
 def _train_stepper(exe, params, opt_state, keys, xy_sets=None):

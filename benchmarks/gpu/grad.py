@@ -12,16 +12,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from benchmarks.gpu import harness
+from benchmarks.gpu.harness import Row, Run
+from jaxheading.params import default_params
 from jaxheading.sim.rays import scene_size
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import PRESETS
 from jaxheading.sim.world import make_world
 from jaxheading.train.grad import GradSettings, grad_config, smooth_loss
 from jaxheading.train.space import encode
-
-from benchmarks.gpu import harness
-from benchmarks.gpu.harness import Row, Run
-from jaxheading.params import default_params
 
 
 def measure(run: Run) -> None:

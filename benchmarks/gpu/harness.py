@@ -293,11 +293,10 @@ class Run:
     def c_pool(self):
         """benchmarks/sim.py's MuJoCo C pool (one process per core), started once."""
         if self._c_pool is None:
-            from jaxheading.sim.rollout import FlightConfig
-            from jaxheading.sim.tunnel import PRESETS
-
             import benchmarks.sim as bsim
             from jaxheading.params import default_params
+            from jaxheading.sim.rollout import FlightConfig
+            from jaxheading.sim.tunnel import PRESETS
 
             self.log(f"starting {self.workers} MuJoCo C worker processes")
             pool = bsim.CBaseline(PRESETS["mjolkudd"], self.workers, "process", 16)
@@ -313,9 +312,8 @@ class Run:
         as `fly` draws them (benchmarks.sim.start_poses_np; every FlightConfig here has
         the default start distribution), computed once for the largest n asked."""
         if self._starts is None or len(self._starts[0]) < n:
-            from jaxheading.sim.rollout import FlightConfig
-
             import benchmarks.sim as bsim
+            from jaxheading.sim.rollout import FlightConfig
 
             self._starts = bsim.start_poses_np(self.world(), FlightConfig(method="lidar"),
                                                bsim.make_keys(7, max(n, 1024)))
