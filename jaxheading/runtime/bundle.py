@@ -145,6 +145,19 @@ def check_estimator(method: str, estimator, where: str = "estimator") -> dict:
         return spec.check(estimator)
     except schema.SettingError as err:
         raise BundleError(f"{where}: {err}") from None
+    except _WRONG_TYPE:  # a schema check that assumed a type: find the setting
+        for setting in spec.all_settings:
+            try:
+                setting.check(estimator[setting.name])
+            except _WRONG_TYPE:
+                raise BundleError(f"{where}: estimator.{setting.name} has the wrong type or "
+                                  f"size, got {estimator[setting.name]!r}"[:300]) from None
+            except schema.SettingError:
+                pass
+        raise BundleError(f"{where}: estimator has a value of the wrong type") from None
+
+
+_WRONG_TYPE = (TypeError, KeyError, IndexError, AttributeError, OverflowError)
 
 
 # ------------------------------------------------------------------ weights
@@ -433,7 +446,7 @@ def _sync_directory(folder: Path) -> None:
 def _files_named(folder: Path) -> set[str]:
     """The weight files the manifest in `folder` names; none if it has no readable one."""
     try:
-        manifest = _parse_manifest(_read_file(folder / MANIFEST, "", MAX_MANIFEST_BYTES), "")
+        manifest = _parse_manifest(_read_file(folder / MANIFEST, "", MAX_MANIFEST_BYTES, ""), "")
     except BundleError:
         return set()
     index = manifest.get("weights")
@@ -444,7 +457,7 @@ def _files_named(folder: Path) -> set[str]:
 # ------------------------------------------------------------------ reading
 
 
-def _read_file(file: Path, missing: str, limit: int) -> bytes:
+def _read_file(file: Path, missing: str, limit: int, limit_name: str) -> bytes:
     """The bytes of `file`: a regular file, not a symlink, of at most `limit` bytes."""
     try:
         info = os.lstat(file)
@@ -453,8 +466,8 @@ def _read_file(file: Path, missing: str, limit: int) -> bytes:
         if not stat.S_ISREG(info.st_mode):
             raise BundleError(f"{file}: not a regular file")
         if info.st_size > limit:
-            raise BundleError(f"{file}: {info.st_size} bytes, more than the {limit} allowed "
-                              f"(MAX_MANIFEST_BYTES, MAX_BUNDLE_BYTES)")
+            raise BundleError(f"{file}: {info.st_size} bytes, more than {limit_name} "
+                              f"({limit})")
         nofollow = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
         with os.fdopen(os.open(file, os.O_RDONLY | nofollow), "rb") as handle:
             data = handle.read(limit + 1)  # it may have grown since lstat
@@ -463,7 +476,7 @@ def _read_file(file: Path, missing: str, limit: int) -> bytes:
     except OSError as err:
         raise BundleError(f"{file}: cannot read ({err.strerror or err})") from None
     if len(data) > limit:
-        raise BundleError(f"{file}: more than the {limit} bytes allowed")
+        raise BundleError(f"{file}: more than {limit_name} ({limit}) bytes")
     return data
 
 
@@ -645,7 +658,8 @@ def _load_weight_set(file: Path, data: bytes, name: str, digest: str,
         raise
     except (zipfile.BadZipFile, ValueError, EOFError, OSError, struct.error,
             RuntimeError, NotImplementedError) as err:
-        raise BundleError(f"{file}: not a readable .npz ({type(err).__name__}: {err})"[:300]) \
+        text = " ".join(str(err).split())  # numpy's messages run over several lines
+        raise BundleError(f"{file}: not a readable .npz ({type(err).__name__}: {text})"[:300]) \
             from None
 
 
@@ -677,7 +691,7 @@ def _load(path: Path, raw: bytes) -> Bundle:
     for name, (file_name, digest, arrays) in entries.items():
         file = path / file_name
         data = _read_file(file, f"{file}: missing (listed as weights.{name}.file in "
-                                f"{MANIFEST})", budget)
+                                f"{MANIFEST})", budget, "what MAX_BUNDLE_BYTES leaves")
         budget -= len(data)
         weights[name] = _load_weight_set(file, data, name, digest, arrays)
     check_weights(method, estimator, weights, where)
@@ -706,7 +720,7 @@ def read_bundle(path) -> Bundle:
                           f"{MANIFEST}")
     missing = f"{path}: no {MANIFEST}; not a bundle"
     for attempt in range(1, _READ_ATTEMPTS + 1):
-        raw = _read_file(path / MANIFEST, missing, MAX_MANIFEST_BYTES)
+        raw = _read_file(path / MANIFEST, missing, MAX_MANIFEST_BYTES, "MAX_MANIFEST_BYTES")
         try:
             return _load(path, raw)
         except BundleError:
@@ -718,6 +732,6 @@ def read_bundle(path) -> Bundle:
 def _same_manifest(path: Path, raw: bytes) -> bool:
     """Whether manifest.json still holds `raw` (or is gone: nothing to try again)."""
     try:
-        return _read_file(path / MANIFEST, "", MAX_MANIFEST_BYTES) == raw
+        return _read_file(path / MANIFEST, "", MAX_MANIFEST_BYTES, "") == raw
     except BundleError:
         return True
