@@ -5,6 +5,7 @@ A bundle is a directory::
     BUNDLE/
       manifest.json     schema_version, method, estimator settings, weights index, provenance
       cnn.npz           zero or more weight files (plain .npy arrays in a zip, never pickles)
+      cnn.<16 hex>.npz  after a replace (below): the new version's or the previous one's
 
 `manifest.json` (schema_version 1) is one JSON object with exactly these keys:
 
@@ -14,7 +15,7 @@ A bundle is a directory::
                     theta_geom (rad), centre/left/right_sector ([lo, hi] rad, CCW),
                     range_min/range_max (m), max_yaw_rate (rad/s), median_window (beams);
                     alpha = null means "the image width"; cnn adds `arch`, the network shape
-    weights         {name: {"file": "NAME.npz", "sha256": hex digest of the file,
+    weights         {name: {"file": "NAME.npz" (or NAME.<16 hex>.npz), "sha256": hex digest,
                             "arrays": {key: shape}}}; method cnn needs the set "cnn",
                     keyed as `jaxheading.cnn.weights_dict` (convs.0.kernel, ...)
     provenance      free-form dict; `created` (ISO 8601 UTC) and `jaxheading_version`
@@ -252,8 +253,8 @@ def _write_npz(handle, arrays: dict[str, np.ndarray]) -> None:
     with zipfile.ZipFile(handle, "w", compression=zipfile.ZIP_STORED) as archive:
         for key, array in arrays.items():
             info = zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE)
-            with archive.open(info, "w", force_zip64=True) as handle:
-                np.lib.format.write_array(handle, np.ascontiguousarray(array),
+            with archive.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.ascontiguousarray(array),
                                           allow_pickle=False)
 
 
@@ -361,6 +362,14 @@ def write_bundle(path, method: str, estimator: dict, weights: dict | None = None
     _check_provenance(provenance, where)
     manifest = {"schema_version": SCHEMA_VERSION, "method": method, "estimator": estimator,
                 "weights": {}, "provenance": provenance}
+    longest = {name: {"file": f"{name}.{'0' * 16}.npz", "sha256": "0" * 64,
+                      "arrays": {k: list(a.shape) for k, a in arrays.items()}}
+               for name, arrays in weights.items()}
+    size = len(_dumps({**manifest, "weights": longest}).encode())
+    if size > MAX_MANIFEST_BYTES or not _depth_ok(manifest, MAX_DEPTH):
+        raise BundleError(f"{where}: the manifest would be {size} bytes or nested deeper "
+                          f"than MAX_DEPTH ({MAX_DEPTH}); at most MAX_MANIFEST_BYTES "
+                          f"({MAX_MANIFEST_BYTES}) are read")
     if path.exists() and not _replaceable(path):
         raise BundleError(f"{where}: exists and is not a bundle; not overwriting it")
     if path.is_dir():
