@@ -492,6 +492,20 @@ def test_limits_are_the_module_constants(tmp_path, monkeypatch):
     assert not (tmp_path / "c").exists()
 
 
+def test_the_writer_refuses_what_the_reader_would(tmp_path):
+    write = lambda provenance: write_bundle(tmp_path / "b", "lidar", default_estimator("lidar"),
+                                            provenance=provenance)
+    with pytest.raises(BundleError, match="nested deeper than MAX_DEPTH"):
+        write({"x": _nested(MAX_DEPTH - 1)})
+    with pytest.raises(BundleError, match="at most MAX_MANIFEST_BYTES"):
+        write({"x": "y" * MAX_MANIFEST_BYTES})
+    with pytest.raises(BundleError, match="key 'a/b' must not hold '/'"):
+        write_bundle(tmp_path / "b", "lidar", default_estimator("lidar"),
+                     {"w": {"a/b": np.zeros(2)}})
+    assert not (tmp_path / "b").exists()
+    read_bundle(write({"x": _nested(MAX_DEPTH - 2)}))  # the deepest the reader reads
+
+
 def test_paths_that_are_not_bundles(tmp_path):
     _raises(tmp_path / "nowhere", "nowhere: no such bundle directory")
     (tmp_path / "file").write_text("x")
@@ -825,26 +839,27 @@ def _paths(value, prefix=()):
 def _mutated(draw, manifest):
     """`manifest` with 1 to 4 values replaced, deleted or added at random places."""
     manifest = copy.deepcopy(manifest)
+    value = lambda strategy: copy.deepcopy(draw(strategy))  # INTERESTING's [] is shared
     for _ in range(draw(st.integers(1, 4))):
         where = draw(st.sampled_from(list(_paths(manifest))))
         action = draw(st.sampled_from(["replace", "delete", "add"]))
         if not where:
             if action == "replace":
-                manifest = draw(JSON)
+                manifest = value(JSON)
             continue
         parent = manifest
         for key in where[:-1]:
             parent = parent[key]
         target = parent[where[-1]]
         if action == "replace":
-            parent[where[-1]] = draw(JSON | INTERESTING)
+            parent[where[-1]] = value(JSON | INTERESTING)
         elif action == "delete":
             del parent[where[-1]]
         elif isinstance(target, dict):
             target[draw(st.text(max_size=8) | st.sampled_from(["file", "arrays", "x"]))] = \
-                draw(JSON)
+                value(JSON)
         elif isinstance(target, list):
-            target.insert(draw(st.integers(0, len(target))), draw(JSON))
+            target.insert(draw(st.integers(0, len(target))), value(JSON))
         if not isinstance(manifest, (dict, list)):
             break
     return manifest
