@@ -492,6 +492,19 @@ def test_limits_are_the_module_constants(tmp_path, monkeypatch):
     assert not (tmp_path / "c").exists()
 
 
+def test_reading_a_small_bundle_allocates_little(tmp_path):
+    import tracemalloc
+
+    path = _base(tmp_path / "b")
+    tracemalloc.start()
+    try:
+        read_bundle(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20  # not the size limits: a read() of MAX_BUNDLE_BYTES allocates them
+
+
 def test_the_writer_refuses_what_the_reader_would(tmp_path):
     write = lambda provenance: write_bundle(tmp_path / "b", "lidar", default_estimator("lidar"),
                                             provenance=provenance)

@@ -479,13 +479,13 @@ def _read_file(file: Path, missing: str, limit: int, limit_name: str) -> bytes:
                               f"({limit})")
         nofollow = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
         with os.fdopen(os.open(file, os.O_RDONLY | nofollow), "rb") as handle:
-            data = handle.read(limit + 1)  # it may have grown since lstat
+            data = handle.read(info.st_size + 1)  # not `limit`: read() allocates it
     except FileNotFoundError:
         raise BundleError(missing) from None
     except OSError as err:
         raise BundleError(f"{file}: cannot read ({err.strerror or err})") from None
-    if len(data) > limit:
-        raise BundleError(f"{file}: more than {limit_name} ({limit}) bytes")
+    if len(data) > info.st_size:
+        raise BundleError(f"{file}: grew while it was read")
     return data
 
 
