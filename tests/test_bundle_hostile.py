@@ -657,6 +657,23 @@ def test_a_read_slower_than_two_replaces_starts_again(tmp_path, monkeypatch):
     assert whole_version(read_bundle(path)) == 3
 
 
+def test_a_replace_between_a_files_lstat_and_its_open(tmp_path, monkeypatch):
+    path = write_version(tmp_path / "b", 1)
+    real, replaced = os.lstat, []
+
+    def lstat_then_replace(file, *args, **kwargs):
+        info = real(file, *args, **kwargs)
+        if Path(file).name == "manifest.json" and not replaced:
+            replaced.append(file)
+            write_bundle(path, "lidar", default_estimator("lidar"),  # a longer manifest
+                         provenance={"version": 2, "note": "x" * 5000})
+        return info
+
+    monkeypatch.setattr(os, "lstat", lstat_then_replace)
+    bundle = read_bundle(path)  # the file opened counts, not the one lstat saw
+    assert bundle.provenance["version"] == 2 and bundle.weights == {}
+
+
 def test_a_corrupt_bundle_is_not_read_again(tmp_path, monkeypatch):
     path = write_version(tmp_path / "b", 1)
     _flip(path / "w.npz")

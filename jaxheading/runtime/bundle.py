@@ -469,23 +469,27 @@ def _files_named(folder: Path) -> set[str]:
 def _read_file(file: Path, missing: str, limit: int, limit_name: str) -> bytes:
     """The bytes of `file`: a regular file, not a symlink, of at most `limit` bytes."""
     try:
-        info = os.lstat(file)
-        if stat.S_ISLNK(info.st_mode):
-            raise BundleError(f"{file}: is a symlink; a bundle holds only regular files")
-        if not stat.S_ISREG(info.st_mode):
-            raise BundleError(f"{file}: not a regular file")
-        if info.st_size > limit:
-            raise BundleError(f"{file}: {info.st_size} bytes, more than {limit_name} "
-                              f"({limit})")
+        if not stat.S_ISREG(os.lstat(file).st_mode):  # refused before it is opened
+            kind = "is a symlink" if file.is_symlink() else "not a regular file"
+            raise BundleError(f"{file}: {kind}; a bundle holds only regular files")
+        # A writer may rename another file into place meanwhile: from here on only what
+        # was opened counts (O_NOFOLLOW refuses a symlink, O_NONBLOCK will not wait on a
+        # fifo, fstat sizes the file that is read).
         nofollow = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
         with os.fdopen(os.open(file, os.O_RDONLY | nofollow), "rb") as handle:
+            info = os.fstat(handle.fileno())
+            if not stat.S_ISREG(info.st_mode):
+                raise BundleError(f"{file}: not a regular file")
+            if info.st_size > limit:
+                raise BundleError(f"{file}: {info.st_size} bytes, more than {limit_name} "
+                                  f"({limit})")
             data = handle.read(info.st_size + 1)  # not `limit`: read() allocates it
     except FileNotFoundError:
         raise BundleError(missing) from None
     except OSError as err:
         raise BundleError(f"{file}: cannot read ({err.strerror or err})") from None
     if len(data) > info.st_size:
-        raise BundleError(f"{file}: grew while it was read")
+        raise BundleError(f"{file}: changed while it was read")
     return data
 
 
