@@ -829,7 +829,10 @@ def test_a_writer_killed_before_any_of_its_system_calls(replace, tmp_path):
 
 # ------------------------------------------------------------------ 8. fuzz
 
+# The default run (CI) draws the same examples every time; a long run asked for by
+# JAXHEADING_FUZZ_EXAMPLES draws fresh ones.
 FUZZ = settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None,
+                derandomize="JAXHEADING_FUZZ_EXAMPLES" not in os.environ,
                 suppress_health_check=list(HealthCheck))
 INTERESTING = st.sampled_from([
     -1, 0, 1, 2, 3, 2**31, 2**63, 10**30, -(10**30), 0.5, -0.0, 1e308, 1.0, True, False,
