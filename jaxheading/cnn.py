@@ -34,6 +34,7 @@ from jaxheading._image import grey_levels, map_images, split_batch
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime.resize import area_weights
+from jaxheading.runtime import schema
 from jaxheading.runtime.schema import ARCH_DEFAULT
 
 __all__ = ["Architecture", "HeadingCNN", "CnnParams", "CnnResult", "preprocess",
@@ -54,12 +55,10 @@ class Architecture:
     size: int = INPUT_SIZE  # input is size x size x 1
 
     def __post_init__(self):
-        if not self.widths or any(int(w) < 1 for w in self.widths):
-            raise ValueError(f"widths must be positive ints, got {self.widths!r}")
-        if self.dense < 1 or self.kernel < 1 or not 0 <= self.dropout < 1:
-            raise ValueError(f"bad architecture {self!r}")
-        if self.feature_side() < 1:
-            raise ValueError(f"input {self.size} is too small for {len(self.widths)} blocks")
+        try:  # the schema's check: types, the size limits and the weight count
+            schema.METHODS["cnn"].setting("arch").check(self.to_dict())
+        except schema.SettingError as bad:
+            raise ValueError(f"the architecture must be {bad}, got {self.to_dict()}") from None
 
     def feature_side(self) -> int:
         side = self.size

@@ -21,8 +21,8 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "SENSORS", "CONTOUR_MODES", "Search", "Setting", "Method", "METHODS",
-           "SettingError", "method", "method_names", "camera_methods"]
+__all__ = ["PAPER", "SENSORS", "CONTOUR_MODES", "LIMITS", "Search", "Setting", "Method",
+           "METHODS", "SettingError", "cnn_parameters", "method", "method_names", "camera_methods"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,16 +88,18 @@ def _fraction(value) -> float:
     return value
 
 
-def _integer(value, least: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
-        raise SettingError(f"an integer >= {least}")
+def _integer(value, least: int, most: int) -> int:
+    """An int in [least, most]: `most` bounds the sizes that drive memory or time (LIMITS)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) \
+            or not least <= value <= most:
+        raise SettingError(f"an integer in [{least}, {most}]")
     return int(value)
 
 
-def _odd(value) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1 \
-            or value % 2 == 0:
-        raise SettingError("an odd integer >= 1")
+def _odd(value, most: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) \
+            or not 1 <= value <= most or value % 2 == 0:
+        raise SettingError(f"an odd integer in [1, {most}]")
     return int(value)
 
 
@@ -109,6 +111,21 @@ def _sector(value) -> list:
         raise SettingError("[lo, hi] with lo < hi")
     return [lo, hi]
 
+
+# Upper bounds of the sizes that drive memory or time (README, "Failure behaviour"); every
+# default is well inside. Windows: 99 px/beams is 6.6x the paper's 15 px patch (the
+# window's cost grows with it, and a wider one flattens a 640 px frame to a few blobs).
+LIMITS = {
+    "k": 64,  # K-means clusters: (H*W, K) distances per Lloyd step; the paper uses 3
+    "iterations": 1000,  # Lloyd steps; they converge in tens
+    "window": 99,  # patch, closing_size, median_window: odd, px or beams
+    "size": 1024,  # CNN input side, px: above the paper's 640 px frames nothing is gained
+    "blocks": 8,  # CNN conv + pool blocks
+    "width": 1024,  # filters per block
+    "dense": 8192,  # dense units
+    "kernel": 15,  # conv kernel side, px
+    "cnn_params": 2**26,  # 67M weights = 256 MiB of float32; the default net has 7.4M
+}
 
 ARCH_DEFAULT = {"widths": [32, 64], "dense": 128, "kernel": 3, "dropout": 0.5, "size": 128}
 
@@ -131,21 +148,36 @@ def _arch(value) -> dict:
     if missing or unknown:
         raise SettingError(f"an object with keys {keys} (missing {missing}, unknown {unknown})")
     widths = value["widths"]
-    if not isinstance(widths, (list, tuple)) or not widths:
-        raise SettingError("an arch whose widths is a non-empty list of integers >= 1")
+    if not isinstance(widths, (list, tuple)) or not 1 <= len(widths) <= LIMITS["blocks"]:
+        raise SettingError(f"an arch whose widths is a list of 1 to {LIMITS['blocks']} "
+                           f"integers")
     try:
-        out = {"widths": [_integer(w, 1) for w in widths], "dense": _integer(value["dense"], 1),
-               "kernel": _integer(value["kernel"], 1), "dropout": _real(value["dropout"]),
-               "size": _integer(value["size"], 1)}
+        out = {"widths": [_integer(w, 1, LIMITS["width"]) for w in widths],
+               "dense": _integer(value["dense"], 1, LIMITS["dense"]),
+               "kernel": _integer(value["kernel"], 1, LIMITS["kernel"]),
+               "dropout": _real(value["dropout"]),
+               "size": _integer(value["size"], 1, LIMITS["size"])}
     except SettingError as bad:
-        raise SettingError(f"an arch of integers >= 1 and a dropout in [0, 1) ({bad} "
+        raise SettingError(f"an arch of bounded integers and a dropout in [0, 1) ({bad} "
                            f"expected)") from None
     if not 0 <= out["dropout"] < 1:
         raise SettingError("an arch whose dropout is in [0, 1)")
     if feature_side(out) < 1:
         raise SettingError(f"an arch whose {out['size']} px input survives "
                            f"{len(out['widths'])} conv + pool blocks")
+    if cnn_parameters(out) > LIMITS["cnn_params"]:
+        raise SettingError(f"an arch of at most {LIMITS['cnn_params']:,} weights (this one has "
+                           f"{cnn_parameters(out):,})")
     return out
+
+
+def cnn_parameters(arch: dict) -> int:
+    """Weights and biases of `jaxheading.cnn.HeadingCNN` with this arch."""
+    chans = [1, *arch["widths"]]
+    k2 = arch["kernel"] ** 2
+    convs = sum(k2 * cin * cout + cout for cin, cout in zip(chans[:-1], chans[1:]))
+    flat = feature_side(arch) ** 2 * chans[-1]
+    return convs + flat * arch["dense"] + arch["dense"] + arch["dense"] + 1
 
 
 # ------------------------------------------------------------------ settings
@@ -330,7 +362,7 @@ _LIDAR = Method(
                 _positive),
         _gain_rate(),
         Setting("median_window", 5, "beams", "median filter over neighbouring beams (paper "
-                "4.4; odd, 1 = off)", _odd, static=True),
+                "4.4; odd, 1 = off)", lambda v: _odd(v, LIMITS["window"]), static=True),
     ),
     consistent=_lidar_consistent,
 )
@@ -345,12 +377,14 @@ _DEPTH = Method(
         Setting("t_min", 0.1, "", "lower clip of the transmission: keeps -ln(T) finite",
                 _positive),
         Setting("scattering", 1.0, "1/m", "theta of eq. 2; scales D only", _positive),
-        Setting("patch", 15, "px", "dark-channel min filter (odd)", _odd, static=True),
+        Setting("patch", 15, "px", "dark-channel min filter (odd)",
+                lambda v: _odd(v, LIMITS["window"]), static=True),
         Setting("closing_size", 15, "px", "square structuring element of the closing (odd)",
-                _odd, static=True),
-        Setting("k", 3, "", "K-means clusters", lambda v: _integer(v, 2), static=True),
-        Setting("iterations", 10, "", "Lloyd iterations", lambda v: _integer(v, 1),
+                lambda v: _odd(v, LIMITS["window"]), static=True),
+        Setting("k", 3, "", "K-means clusters", lambda v: _integer(v, 2, LIMITS["k"]),
                 static=True),
+        Setting("iterations", 10, "", "Lloyd iterations",
+                lambda v: _integer(v, 1, LIMITS["iterations"]), static=True),
         Setting("airlight_fraction", 0.001, "", "share of pixels that set the airlight",
                 _fraction, static=True),
     ),
@@ -379,7 +413,7 @@ _CNN = Method(
     settings=(
         _beta(2.5, "+-0.2 rad/s"), _gain_rate(),
         Setting("size", ARCH_DEFAULT["size"], "px", "the network's square input",
-                lambda v: _integer(v, 1), static=True),
+                lambda v: _integer(v, 1, LIMITS["size"]), static=True),
     ),
     bundle_only=(Setting("arch", ARCH_DEFAULT, "", "the network's shape (widths, dense, "
                          "kernel, dropout, size)", _arch),),
