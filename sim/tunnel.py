@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 from pathlib import Path
 
 import mujoco
@@ -29,7 +30,7 @@ import numpy as np
 
 __all__ = [
     "TunnelSpec", "TunnelMeta", "PRESETS", "parse_tunnel", "build_tunnel", "tunnel_meta",
-    "MAV_RADIUS", "WALL_GROUP", "random_tunnel",
+    "MAV_RADIUS", "WALL_GROUP", "random_tunnel", "LIMITS",
 ]
 
 MAV_RADIUS = 0.3  # m: rotor tip circle of a 1.5 kg quadrotor; the crash clearance
@@ -37,6 +38,16 @@ WALL_GROUP = 1  # geom group of the tunnel's geoms (sensors cast against this gr
 _THICKNESS = 0.2  # m, wall box thickness
 _SAMPLE_STEP = 0.1  # m, centreline sample spacing in TunnelMeta
 _MIN_HEIGHT = 1.0 + MAV_RADIUS + 0.2  # altitude 1 m plus the MAV must fit under the ceiling
+# Upper bounds (README, "Failure behaviour"): every lidar ray and camera pixel is cast against
+# every geom, and the metrics sample the centreline every 0.1 m, so size is time and memory.
+LIMITS = {
+    "length": 1000.0,  # m: 6.7x mine790's 150 m; 43 min of flight at 0.5 m/s
+    "width": 20.0,  # m, also the height: past 2x the lidar's 12 m range no wall is seen
+    "height": 20.0,
+    "segments": 2000,  # wall segments (4 boxes each); mine790 has 75
+    "clutter": 200,  # pipes and crates; mine790 has 12
+    "seed": 2**32 - 1,  # NumPy's seeds are unsigned; JAX keys take 32 bits
+}
 
 ROCK_RGBA = (0.55, 0.52, 0.48, 1.0)  # grey-brown mine rock
 FLOOR_RGBA = (0.45, 0.42, 0.38, 1.0)
@@ -66,26 +77,44 @@ class TunnelSpec:
 
     def __post_init__(self):
         problems = []
-        if not self.length > 2.0:
-            problems.append(f"length must be > 2 m, got {self.length}")
+        for f in dataclasses.fields(self):
+            value, whole = getattr(self, f.name), f.name in ("clutter", "seed")
+            if isinstance(value, bool) or not isinstance(
+                    value, numbers.Integral if whole else numbers.Real):
+                problems.append(f"{f.name} must be {'an integer' if whole else 'a number'}, "
+                                f"got {value!r}")
+            elif not math.isfinite(value):
+                problems.append(f"{f.name} must be finite, got {value}")
+        if problems:
+            raise ValueError("bad tunnel: " + "; ".join(problems))
+        if not 2.0 < self.length <= LIMITS["length"]:
+            problems.append(f"length must be in (2, {LIMITS['length']:g}] m, got {self.length}")
         if not self.width > 2 * MAV_RADIUS + 0.2:
             problems.append(f"width {self.width} m leaves no room for the MAV "
                             f"(needs > {2 * MAV_RADIUS + 0.2:.1f} m)")
-        if not self.height > _MIN_HEIGHT:
-            problems.append(f"height must be > {_MIN_HEIGHT:.1f} m to fly at 1 m, "
-                            f"got {self.height}")
+        elif self.width > LIMITS["width"]:
+            problems.append(f"width must be at most {LIMITS['width']:g} m, got {self.width}")
+        if not _MIN_HEIGHT < self.height <= LIMITS["height"]:
+            problems.append(f"height must be in ({_MIN_HEIGHT:.1f}, {LIMITS['height']:g}] m to "
+                            f"fly at 1 m, got {self.height}")
         if not self.s_amplitude >= 0:
             problems.append(f"s_amplitude must be >= 0, got {self.s_amplitude}")
         if not self.s_wavelength > 0:
             problems.append(f"s_wavelength must be > 0, got {self.s_wavelength}")
         if not abs(self.inclination) < 0.3:
             problems.append(f"inclination must be within +-0.3 rad, got {self.inclination}")
-        if not (isinstance(self.clutter, int) and self.clutter >= 0):
-            problems.append(f"clutter must be an int >= 0, got {self.clutter!r}")
+        if not 0 <= self.clutter <= LIMITS["clutter"]:
+            problems.append(f"clutter must be in [0, {LIMITS['clutter']}], got {self.clutter}")
         if not 0 <= self.albedo_variation < 1:
             problems.append(f"albedo_variation must be in [0, 1), got {self.albedo_variation}")
         if not 0.2 <= self.segment_length <= 5:
             problems.append(f"segment_length must be in [0.2, 5] m, got {self.segment_length}")
+        elif self.length <= LIMITS["length"] and \
+                self.length / self.segment_length > LIMITS["segments"]:
+            problems.append(f"{self.length:g} m in {self.segment_length:g} m segments is more "
+                            f"than {LIMITS['segments']} wall segments (raise segment_length)")
+        if not 0 <= self.seed <= LIMITS["seed"]:
+            problems.append(f"seed must be in [0, 2**32 - 1], got {self.seed}")
         if not problems:
             k = 2 * math.pi / self.s_wavelength
             curvature = self.s_amplitude * k * k
@@ -102,11 +131,8 @@ class TunnelSpec:
         unknown = sorted(set(data) - names)
         if unknown:
             raise ValueError(f"bad tunnel: unknown keys {unknown}; known: {sorted(names)}")
-        try:
-            return cls(**{k: (int(v) if k in ("clutter", "seed") and float(v).is_integer()
-                              else v) for k, v in data.items()})
-        except TypeError as err:
-            raise ValueError(f"bad tunnel: {err}") from None
+        return cls(**{k: (int(v) if k in ("clutter", "seed") and isinstance(v, float)
+                          and v.is_integer() else v) for k, v in data.items()})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -148,22 +174,27 @@ def parse_tunnel(text: str) -> TunnelSpec:
     """A preset name, `random:SEED`, or the path of a JSON file of `TunnelSpec` fields."""
     if text in PRESETS:
         return PRESETS[text]
+    if not isinstance(text, str):
+        raise ValueError(f"tunnel must be a name, random:SEED or a .json path, got {text!r}")
     if text.startswith("random:"):
-        try:
-            return random_tunnel(int(text.split(":", 1)[1]))
-        except ValueError:
-            raise ValueError(f"bad tunnel {text!r}: use random:SEED with an integer seed") \
-                from None
+        seed = text.split(":", 1)[1]
+        if not (seed.isdigit() and int(seed) <= LIMITS["seed"]):
+            raise ValueError(f"bad tunnel {text!r}: use random:SEED with an integer seed in "
+                             f"[0, 2**32 - 1]")
+        return random_tunnel(int(seed))
     path = Path(text)
     if path.suffix.lower() == ".json":
         if not path.exists():
             raise ValueError(f"tunnel file {text} does not exist")
         try:
             data = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError) as err:
+            raise ValueError(f"tunnel file {text}: cannot read it ({err})") from None
         except json.JSONDecodeError as err:
             raise ValueError(f"tunnel file {text}: invalid JSON ({err})") from None
         if not isinstance(data, dict):
-            raise ValueError(f"tunnel file {text}: expected a JSON object")
+            raise ValueError(f"tunnel file {text}: expected a JSON object of generator "
+                             f"parameters, got a {type(data).__name__}")
         return TunnelSpec.from_dict(data)
     raise ValueError(f"unknown tunnel {text!r}: use one of {sorted(PRESETS)}, random:SEED, "
                      "or a .json file of generator parameters")
