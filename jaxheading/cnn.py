@@ -33,8 +33,8 @@ from jaxheading import rate as _rate
 from jaxheading._image import grey_levels, map_images, split_batch
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
-from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime import schema
+from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import ARCH_DEFAULT
 
 __all__ = ["Architecture", "HeadingCNN", "CnnParams", "CnnResult", "preprocess",

@@ -28,6 +28,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from jaxheading.runtime.schema import RUN_LIMITS
+
 __all__ = [
     "TunnelSpec", "TunnelMeta", "PRESETS", "parse_tunnel", "build_tunnel", "tunnel_meta",
     "MAV_RADIUS", "WALL_GROUP", "random_tunnel", "LIMITS",
@@ -46,7 +48,7 @@ LIMITS = {
     "height": 20.0,
     "segments": 2000,  # wall segments (4 boxes each); mine790 has 75
     "clutter": 200,  # pipes and crates; mine790 has 12
-    "seed": 2**32 - 1,  # NumPy's seeds are unsigned; JAX keys take 32 bits
+    "seed": RUN_LIMITS["seed"],  # one seed range for tunnels, flights and tuners
 }
 
 ROCK_RGBA = (0.55, 0.52, 0.48, 1.0)  # grey-brown mine rock
@@ -114,7 +116,7 @@ class TunnelSpec:
             problems.append(f"{self.length:g} m in {self.segment_length:g} m segments is more "
                             f"than {LIMITS['segments']} wall segments (raise segment_length)")
         if not 0 <= self.seed <= LIMITS["seed"]:
-            problems.append(f"seed must be in [0, 2**32 - 1], got {self.seed}")
+            problems.append(f"seed must be in [0, 2**31 - 1], got {self.seed}")
         if not problems:
             k = 2 * math.pi / self.s_wavelength
             curvature = self.s_amplitude * k * k
@@ -180,7 +182,7 @@ def parse_tunnel(text: str) -> TunnelSpec:
         seed = text.split(":", 1)[1]
         if not (seed.isdigit() and int(seed) <= LIMITS["seed"]):
             raise ValueError(f"bad tunnel {text!r}: use random:SEED with an integer seed in "
-                             f"[0, 2**32 - 1]")
+                             f"[0, 2**31 - 1]")
         return random_tunnel(int(seed))
     path = Path(text)
     if path.suffix.lower() == ".json":

@@ -21,8 +21,9 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "SENSORS", "CONTOUR_MODES", "LIMITS", "Search", "Setting", "Method",
-           "METHODS", "SettingError", "cnn_parameters", "method", "method_names", "camera_methods"]
+__all__ = ["PAPER", "SENSORS", "CONTOUR_MODES", "LIMITS", "RUN_LIMITS", "Search", "Setting",
+           "Method", "METHODS", "SettingError", "cnn_parameters", "method", "method_names",
+           "camera_methods"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +128,15 @@ LIMITS = {
     "cnn_params": 2**26,  # 67M weights = 256 MiB of float32; the default net has 7.4M
 }
 
+# Limits of a run, shared by the sim, the tuners and the command line (README, "Failure
+# behaviour"); a batch under them can still be refused by the memory check.
+RUN_LIMITS = {
+    "seed": 2**31 - 1,  # JAX keys wrap at 2**32 (2**32 flies as 0); tune uses seed + 1
+    "batch": 2**20,  # drones / episodes flown at once: ~0.2 MB each for lidar, 11 MB camera
+    "duration": 3600.0,  # s per episode: the longest tunnel (1000 m) at 0.5 m/s + 30% is 2600
+    "image_side": 8192,  # px of an input image (decoded RGB: 200 MB at 8192 x 8192)
+}
+
 ARCH_DEFAULT = {"widths": [32, 64], "dense": 128, "kernel": 3, "dropout": 0.5, "size": 128}
 
 
@@ -175,7 +185,7 @@ def cnn_parameters(arch: dict) -> int:
     """Weights and biases of `jaxheading.cnn.HeadingCNN` with this arch."""
     chans = [1, *arch["widths"]]
     k2 = arch["kernel"] ** 2
-    convs = sum(k2 * cin * cout + cout for cin, cout in zip(chans[:-1], chans[1:]))
+    convs = sum(k2 * cin * cout + cout for cin, cout in zip(chans[:-1], chans[1:], strict=True))
     flat = feature_side(arch) ** 2 * chans[-1]
     return convs + flat * arch["dense"] + arch["dense"] + arch["dense"] + 1
 
