@@ -34,7 +34,7 @@ import jaxheading as jh
 from jaxheading import methods
 from jaxheading import rate as _rate
 from jaxheading.pytree import pytree_dataclass, static_field
-from jaxheading.runtime.schema import PAPER
+from jaxheading.runtime.schema import PAPER, RUN_LIMITS
 
 __all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
            "init_state", "advance", "finish", "timing", "tunnel_duration", "FINISH_MARGIN",
@@ -77,8 +77,9 @@ class FlightConfig:
         if spec.weights and self.cnn is None:
             raise ValueError("the cnn method needs a trained network: FlightConfig(cnn=model), "
                              "or --weights/--bundle on the command line")
-        if not (isinstance(self.duration, (int, float)) and self.duration > 0):
-            raise ValueError(f"duration must be > 0 s, got {self.duration!r}")
+        limit = RUN_LIMITS["duration"]
+        if not (isinstance(self.duration, (int, float)) and 0 < self.duration <= limit):
+            raise ValueError(f"duration must be in (0, {limit:g}] s, got {self.duration!r}")
 
 
 @pytree_dataclass
@@ -347,25 +348,36 @@ def fly(world, config: FlightConfig, params, keys):
 
 
 def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
-                progress=None):
+                progress=None, check_memory: bool = True):
     """`fly` run as jitted chunks of `chunk_s` seconds, calling `progress(ticks)` after each.
 
     Same numbers as `fly` (per-tick keys are folded from the tick count); this is what the
     CLI uses to show a progress bar. Returns (Metrics, Trace or None) on the host.
+    With `check_memory`, a flight that cannot fit raises `jaxheading.memory.
+    MemoryLimitError` once its chunk is compiled, before any drone's state is allocated.
     """
+    from jaxheading.memory import check_fits
+
     _check_params(config, params)
-    params = broadcast_params(params, keys.shape[0])
+    n = keys.shape[0]
+    params = broadcast_params(params, n)
     n_ticks = timing(world, config)[2]
     chunk = max(1, min(n_ticks, int(round(chunk_s * _sensor_hz(config)))))
-    runners = {}  # ticks per call -> jitted vmapped advance (at most two sizes)
+    init = jax.jit(jax.vmap(lambda k: init_state(world, config, k)))
+    shapes = jax.eval_shape(init, keys)
+    runners = {}  # ticks per call -> compiled vmapped advance (at most two sizes)
 
     def runner(size):
         if size not in runners:
             runners[size] = jax.jit(jax.vmap(
-                lambda g, st: advance(world, config, g, st, size)))
+                lambda g, st: advance(world, config, g, st, size))).lower(params, shapes).compile()
         return runners[size]
 
-    state = jax.jit(jax.vmap(lambda k: init_state(world, config, k)))(keys)
+    if check_memory:  # the trace of every tick stays on the host, and is copied once
+        trace = runner(chunk).out_info[1]
+        row = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(trace)) / chunk
+        check_fits(runner(chunk), n, "drones", host_extra=int(2 * row * n_ticks))
+    state = init(keys)
     rows, done = [], 0
     while done < n_ticks:
         size = min(chunk, n_ticks - done)

@@ -22,11 +22,15 @@ class BatchRunner:
     """Flies fixed-size batches of episodes; compiles once per (world, config, size).
 
     `runner(params, keys)` takes params leaves of shape (N,) and keys (N,), N <= size, and
-    returns host-side Metrics of shape (N,).
+    returns host-side Metrics of shape (N,). The first call compiles and raises
+    `jaxheading.memory.MemoryLimitError` (naming the batch by `what`) if it cannot fit.
     """
 
-    def __init__(self, world, config: FlightConfig, size: int, devices=None):
+    def __init__(self, world, config: FlightConfig, size: int, devices=None,
+                 what: str = "episodes per batch"):
         self.devices = list(devices or jax.local_devices())  # this process's own
+        self.what = what  # names the batch in a MemoryLimitError
+        self._compiled = None
         n_dev = len(self.devices)
         self.size = -(-size // n_dev) * n_dev  # round up to a multiple of the devices
         mesh = Mesh(np.array(self.devices), ("episodes",))
@@ -51,5 +55,11 @@ class BatchRunner:
                 x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
             return jax.device_put(x, self.sharding)
 
-        out = self._run(jax.tree.map(padded, params), padded(keys))
+        params, keys = jax.tree.map(padded, params), padded(keys)
+        if self._compiled is None:  # compile once; refuse a batch that cannot fit
+            from jaxheading.memory import check_fits
+
+            self._compiled = self._run.lower(params, keys).compile()
+            check_fits(self._compiled, self.size, self.what, self.devices)
+        out = self._compiled(params, keys)
         return jax.tree.map(lambda a: np.asarray(a)[:n], out)

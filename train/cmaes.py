@@ -61,7 +61,8 @@ def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start,
     k_init, k_run = jax.random.split(key)
     mean0 = jnp.clip(space.encode(start), 0.0, 1.0)
     state = es.init(k_init, mean0, params)
-    runner = BatchRunner(world, config, pop * reps, devices)
+    runner = BatchRunner(world, config, pop * reps, devices,
+                         what="episodes per generation (population x episodes)")
     history = []
     for gen in range(settings.generations):
         k_ask, k_tell, k_eval = jax.random.split(jax.random.fold_in(k_run, gen), 3)

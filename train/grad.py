@@ -85,6 +85,12 @@ def run_grad(world, config: FlightConfig, settings: GradSettings, start,
     u = jnp.clip(space.encode(start), 0.0, 1.0)
     opt_state = optimiser.init(u)
     key = jax.random.key(settings.seed)
+    from jaxheading.memory import check_fits
+
+    keys0 = jax.random.split(key, settings.episodes)  # compile once, refuse what cannot fit
+    value_and_grad = value_and_grad.lower(u, keys0).compile()
+    check_fits(value_and_grad, settings.episodes, "episodes per step (over the horizon)",
+               devices=[jax.devices()[0]])
     history = []
     for step in range(settings.steps):
         draw = step if settings.fresh_episodes else 0

@@ -172,7 +172,8 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
             continue
         if max_chunks is not None and flown >= max_chunks:
             break
-        runner = runner or BatchRunner(world, config, settings.chunk, devices)
+        runner = runner or BatchRunner(world, config, settings.chunk, devices,
+                                       what="episodes per chunk")
         candidates = space.decode(base, u[cell[items]])
         metrics = runner(candidates, keys[episode[items]])
         cost = np.asarray(hard_cost(metrics, weights))

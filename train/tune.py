@@ -128,7 +128,7 @@ def run_tune(s: dict, say=print) -> dict:
                                                                  if k != "cells_shape"}})
     start = time.perf_counter()
     eval_keys = episode_keys(s["seed"] + 1, s["eval_episodes"])  # never searched on
-    evaluator = BatchRunner(world, config, s["eval_episodes"])
+    evaluator = BatchRunner(world, config, s["eval_episodes"], what="evaluation episodes")
     paper = params_from_settings(method, s["estimator"])  # the paper's gains
     before = _evaluate(evaluator, paper, eval_keys)
     say(f"paper gains: cost {before['cost']:.3f}, success {before['success_rate']:.0%}")
