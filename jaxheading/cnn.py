@@ -58,7 +58,7 @@ class Architecture:
         try:  # the schema's check: types, the size limits and the weight count
             schema.METHODS["cnn"].setting("arch").check(self.to_dict())
         except schema.SettingError as bad:
-            raise ValueError(f"the architecture must be {bad}, got {self.to_dict()}") from None
+            raise ValueError(f"the CNN must be {bad}") from None
 
     def feature_side(self) -> int:
         side = self.size
@@ -203,18 +203,28 @@ def load_model(path, size: int = INPUT_SIZE) -> HeadingCNN:
             raise ValueError(f"{path}: a {bundle.method} bundle holds no CNN")
         return model_from_weights(bundle.weights["cnn"],
                                   Architecture.from_dict(bundle.estimator["arch"]))
+    import zipfile
+
     arch = None
     if path.is_dir():
         if (path / "arch.json").exists():
-            arch = Architecture.from_dict(json.loads((path / "arch.json").read_text()))
+            try:
+                arch = Architecture.from_dict(json.loads((path / "arch.json").read_text()))
+            except (ValueError, TypeError, KeyError, AttributeError) as err:
+                raise ValueError(f"{path / 'arch.json'}: not an architecture ({err})") from None
         path = path / "weights.npz"
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file (a bundle, a train-cnn folder or a .npz)")
     try:
         with np.load(path, allow_pickle=False) as data:
             weights = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{path}: cannot read CNN weights ({err})") from None
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError) as err:
+        why = "pickled data" if "pickle" in str(err) else str(err).splitlines()[0][:200]
+        raise ValueError(f"{path}: cannot read CNN weights: not a valid .npz of arrays "
+                         f"({why})") from None
     try:
-        arch = arch or _arch_from_shapes(weights, size)
+        return model_from_weights(weights, arch or _arch_from_shapes(weights, size))
     except (KeyError, IndexError) as err:
         raise ValueError(f"{path}: not HeadingCNN weights (no {err})") from None
-    return model_from_weights(weights, arch)
+    except ValueError as err:  # shapes that fit no architecture within the limits
+        raise ValueError(f"{path}: {err}") from None

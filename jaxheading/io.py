@@ -8,9 +8,13 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from jaxheading.runtime.schema import RUN_LIMITS
 
 __all__ = ["InputError", "load_image", "load_scan"]
 
@@ -29,10 +33,20 @@ def load_image(path) -> np.ndarray:
     path = Path(path)
     if path.suffix.lower() not in IMAGE_SUFFIXES:
         raise InputError(f"not a PNG or JPEG image (suffix {path.suffix or 'none'!r})")
+    _check_readable(path)
+    side = RUN_LIMITS["image_side"]
+    try:
+        from PIL import Image
+
+        with Image.open(path) as header:  # reads the size only: refuse before decoding
+            w, h = header.size
+    except Exception:  # Pillow raises many types for a corrupt file
+        w = h = 0
+    if max(w, h) > side:
+        raise InputError(f"image of {w}x{h} px is too large (at most {side} px a side; "
+                         "resize it first)")
     try:
         image = np.asarray(iio.imread(path, plugin="pillow"))
-    except FileNotFoundError:
-        raise InputError("no such file") from None
     except Exception:  # imageio/Pillow raise many types for a corrupt file
         raise InputError(f"cannot decode as {path.suffix.lstrip('.').upper()}: the file is "
                          "corrupt or not an image") from None
@@ -53,6 +67,16 @@ def load_image(path) -> np.ndarray:
         raise InputError(f"image of {image.shape[1]}x{image.shape[0]} px is too small "
                          f"(need at least 16x16)")
     return np.ascontiguousarray(image)
+
+
+def _check_readable(path: Path) -> None:
+    """InputError unless `path` is a file this process may read."""
+    if not path.exists():
+        raise InputError("no such file")
+    if path.is_dir():
+        raise InputError("is a folder, not a file")
+    if not os.access(path, os.R_OK):
+        raise InputError("cannot read it: permission denied")
 
 
 def _scan_from_mapping(data) -> dict:
@@ -78,6 +102,9 @@ def _scan_from_mapping(data) -> dict:
             scan[key] = float(np.asarray(data[key]))
     if ranges.size == 0:
         raise InputError("scan has no beams")
+    if ranges.size > RUN_LIMITS["scan_beams"]:
+        raise InputError(f"scan of {ranges.size} beams is too long (at most "
+                         f"{RUN_LIMITS['scan_beams']})")
     if angles.shape != ranges.shape:
         raise InputError(f"{angles.size} angles for {ranges.size} ranges")
     if not np.all(np.isfinite(angles)):
@@ -102,6 +129,8 @@ def _read_csv(path: Path) -> dict:
     names = [aliases.get(n, n) for n in names]
     if "angle" not in names or "range" not in names:
         raise InputError(f"CSV needs columns 'angle' and 'range', got {names}")
+    if not rows:
+        raise InputError("CSV has a header but no rows of angle, range")
     ia, ir = names.index("angle"), names.index("range")
     try:
         values = np.array([[float(r[ia]), float(r[ir])] for r in rows], dtype=np.float32)
@@ -123,8 +152,7 @@ def load_scan(path) -> dict:
     suffix = path.suffix.lower()
     if suffix not in SCAN_SUFFIXES:
         raise InputError(f"not a scan file (.npz, .csv, .json), suffix {suffix or 'none'!r}")
-    if not path.exists():
-        raise InputError("no such file")
+    _check_readable(path)
     try:
         if suffix == ".npz":
             with np.load(path, allow_pickle=False) as data:
@@ -139,5 +167,7 @@ def load_scan(path) -> dict:
         return _scan_from_mapping(data)
     except InputError:
         raise
-    except (ValueError, OSError, TypeError) as err:
-        raise InputError(f"cannot read scan: {err}".splitlines()[0]) from None
+    except (zipfile.BadZipFile, EOFError):
+        raise InputError("cannot read scan: not a valid .npz (corrupt or truncated)") from None
+    except (ValueError, OSError, TypeError, KeyError, UnicodeDecodeError) as err:
+        raise InputError(f"cannot read scan: {err}".splitlines()[0][:300]) from None

@@ -17,6 +17,7 @@ No JAX: the runtime is NumPy; rosbags and matplotlib are imported when needed.
 from __future__ import annotations
 
 import csv
+from contextlib import closing
 from pathlib import Path
 
 from jaxheading.runtime import HeadingRuntime
@@ -43,8 +44,16 @@ def _reader(bag: Path):
         bag = bag.parent  # a ROS2 bag is its directory
     if not bag.exists():
         raise ReplayError(f"{bag}: no such bag (a ROS1 .bag file or a ROS2 bag directory)")
+    if bag.is_dir() and not (bag / "metadata.yaml").is_file():
+        raise ReplayError(f"{bag}: a folder without metadata.yaml is no ROS2 bag")
     # ROS2 bags before Iron carry no message definitions; sensor_msgs has not changed since.
-    return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    try:
+        reader.open()
+    except Exception as err:  # rosbags raises its own errors, and some of Python's
+        raise ReplayError(f"{bag}: not a readable ROS1 .bag or ROS2 bag "
+                          f"({type(err).__name__}: {str(err).splitlines()[0][:200]})") from None
+    return reader
 
 
 def _stamp(msg) -> float | None:
@@ -95,8 +104,9 @@ def replay(bag, bundle, out, scan_topic: str = "/scan",
     lidar = runtime.sensor == "lidar"
     topic = scan_topic if lidar else image_topic
     rows = []
+    reader = _reader(bag)
     try:
-        with _reader(bag) as reader:
+        with closing(reader):  # open already; closed on the way out
             connections = _connections(reader, bag, topic, SCAN_TYPES if lidar else IMAGE_TYPES)
             start = reader.start_time
             for connection, time_ns, raw in reader.messages(connections=connections):
@@ -114,6 +124,8 @@ def replay(bag, bundle, out, scan_topic: str = "/scan",
                     progress(1)
     except ReplayError:
         raise
+    except (UnicodeDecodeError, EOFError, OSError) as err:  # a truncated or corrupt bag
+        raise ReplayError(f"{bag}: cannot read the bag ({err})") from None
     except Exception as err:  # rosbags' reader errors: a corrupt or unknown bag
         if type(err).__module__.startswith("rosbags"):
             raise ReplayError(f"{bag}: cannot read the bag ({err})") from None

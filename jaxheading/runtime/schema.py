@@ -135,6 +135,7 @@ RUN_LIMITS = {
     "batch": 2**20,  # drones / episodes flown at once: ~0.2 MB each for lidar, 11 MB camera
     "duration": 3600.0,  # s per episode: the longest tunnel (1000 m) at 0.5 m/s + 30% is 2600
     "image_side": 8192,  # px of an input image (decoded RGB: 200 MB at 8192 x 8192)
+    "scan_beams": 65536,  # beams of an input scan: the RPLidar A2 gives 360, dense 2D lidars ~3000
 }
 
 ARCH_DEFAULT = {"widths": [32, 64], "dense": 128, "kernel": 3, "dropout": 0.5, "size": 128}
@@ -161,15 +162,19 @@ def _arch(value) -> dict:
     if not isinstance(widths, (list, tuple)) or not 1 <= len(widths) <= LIMITS["blocks"]:
         raise SettingError(f"an arch whose widths is a list of 1 to {LIMITS['blocks']} "
                            f"integers")
-    try:
-        out = {"widths": [_integer(w, 1, LIMITS["width"]) for w in widths],
-               "dense": _integer(value["dense"], 1, LIMITS["dense"]),
-               "kernel": _integer(value["kernel"], 1, LIMITS["kernel"]),
-               "dropout": _real(value["dropout"]),
-               "size": _integer(value["size"], 1, LIMITS["size"])}
-    except SettingError as bad:
-        raise SettingError(f"an arch of bounded integers and a dropout in [0, 1) ({bad} "
-                           f"expected)") from None
+
+    def field(name, v, check, *bounds):
+        try:
+            return check(v, *bounds)
+        except SettingError as bad:
+            raise SettingError(f"an arch whose {name} is {bad}") from None
+
+    out = {"widths": [field(f"widths[{i}]", w, _integer, 1, LIMITS["width"])
+                      for i, w in enumerate(widths)],
+           "dense": field("dense", value["dense"], _integer, 1, LIMITS["dense"]),
+           "kernel": field("kernel", value["kernel"], _integer, 1, LIMITS["kernel"]),
+           "dropout": field("dropout", value["dropout"], _real),
+           "size": field("size", value["size"], _integer, 1, LIMITS["size"])}
     if not 0 <= out["dropout"] < 1:
         raise SettingError("an arch whose dropout is in [0, 1)")
     if feature_side(out) < 1:
