@@ -70,8 +70,9 @@ class TrainSettings:
                              f"({self.batch}) in its {self.split:.0%} training part")
         if not 0 < self.split < 1:
             raise ValueError(f"split must be in (0, 1), got {self.split!r}")
-        if self.lr <= 0 or self.decay < 0:
-            raise ValueError("lr must be > 0 and decay >= 0")
+        if not (0 < self.lr < math.inf and 0 <= self.decay < math.inf):  # NaN fails too
+            raise ValueError(f"lr must be a finite number > 0 and decay one >= 0, got "
+                             f"{self.lr}, {self.decay}")
         if set(self.train_seeds) & set(self.test_seeds):
             raise ValueError("train and test tunnels overlap: "
                              f"{sorted(set(self.train_seeds) & set(self.test_seeds))}")

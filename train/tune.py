@@ -20,8 +20,10 @@ from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
 
 from jaxheading import methods
 from jaxheading.params import params_from_settings, settings_of
+from jaxheading.runtime.schema import RUN_LIMITS
 
-__all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "check_settings", "run_tune", "run_sweep_report"]
+__all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "NUMBERS", "CELLS_MAX", "check_settings", "run_tune",
+           "run_sweep_report"]
 
 TUNE_DEFAULTS = {
     "tunnel": "mjolkudd", "method": "lidar", "search": "cmaes", "budget": 192, "seed": 0,
@@ -35,32 +37,60 @@ SWEEP_DEFAULTS = {
 }
 
 
+# Every number of a sweep or tune: (type, least, most, least excluded); README, "Failure
+# behaviour". Batches are also held to what fits in memory (BatchRunner's check).
+_BATCH = RUN_LIMITS["batch"]
+NUMBERS = {
+    "budget": (int, 1, 10**7, False),  # search rollouts: time only, the history is small
+    "population": (int, 4, 4096, False),  # CMA-ES needs 4
+    "episodes": (int, 1, 4096, False),  # per candidate or cell
+    "eval_episodes": (int, 1, _BATCH, False),
+    "chunk": (int, 1, _BATCH, False),
+    "seed": (int, 0, RUN_LIMITS["seed"], False),
+    "duration": ((int, float), 0, RUN_LIMITS["duration"], False),  # 0: fly the tunnel
+    "horizon": ((int, float), 0, RUN_LIMITS["duration"], True),
+    "learning_rate": ((int, float), 0, 10.0, True),
+}
+CELLS_MAX = 256  # per axis: 65536 cells; finer steps across a gain's range are below the noise
+_TEXTS = ("tunnel", "method", "search", "out", "cells")
+
+
 def check_settings(settings: dict, defaults: dict) -> dict:
     """Defaults filled in, types and ranges checked: one ValueError naming the problem."""
+    if not isinstance(settings, dict):
+        raise ValueError(f"settings must be an object, got {type(settings).__name__}")
     unknown = sorted(set(settings) - set(defaults))
     if unknown:
         raise ValueError(f"unknown settings {unknown}; known: {sorted(defaults)}")
     s = {**defaults, **{k: v for k, v in settings.items() if v is not None}}
+    for key in _TEXTS:
+        if key in s and not isinstance(s[key], str):
+            raise ValueError(f"{key} must be a string, got {s[key]!r}")
+    if not isinstance(s.get("weights") or "", str):
+        raise ValueError(f"weights must be a path, got {s['weights']!r}")
+    for key, (kind, least, most, open_) in NUMBERS.items():
+        if key not in s:
+            continue
+        value, whole = s[key], kind is int
+        low = "(" if open_ else "["
+        what = (f"an integer in {low}{least}, {most}]" if whole else
+                f"a number in {low}{least:g}, {most:g}]")
+        if isinstance(value, bool) or not isinstance(value, kind) or not (
+                least < value <= most if open_ else least <= value <= most):  # NaN fails
+            raise ValueError(f"{key} must be {what}, got {value!r}")
+    if "population" in s and s["population"] * s["episodes"] > _BATCH:
+        raise ValueError(f"population x episodes = {s['population'] * s['episodes']} episodes "
+                         f"per generation; at most {_BATCH}")
     spec = methods.get(s["method"]).spec  # ValueError naming the methods
     parse_tunnel(s["tunnel"])  # raises with its own message
     s["estimator"] = _fixed_settings(spec, s["estimator"])
     if bool(spec.weights) != bool(s.get("weights")):
         raise ValueError("method cnn needs --weights (a bundle, a train-cnn folder or a .npz)"
                          if s["method"] == "cnn" else "--weights applies to method cnn only")
-    for key in ("budget", "population", "episodes", "eval_episodes", "chunk"):
-        if key in s and not (isinstance(s[key], int) and s[key] >= 1):
-            raise ValueError(f"{key} must be an integer >= 1, got {s[key]!r}")
     if "search" in s and s["search"] not in ("cmaes", "grad"):
         raise ValueError(f"unknown search {s['search']!r}; choose cmaes or grad")
-    if "population" in s and s["population"] < 4:
-        raise ValueError(f"population must be >= 4 for CMA-ES, got {s['population']}")
-    if not (isinstance(s["duration"], (int, float)) and s["duration"] >= 0):
-        raise ValueError(f"duration must be >= 0 s (0 = auto), got {s['duration']!r}")
     if "cells" in s:
         s["cells_shape"] = _cells(s["cells"])
-    for key in ("horizon", "learning_rate"):
-        if key in s and not s[key] > 0:
-            raise ValueError(f"{key} must be > 0, got {s[key]!r}")
     return s
 
 
@@ -84,8 +114,8 @@ def _cells(text) -> tuple[int, int]:
         a, b = (int(v) for v in str(text).lower().split("x"))
     except ValueError:
         raise ValueError(f"cells must look like 8x8, got {text!r}") from None
-    if a < 1 or b < 1:
-        raise ValueError(f"cells must be >= 1 along each axis, got {text!r}")
+    if not (1 <= a <= CELLS_MAX and 1 <= b <= CELLS_MAX):
+        raise ValueError(f"cells must be in [1, {CELLS_MAX}] along each axis, got {text!r}")
     return a, b
 
 
@@ -138,7 +168,8 @@ def run_tune(s: dict, say=print) -> dict:
         generations = max(1, s["budget"] // (s["population"] * s["episodes"]))
         cs = CmaesSettings(method=method, population=s["population"], episodes=s["episodes"],
                            generations=generations, seed=s["seed"])
-        with tqdm(total=generations, desc="CMA-ES", unit="gen", leave=False) as bar:
+        with tqdm(total=generations, desc="CMA-ES", unit="gen", leave=False,
+                  disable=None) as bar:  # None: no bar off a terminal
             def log(h):
                 bar.update(1)
                 bar.write(f"gen {h['generation']:>3}  best {h['best']:.3f}  mean "
@@ -153,7 +184,8 @@ def run_tune(s: dict, say=print) -> dict:
         gs = GradSettings(method=method, steps=max(1, s["budget"] // s["episodes"]),
                           episodes=s["episodes"], horizon=s["horizon"],
                           learning_rate=s["learning_rate"], seed=s["seed"])
-        with tqdm(total=gs.steps, desc="Adam", unit="step", leave=False) as bar:
+        with tqdm(total=gs.steps, desc="Adam", unit="step", leave=False,
+                  disable=None) as bar:
             def log(h):
                 bar.update(1)
                 bar.write(f"step {h['step']:>3}  smooth loss {h['loss']:.3f}  hard cost "
@@ -225,7 +257,7 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     start = time.perf_counter()
     desc = "sweep" if process_count == 1 else f"sweep {process_index}/{process_count}"
     with tqdm(total=owned_items(settings, process_index, process_count), desc=desc,
-              unit="episode", leave=False) as bar:
+              unit="episode", leave=False, disable=None) as bar:
         mine = run_sweep(world, config, settings, out, progress=bar.update,
                          process_index=process_index, process_count=process_count)
     flown_by = gather_from_processes("jaxheading/sweep/flown", mine, process_index,
