@@ -411,14 +411,15 @@ def test_export_cli_cnn_weights(tmp_path, capsys):
     (["--method", "cnn"], "method cnn needs --weights"),
     (["--method", "lidar", "--weights", "w.npz"], "--weights applies to method cnn only, "
                                                   "not lidar"),
-    (["--bundle", "nowhere"], "nowhere: no such bundle directory"),
+    (["--bundle", "nowhere"], "nowhere: no such bundle directory"),  # a data error: 1
     (["--method", "contour", "--set", "patch"], "expected KEY=VALUE"),
     (["--beta", "2"], "--method is required"),
 ])
 def test_export_cli_errors(argv, message, tmp_path, capsys):
-    assert cli.main(["export", *argv, "--out", str(tmp_path / "b")]) == 2
+    code = 1 if "--bundle" in argv else 2
+    assert cli.main(["export", *argv, "--out", str(tmp_path / "b")]) == code
     err = capsys.readouterr().err
-    assert err.startswith("jaxheading export: ") and message in err
+    assert err.startswith("jaxheading: ") and message in err
     assert len(err.strip().splitlines()) == 1
 
 

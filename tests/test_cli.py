@@ -107,7 +107,8 @@ def test_bad_arguments_are_usage_errors(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(argv)
     assert exit_info.value.code == 2
-    assert "error" in capsys.readouterr().err
+    err = capsys.readouterr().err  # one line, naming the argument and where to read more
+    assert err.startswith("jaxheading: ") and err.count("\n") == 1 and "--help" in err
 
 
 def test_wrong_gain_for_method(capsys):

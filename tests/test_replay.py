@@ -211,7 +211,7 @@ def test_replay_errors_are_one_line(what, message, bags, bundles, tmp_path, caps
         extra = ["--scan-topic", "/camera/image_raw"]
     assert _replay(bag, bundle, tmp_path / "out", *extra) == 1
     err = capsys.readouterr().err
-    assert err.startswith("jaxheading replay: ") and message in err, err
+    assert err.startswith("jaxheading: ") and message in err, err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out" / "yaw_rates.csv").exists()
 

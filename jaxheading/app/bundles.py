@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import sys
 
+from jaxheading.app.common import DATA, CliError, output_dir
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import schema
 
@@ -32,7 +32,10 @@ def _export(args):
     if args.bundle:  # start from an existing bundle: its settings, weights and history
         if args.weights:
             raise ValueError("give --weights or --bundle, not both")
-        source = read_bundle(args.bundle)
+        try:
+            source = read_bundle(args.bundle)
+        except ValueError as err:  # BundleError: the file is at fault, not the flags
+            raise CliError(None, err, DATA) from None
         if args.method and args.method != source.method:
             raise ValueError(f"--method {args.method}, but --bundle {args.bundle} is a "
                              f"{source.method} bundle")
@@ -52,7 +55,10 @@ def _export(args):
             raise ValueError(f"method {args.method} needs --weights W.npz (or --bundle B)")
         from jaxheading.cnn import load_model, weights_dict
 
-        model = load_model(args.weights, estimator["size"])
+        try:
+            model = load_model(args.weights, estimator["size"])
+        except ValueError as err:
+            raise CliError(None, err, DATA) from None  # names the file
         estimator.update(arch=model.arch.to_dict(), size=model.arch.size)
         weights = {"cnn": weights_dict(model)}
     elif args.weights:
@@ -67,9 +73,8 @@ def cmd_export(args) -> int:
 
     try:
         path = _export(args)
-    except (ValueError, TypeError) as err:  # BundleError is a ValueError
-        print(f"jaxheading export: {err}", file=sys.stderr)
-        return 2
+    except (ValueError, TypeError) as err:  # the settings asked for: BundleError is one
+        raise CliError("export", err) from None
     bundle = read_bundle(path)
     print(f"{bundle.method} bundle written to {path}/")
     for key, value in bundle.estimator.items():
@@ -89,9 +94,8 @@ def cmd_replay(args) -> int:
             rows = replay(args.bag, args.bundle, args.out, scan_topic=args.scan_topic,
                           image_topic=args.image_topic, clockwise=args.clockwise,
                           progress=bar.update)
-    except (ReplayError, BundleError) as err:
-        print(f"jaxheading replay: {err}", file=sys.stderr)
-        return 1
+    except (ReplayError, BundleError) as err:  # messages that start with the file at fault
+        raise CliError(None, err, DATA) from None
     rates = [r["yaw_rate"] for r in rows]
     valid = sum(r["valid"] for r in rows)
     print(f"{len(rows)} messages on {rows[0]['topic']}, {valid} valid; yaw rate "
@@ -104,7 +108,8 @@ def add_parsers(sub) -> None:
     export = sub.add_parser("export", help="write a runtime bundle (settings + CNN weights)")
     export.add_argument("--method", choices=schema.method_names(),
                         help="required unless --bundle gives it")
-    export.add_argument("--out", metavar="DIR", required=True, help="the bundle directory")
+    export.add_argument("--out", metavar="DIR", required=True, type=output_dir,
+                        help="the bundle directory")
     source = export.add_mutually_exclusive_group()
     source.add_argument("--weights", metavar="W.npz", help="CNN weights (weights_dict keys)")
     source.add_argument("--bundle", metavar="B", help="start from this bundle's settings "
@@ -122,5 +127,5 @@ def add_parsers(sub) -> None:
                      help="Image or CompressedImage topic (camera bundles)")
     rep.add_argument("--clockwise", action="store_true",
                      help="the scans' angles are clockwise (some RPLidar drivers)")
-    rep.add_argument("--out", metavar="DIR", required=True)
+    rep.add_argument("--out", metavar="DIR", required=True, type=output_dir)
     rep.set_defaults(func=cmd_replay)

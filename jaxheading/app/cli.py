@@ -27,11 +27,12 @@ import argparse
 import sys
 
 from jaxheading.app import bundles, estimate, experiments, flight
-from jaxheading.app.common import parse_tunnel
+from jaxheading.app.common import USAGE, CliError, Parser, parse_tunnel
+from jaxheading.memory import MemoryLimitError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jaxheading", description=__doc__.split("\n")[0])
+    parser = Parser(prog="jaxheading", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for group in (estimate, flight, experiments, bundles):
         group.add_parsers(sub)
@@ -39,11 +40,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "tunnel_arg", False):
-        parse_tunnel(parser, args)
-    return args.func(args)
+    """Run one command; every failure is one line on stderr (README, "Failure behaviour")."""
+    args = build_parser().parse_args(argv)  # a usage error exits 2 here, in one line
+    try:
+        if getattr(args, "tunnel_arg", False):
+            parse_tunnel(args)
+        return args.func(args)
+    except CliError as err:
+        return err.report()
+    except MemoryLimitError as err:  # checked once compiled, before the batch allocates
+        return CliError(args.command, f"{err}; ask for fewer", USAGE).report()
+    except KeyboardInterrupt:
+        return CliError(args.command, "interrupted", 130).report()
+    except Exception as err:  # the allocator's own word, past the memory check's estimate
+        if "RESOURCE_EXHAUSTED" not in str(err)[:300]:
+            raise
+        return CliError(args.command, "out of memory while running; ask for fewer drones, "
+                        "episodes or a smaller chunk", USAGE).report()
 
 
 if __name__ == "__main__":

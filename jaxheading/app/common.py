@@ -1,14 +1,49 @@
-"""Pieces the command groups share: argument types, the tunnel and weights flags."""
+"""Pieces the command groups share: the one-line error, argument types, the tunnel and
+weights flags, and the checks of output paths."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
+from pathlib import Path
 
 from jaxheading.runtime import schema
 
-__all__ = ["positive", "count", "add_tunnel", "parse_tunnel", "add_weights",
-           "check_weights_flag"]
+__all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
+           "duration", "output_dir", "output_file", "check_output", "add_tunnel",
+           "parse_tunnel", "add_weights", "check_weights_flag"]
+
+USAGE, DATA = 2, 1  # exit codes: the command line (or a settings file) is wrong; a data file is
+
+
+class CliError(Exception):
+    """A failure told in one line on stderr, `jaxheading: WHERE: WHAT`, and an exit code.
+
+    WHERE is the file, flag or command at fault (None: WHAT names it itself).
+    """
+
+    def __init__(self, where, what, code: int = USAGE):
+        super().__init__(f"{where}: {what}" if where else str(what))
+        self.code = code
+
+    def report(self) -> int:
+        print(f"jaxheading: {' '.join(str(self).splitlines())}"[:1000], file=sys.stderr)
+        return self.code
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (`jaxheading: --flag: problem (see ...)`)."""
+
+    def error(self, message):
+        where, sep, what = message.partition(": ")
+        if where.startswith("argument ") and sep:
+            where = where[len("argument "):]
+        else:
+            where, what = self.prog.partition(" ")[2] or "command line", message
+        CliError(where, f"{what} (see {self.prog} --help)").report()
+        sys.exit(USAGE)
 
 
 def positive(text: str) -> float:
@@ -21,6 +56,14 @@ def positive(text: str) -> float:
     return value
 
 
+def duration(text: str) -> float:
+    """Seconds of flight, in (0, RUN_LIMITS['duration']]."""
+    value, limit = positive(text), schema.RUN_LIMITS["duration"]
+    if value > limit:
+        raise argparse.ArgumentTypeError(f"must be at most {limit:g} s, got {text}")
+    return value
+
+
 def count(text: str) -> int:
     try:
         value = int(text)
@@ -29,6 +72,62 @@ def count(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
     return value
+
+
+def at_most(most: int, least: int = 1):
+    """An argparse type: an integer in [least, most]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not least <= value <= most:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{least}, {most}], got "
+                                             f"{text}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+seed = at_most(schema.RUN_LIMITS["seed"], least=0)
+
+
+def check_output(path, folder: bool = True) -> str | None:
+    """Why `path` cannot be written (a folder, or a file when `folder` is False), or None.
+
+    Nothing is created: the nearest existing ancestor must be a writable folder.
+    """
+    path = Path(path)
+    if folder and path.exists() and not path.is_dir():
+        return f"{path} is an existing file; give a folder (new or existing)"
+    if not folder and path.is_dir():
+        return f"{path} is a folder; give a file name"
+    if path.exists():
+        return None if os.access(path, os.W_OK) else f"{path} is not writable"
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is a file, so {path} cannot be created"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"cannot create {path}: {parent} is not writable"
+    return None
+
+
+def _output_type(folder: bool):
+    def parse(text: str) -> str:
+        problem = check_output(text, folder)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return text
+
+    parse.__name__ = "folder" if folder else "file"
+    return parse
+
+
+output_dir, output_file = _output_type(True), _output_type(False)
 
 
 def add_weights(parser) -> None:
@@ -54,7 +153,7 @@ def add_tunnel(parser, positional=False):
                              "JSON file of generator parameters (see README)")
 
 
-def parse_tunnel(parser, args):
+def parse_tunnel(args):
     """Turn args.tunnel into a TunnelSpec (keeping the text); a bad one is a usage error."""
     from jaxheading.sim.tunnel import parse_tunnel
 
@@ -62,4 +161,4 @@ def parse_tunnel(parser, args):
     try:
         args.tunnel = parse_tunnel(args.tunnel)
     except ValueError as err:
-        parser.error(f"argument --tunnel: {err}")
+        raise CliError("--tunnel", err) from None

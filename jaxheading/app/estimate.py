@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
-from jaxheading.app.common import add_weights, check_weights_flag
+from jaxheading.app.common import DATA, CliError, add_weights, check_weights_flag, output_dir, seed
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import schema
 
@@ -25,7 +25,10 @@ def _estimators(args):
     if estimator.spec.weights:
         from jaxheading.cnn import load_model
 
-        model = load_model(args.weights)
+        try:
+            model = load_model(args.weights)
+        except ValueError as err:  # BundleError too: the file is at fault, not the flags
+            raise CliError(None, err, DATA) from None  # names the file
         settings["size"] = model.arch.size  # the network fixes its input size
     params = params_from_settings(args.method, settings)
     run = jax.jit(lambda p, reading: estimator.run(p, reading, model))
@@ -53,7 +56,22 @@ def _scan_record(path, result):
     }
 
 
-def _estimate_one(args, params, estimate, path: Path):
+def _overlay_names(paths, method: str) -> list[str]:
+    """One overlay file name per input, STEM_METHOD.png, unique within the batch: where two
+    inputs share a stem (a/x.png, b/x.png) the folder's name goes in front, then a count."""
+    stems = [p.stem for p in paths]
+    names, taken = [], set()
+    for p in paths:
+        base = p.stem if stems.count(p.stem) == 1 else f"{p.parent.name or 'input'}_{p.stem}"
+        name, i = base, 2
+        while name in taken:
+            name, i = f"{base}-{i}", i + 1
+        taken.add(name)
+        names.append(f"{name}_{method}.png")
+    return names
+
+
+def _estimate_one(args, params, estimate, path: Path, overlay_name: str):
     from jaxheading import io, overlay
 
     if args.method == "lidar":
@@ -63,17 +81,21 @@ def _estimate_one(args, params, estimate, path: Path):
             raise io.InputError(f"median window {p.median_window} is longer than the "
                                 f"{scan['ranges'].size}-beam scan")
         result = estimate(p, (scan["ranges"], scan["angles"]))
+        record = _scan_record(path, result)
         if args.overlay:
-            overlay.save_lidar_overlay(Path(args.overlay) / f"{path.stem}_lidar.png",
-                                       scan["ranges"], scan["angles"], result, p.range_max)
-        return _scan_record(path, result)
+            record["overlay"] = str(Path(args.overlay) / overlay_name)
+            overlay.save_lidar_overlay(record["overlay"], scan["ranges"], scan["angles"],
+                                       result, p.range_max)
+        return record
     image = io.load_image(path)
     result = estimate(params, image)
+    record = _image_record(path, image, result, args.method)
     if args.overlay and args.method != "cnn":
         depth = args.method == "depth"
         save = overlay.save_depth_overlay if depth else overlay.save_contour_overlay
-        save(Path(args.overlay) / f"{path.stem}_{args.method}.png", image, result)
-    return _image_record(path, image, result, args.method)
+        record["overlay"] = str(Path(args.overlay) / overlay_name)
+        save(Path(record["overlay"]), image, result)
+    return record
 
 
 def _print_table(records):
@@ -93,17 +115,21 @@ def cmd_estimate(args) -> int:
         check_weights_flag(args.method, args.weights)
         params, estimate = _estimators(args)
     except ValueError as err:
-        print(f"jaxheading: {err}", file=sys.stderr)
-        return 2
+        raise CliError("estimate", err) from None
     failed, records = 0, []
     quiet = args.json or len(args.inputs) < 4
-    for name in tqdm(args.inputs, desc=f"estimate {args.method}", disable=quiet, unit="file"):
-        path = Path(name)
+    paths = [Path(name) for name in args.inputs]
+    names = _overlay_names(paths, args.method)
+    bar = tqdm(list(zip(paths, names, strict=True)), desc=f"estimate {args.method}",
+               disable=True if quiet else None, unit="file")  # None: no bar off a terminal
+    for path, name in bar:
         try:
-            record = _estimate_one(args, params, estimate, path)
-        except (InputError, ValueError, TypeError) as err:
+            record = _estimate_one(args, params, estimate, path, name)
+        except Exception as err:  # one bad input never stops the others
+            known = isinstance(err, (InputError, ValueError, TypeError, OSError))
             failed += 1
-            print(f"jaxheading: {path}: {err}", file=sys.stderr)
+            CliError(path, err if known else f"{type(err).__name__}: {err} (an internal "
+                     "error; please report it)", DATA).report()
             continue
         if args.json:
             print(json.dumps(record), flush=True)
@@ -111,7 +137,7 @@ def cmd_estimate(args) -> int:
             records.append(record)
     if records:
         _print_table(records)
-    return 1 if failed else 0
+    return DATA if failed else 0
 
 
 def cmd_demo(args) -> int:
@@ -147,20 +173,40 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _within(limit: float, unit: str):
+    """An argparse type: a number within +-limit."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not abs(value) <= limit:  # NaN too
+            raise argparse.ArgumentTypeError(f"must be within +-{limit:g} {unit}, got {text}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
 def add_parsers(sub) -> None:
     est = sub.add_parser("estimate", help="yaw-rate commands from image or scan files")
     est.add_argument("method", choices=schema.method_names())
     est.add_argument("inputs", nargs="+", metavar="INPUT",
                      help="PNG/JPEG images, or .npz/.csv/.json scans for lidar")
     est.add_argument("--json", action="store_true", help="one JSON object per input line")
-    est.add_argument("--overlay", metavar="DIR", help="write overlay PNGs here")
+    est.add_argument("--overlay", metavar="DIR", type=output_dir,
+                     help="write overlay PNGs here (STEM_METHOD.png, unique per input)")
     add_weights(est)
     add_setting_flags(est)
     est.set_defaults(func=cmd_estimate)
 
     demo = sub.add_parser("demo", help="all estimators on an analytic tunnel frame and scan")
-    demo.add_argument("--yaw", type=float, default=12.0, help="MAV yaw off the axis, deg")
-    demo.add_argument("--offset", type=float, default=0.3, help="lateral offset, m")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--out", default="out/demo", help="folder for the overlay PNGs")
+    demo.add_argument("--yaw", type=_within(89.0, "deg"), default=12.0,
+                      help="MAV yaw off the axis, deg (within +-89)")
+    demo.add_argument("--offset", type=_within(1.4, "m (the tunnel is 3.5 m wide)"),
+                      default=0.3, help="lateral offset, m (within +-1.4)")
+    demo.add_argument("--seed", type=seed, default=0)
+    demo.add_argument("--out", type=output_dir, default="out/demo",
+                      help="folder for the overlay PNGs")
     demo.set_defaults(func=cmd_demo)

@@ -7,7 +7,16 @@ import json
 import sys
 from pathlib import Path
 
-from jaxheading.app.common import add_weights, count, positive
+from jaxheading.app.common import (
+    CliError,
+    add_weights,
+    at_most,
+    check_output,
+    count,
+    output_dir,
+    positive,
+    seed,
+)
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import schema
 
@@ -16,18 +25,22 @@ def _experiment_settings(args, defaults: dict) -> dict:
     """--config FILE, then the flags given on the command line, over the defaults."""
     settings = {}
     if args.config:
+        where = f"--config {args.config}"
         try:
             settings = json.loads(Path(args.config).read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"--config {args.config}: {err}") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise CliError(where, f"cannot read it as JSON ({err})") from None
+        if not isinstance(settings, dict):
+            raise CliError(where, f"expected a JSON object of settings (a report's "
+                           f"config.json), got a {type(settings).__name__}")
         settings.pop("command", None)
     for key in defaults:
         value = getattr(args, key, None)
         if value is not None:
             settings[key] = value
     method = settings.get("method", defaults["method"])
-    flags = settings_from_flags(args, method) if method in schema.METHODS else {}
-    if flags:
+    flags = settings_from_flags(args, method) if method in schema.method_names() else {}
+    if flags and isinstance(settings.get("estimator", {}), dict):  # else check_settings says
         settings["estimator"] = {**settings.get("estimator", {}), **flags}
     from jaxheading.train.tune import check_settings
 
@@ -43,8 +56,10 @@ def _run_experiment(args, name: str) -> int:
         settings = _experiment_settings(args, defaults)
         cluster = _distributed_spec(args)
     except ValueError as err:
-        print(f"jaxheading {name}: {err}", file=sys.stderr)
-        return 2
+        raise CliError(name, err) from None
+    problem = check_output(settings["out"])
+    if problem:
+        raise CliError("--out", problem)
     if name == "tune":
         tune.run_tune(settings)
         return 0
@@ -100,14 +115,26 @@ def _add_distributed_args(parser):
                             "Open MPI, JAX_COORDINATOR_ADDRESS)")
 
 
+RENDER_MAX = 1280  # px a side: twice the paper's 640x480; the CNN sees 128x128 after resizing
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WxH such as 640x480, got {text!r}") from None
-    if w < 16 or h < 16:
-        raise argparse.ArgumentTypeError(f"frames must be at least 16x16, got {text}")
+    if not (16 <= w <= RENDER_MAX and 16 <= h <= RENDER_MAX):
+        raise argparse.ArgumentTypeError(f"frames must be 16 to {RENDER_MAX} px a side, got "
+                                         f"{text}")
     return w, h
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected filters per block such as 32,64, got "
+                                         f"{text!r}") from None
 
 
 def _train_cnn_settings(args):
@@ -132,7 +159,7 @@ def _train_cnn_settings(args):
     base["data"] = data
     arch = Architecture()
     if args.widths:
-        arch = dataclasses.replace(arch, widths=tuple(int(w) for w in args.widths.split(",")))
+        arch = dataclasses.replace(arch, widths=args.widths)
     if args.dense:
         arch = dataclasses.replace(arch, dense=args.dense)
     base["arch"] = arch
@@ -148,8 +175,7 @@ def cmd_train_cnn(args) -> int:
     try:
         settings = _train_cnn_settings(args)
     except ValueError as err:
-        print(f"jaxheading train-cnn: {err}", file=sys.stderr)
-        return 2
+        raise CliError("train-cnn", err) from None
     from jaxheading import __version__
     from jaxheading.cnn import CnnParams
     from jaxheading.export import export_bundle
@@ -157,14 +183,15 @@ def cmd_train_cnn(args) -> int:
 
     out = Path(args.out)
     n_eval = settings.eval_images * (1 if settings.images else 2)
-    bars = {"data": tqdm(total=settings.images + n_eval, desc="render frames", unit="frame"),
-            "step": tqdm(total=settings.epochs * settings.steps, desc="train", unit="step")}
+    bars = {"data": tqdm(total=settings.images + n_eval, desc="render frames", unit="frame",
+                         disable=None),  # None: no bars off a terminal
+            "step": tqdm(total=settings.epochs * settings.steps, desc="train", unit="step",
+                         disable=None)}
     try:
         result = cnn_train.train(settings, out, lambda kind, n: bars[kind].update(n),
                                  log=tqdm.write, data_dir=args.data, real_dir=args.real)
     except ValueError as err:
-        print(f"jaxheading train-cnn: {err}", file=sys.stderr)
-        return 2
+        raise CliError("train-cnn", err) from None
     finally:
         for bar in bars.values():
             bar.close()
@@ -202,12 +229,17 @@ def _add_experiment_args(parser):
     parser.add_argument("--method", help=f"{', '.join(schema.method_names())} "
                         f"(default lidar)")
     add_weights(parser)
-    parser.add_argument("--seed", type=int)
+    parser.add_argument("--seed", type=seed)
     parser.add_argument("--out", metavar="DIR", help="report folder")
     parser.add_argument("--episodes", type=int, help="episodes per candidate")
     parser.add_argument("--eval-episodes", type=int, dest="eval_episodes",
                         help="episodes for the before/after evaluation")
     parser.add_argument("--duration", type=float, help="s per episode (0: fly the tunnel)")
+
+
+# train-cnn's sizes (README, "Failure behaviour"): the pool is 128x128 float frames (64 KB
+# each: 4 GB at the limit); the paper trains batches of 32 on 16 tunnels.
+CNN_LIMITS = {"batch": 1024, "images": 65536, "eval_images": 8192, "tunnels": 256}
 
 
 def add_parsers(sub) -> None:
@@ -217,22 +249,26 @@ def add_parsers(sub) -> None:
                          "16 tunnels): GPU-sized; the default is CPU-sized (~10 min)")
     tc.add_argument("--epochs", type=count)
     tc.add_argument("--steps", type=count, help="steps per epoch")
-    tc.add_argument("--batch", type=count)
-    tc.add_argument("--images", type=int, help="pool of N rendered frames; 0 streams fresh "
-                    "frames every step")
-    tc.add_argument("--tunnels", type=count, help="training tunnels (random:100 on)")
-    tc.add_argument("--test-tunnels", type=count, dest="test_tunnels",
+    tc.add_argument("--batch", type=at_most(CNN_LIMITS["batch"]),
+                    help=f"at most {CNN_LIMITS['batch']}")
+    tc.add_argument("--images", type=at_most(CNN_LIMITS["images"], least=0),
+                    help="pool of N rendered frames; 0 streams fresh frames every step")
+    tc.add_argument("--tunnels", type=at_most(CNN_LIMITS["tunnels"]),
+                    help="training tunnels (random:100 on)")
+    tc.add_argument("--test-tunnels", type=at_most(CNN_LIMITS["tunnels"]), dest="test_tunnels",
                     help="held-out tunnels (random:900 on)")
-    tc.add_argument("--eval-images", type=count, dest="eval_images")
+    tc.add_argument("--eval-images", type=at_most(CNN_LIMITS["eval_images"]),
+                    dest="eval_images")
     tc.add_argument("--render", type=_size, metavar="WxH", help="frame size before resizing")
-    tc.add_argument("--widths", help="conv filters per block, e.g. 32,64 (the default)")
+    tc.add_argument("--widths", type=_widths,
+                    help="conv filters per block, e.g. 32,64 (the default)")
     tc.add_argument("--dense", type=count, help="dense units (default 128)")
     tc.add_argument("--lr", type=positive)
     tc.add_argument("--decay", type=float)
-    tc.add_argument("--seed", type=int)
+    tc.add_argument("--seed", type=seed)
     tc.add_argument("--data", metavar="DIR", help="train on .npz shards from this folder")
     tc.add_argument("--real", metavar="DIR", help="add real images, labelled by method a")
-    tc.add_argument("--out", default="reports/cnn", metavar="DIR")
+    tc.add_argument("--out", default="reports/cnn", metavar="DIR", type=output_dir)
     tc.set_defaults(func=cmd_train_cnn)
 
     sweep = sub.add_parser("sweep", help="grid sweep over a method's gains (resumable)")

@@ -24,6 +24,10 @@ def setting_type(setting: schema.Setting):
             value = json.loads(text)
         except json.JSONDecodeError:
             value = text  # a bare word such as paper, or lo,hi for a sector
+            try:
+                value = float(text)  # inf and nan, which JSON lacks, to be refused as such
+            except ValueError:
+                pass
             if "," in text:
                 try:
                     value = [float(v) for v in text.split(",")]

@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
-from jaxheading.app.common import add_tunnel, add_weights, check_weights_flag, count, positive
+from jaxheading.app.common import (
+    DATA,
+    CliError,
+    add_tunnel,
+    add_weights,
+    at_most,
+    check_weights_flag,
+    duration,
+    output_dir,
+    output_file,
+    seed,
+)
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import schema
 
@@ -23,7 +33,10 @@ def _flight_setup(args):
     if args.weights:
         from jaxheading.cnn import load_model
 
-        cnn = load_model(args.weights)
+        try:
+            cnn = load_model(args.weights)
+        except ValueError as err:  # BundleError too: the file is at fault, not the flags
+            raise CliError(None, err, DATA) from None  # names the file
         settings["size"] = cnn.arch.size
     params = params_from_settings(args.method, settings)
     world = make_world(args.tunnel)
@@ -47,12 +60,11 @@ def cmd_fly(args) -> int:
     try:
         world, config, params = _flight_setup(args)
     except ValueError as err:
-        print(f"jaxheading fly: {err}", file=sys.stderr)
-        return 2
+        raise CliError("fly", err) from None
     n_ticks = timing(world, config)[2]
     keys = jax.random.split(jax.random.key(args.seed), args.drones)
     with tqdm(total=n_ticks, desc=f"fly {args.method} x{args.drones}", unit="tick",
-              disable=args.json, leave=False) as bar:
+              disable=True if args.json else None, leave=False) as bar:
         metrics, trace = fly_chunked(world, config, params, keys, progress=bar.update)
     summary = aggregate(metrics)
     drones = per_drone(metrics)
@@ -83,7 +95,7 @@ def cmd_fly(args) -> int:
         if not args.json:
             print(f"plots written to {out}/")
     if args.video:
-        with tqdm(total=n_ticks, desc="video", unit="frame", disable=args.json,
+        with tqdm(total=n_ticks, desc="video", unit="frame", disable=True if args.json else None,
                   leave=False) as bar:
             video.write_video(args.video, world, config, params, trace, progress=bar.update)
         if not args.json:
@@ -114,19 +126,23 @@ def add_parsers(sub) -> None:
     add_tunnel(fly)
     fly.add_argument("--method", choices=schema.method_names(), default="lidar")
     add_weights(fly)
-    fly.add_argument("--drones", type=count, default=16)
-    fly.add_argument("--seed", type=int, default=0)
-    fly.add_argument("--duration", type=positive, help="s (default: the tunnel at 0.5 m/s "
+    fly.add_argument("--drones", type=at_most(schema.RUN_LIMITS["batch"]), default=16,
+                     help=f"at most {schema.RUN_LIMITS['batch']}, and what fits in memory")
+    fly.add_argument("--seed", type=seed, default=0)
+    fly.add_argument("--duration", type=duration, help="s (default: the tunnel at 0.5 m/s "
                      "plus 30%%)")
     fly.add_argument("--avoid-walls", action="store_true",
                      help="add the paper's potential-field lateral avoidance from the lidar")
     fly.add_argument("--json", action="store_true", help="one JSON object with the metrics")
-    fly.add_argument("--out", metavar="DIR", help="write top-down, yaw-rate and frame plots")
-    fly.add_argument("--video", metavar="FILE.mp4", help="drone 0's camera and top-down view")
+    fly.add_argument("--out", metavar="DIR", type=output_dir,
+                     help="write top-down, yaw-rate and frame plots")
+    fly.add_argument("--video", metavar="FILE.mp4", type=output_file,
+                     help="drone 0's camera and top-down view")
     add_setting_flags(fly)
     fly.set_defaults(func=cmd_fly, tunnel_arg=True)
 
     tunnel = sub.add_parser("tunnel", help="describe a tunnel; export it as MJCF")
     add_tunnel(tunnel, positional=True)
-    tunnel.add_argument("--xml", metavar="FILE", help="write the tunnel and MAV as MJCF")
+    tunnel.add_argument("--xml", metavar="FILE", type=output_file,
+                        help="write the tunnel and MAV as MJCF")
     tunnel.set_defaults(func=cmd_tunnel, tunnel_arg=True)
