@@ -1,0 +1,269 @@
+"""Hostile inputs to every entry point: one line on stderr, `jaxheading: WHERE: what`, exit 2
+for a usage error (the command line or a settings file) and 1 for a data error (a file the
+command reads). Each case fails before anything compiles; the batch test compiles lidar.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from jaxheading import memory
+from jaxheading.app import cli
+from jaxheading.app.estimate import _overlay_names
+from jaxheading.runtime.bundle import default_estimator, write_bundle
+from jaxheading.synthetic import tunnel_frame, tunnel_scan
+
+TUNNELS = {  # tunnel JSON files: name -> content
+    "inf_length.json": '{"length": Infinity}',
+    "neg_seed.json": '{"seed": -1}',
+    "frac_seed.json": '{"seed": 1.5}',
+    "inf_width.json": '{"width": Infinity}',
+    "nan_height.json": '{"height": NaN}',
+    "list.json": "[30, 3.5]",
+    "unknown.json": '{"lenght": 30}',
+    "long.json": '{"length": 1e6}',
+    "many_segments.json": '{"length": 800, "segment_length": 0.2}',
+    "clutter.json": '{"clutter": 100000000}',
+    "text_length.json": '{"length": "30"}',
+    "bool_clutter.json": '{"clutter": true}',
+    "broken.json": '{"length": 3',
+}
+
+
+@pytest.fixture(scope="module")
+def d(tmp_path_factory):
+    d = tmp_path_factory.mktemp("hostile")
+    for name, text in TUNNELS.items():
+        (d / name).write_text(text)
+    (d / "corrupt.npz").write_bytes(b"PK\x03\x04" + b"\x00" * 64)  # a zip header, then junk
+    (d / "pickled.npz").write_bytes(b"\x80\x04junk")
+    (d / "header.csv").write_text("angle,range\n")
+    (d / "random.bag").write_bytes(np.random.default_rng(0).bytes(4096))
+    (d / "empty").mkdir()
+    (d / "folder.png").mkdir()
+    (d / "file").write_text("x")
+    (d / "config_list.json").write_text("[1, 2]")
+    for key, value in {"seed": "x", "episodes": 2.5, "estimator": [1], "tunnel": 5,
+                       "method": ["lidar"], "duration": True, "out": 3}.items():
+        (d / f"config_{key}.json").write_text(json.dumps({"command": "tune", key: value}))
+    bad_bundle = d / "bad_bundle"
+    bad_bundle.mkdir()
+    (bad_bundle / "manifest.json").write_text("{not json")
+    write_bundle(d / "lidar_bundle", "lidar", default_estimator("lidar"))
+    return d
+
+
+def _expand(argv, d):
+    return [str(d / a[1:]) if a.startswith("@") else a for a in argv]
+
+
+USAGE, DATA = 2, 1
+CASES = [
+    # estimate: a bad input is a data error named by its file
+    (["estimate", "lidar", "@corrupt.npz"], DATA, "corrupt.npz: cannot read scan: not a valid"),
+    (["estimate", "lidar", "@header.csv"], DATA, "header.csv: CSV has a header but no rows"),
+    (["estimate", "lidar", "@empty"], DATA, "not a scan file"),
+    (["estimate", "contour", "@folder.png"], DATA, "folder.png: is a folder, not a file"),
+    (["estimate", "contour", "@missing.png"], DATA, "missing.png: no such file"),
+    (["estimate", "cnn", "@random.bag", "--weights", "@corrupt.npz"], DATA,
+     "corrupt.npz: cannot read CNN weights: not a valid .npz"),
+    (["estimate", "cnn", "x.png", "--weights", "@empty"], DATA, "weights.npz: no such file"),
+    (["estimate", "contour", "x.png", "--overlay", "@file"], USAGE,
+     "--overlay: ", ),
+    (["estimate", "depth", "x.png", "--k", "65"], USAGE, "an integer in [2, 64]"),
+    (["estimate", "lidar", "x.npz", "--median-window", "101"], USAGE, "an odd integer in [1, 99]"),
+    (["estimate", "contour", "x.png", "--beta", "inf"], USAGE, "--beta: must be a finite"),
+    (["estimate", "sideways", "x.png"], USAGE, "method: invalid choice"),
+    (["estimate", "lidar", "x.npz", "--beta", "2"], USAGE, "--beta applies to method"),
+    # export
+    (["export", "--method", "lidar", "--out", "@file"], USAGE, "--out: "),
+    (["export", "--method", "depth", "--set", "k=1000000000", "--out", "@new"], USAGE,
+     "estimator.k must be an integer in [2, 64]"),
+    (["export", "--method", "depth", "--set", "patch=101", "--out", "@new"], USAGE,
+     "an odd integer in [1, 99]"),
+    (["export", "--method", "cnn", "--weights", "@corrupt.npz", "--out", "@new"], DATA,
+     "cannot read CNN weights: not a valid .npz"),
+    (["export", "--method", "cnn", "--weights", "@pickled.npz", "--out", "@new"], DATA,
+     "(pickled data)"),
+    (["export", "--bundle", "@bad_bundle", "--out", "@new"], DATA, "manifest.json"),
+    (["export", "--method", "lidar"], USAGE, "required: --out"),
+    # tunnels, through `tunnel` and `fly` (both fail before building anything)
+    *[(["tunnel", f"@{name}"], USAGE, message) for name, message in {
+        "inf_length.json": "length must be finite", "neg_seed.json": "seed must be in [0, ",
+        "frac_seed.json": "seed must be an integer", "inf_width.json": "width must be finite",
+        "nan_height.json": "height must be finite", "list.json": "expected a JSON object",
+        "unknown.json": "unknown keys ['lenght']", "long.json": "length must be in (2, 1000]",
+        "many_segments.json": "more than 2000 wall segments",
+        "clutter.json": "clutter must be in [0, 200]",
+        "text_length.json": "length must be a number", "bool_clutter.json": "clutter must be an",
+        "broken.json": "invalid JSON", "missing.json": "does not exist"}.items()],
+    (["fly", "--tunnel", "@inf_width.json"], USAGE, "--tunnel: bad tunnel: width must be"),
+    (["fly", "--tunnel", "random:-1"], USAGE, "integer seed in [0, 2**31 - 1]"),
+    (["fly", "--tunnel", "random:x"], USAGE, "random:SEED"),
+    (["tunnel", "mjolkudd", "--xml", "@empty"], USAGE, "is a folder; give a file name"),
+    # fly
+    (["fly", "--drones", "0"], USAGE, "--drones: must be an integer in [1, 1048576]"),
+    (["fly", "--drones", "100000000"], USAGE, "--drones: must be an integer in [1, 1048576]"),
+    (["fly", "--duration", "inf"], USAGE, "--duration: must be a finite number > 0"),
+    (["fly", "--duration", "nan"], USAGE, "--duration: must be a finite number > 0"),
+    (["fly", "--duration", "1e9"], USAGE, "--duration: must be at most 3600 s"),
+    (["fly", "--seed", "-1"], USAGE, "--seed: must be an integer in [0, 2147483647]"),
+    (["fly", "--seed", str(2**32)], USAGE, "--seed: must be an integer in [0, 2147483647]"),
+    (["fly", "--out", "@file"], USAGE, "--out: "),
+    (["fly", "--out", "@file/sub"], USAGE, "is a file, so"),
+    (["fly", "--video", "@empty"], USAGE, "--video: "),
+    (["fly", "--method", "cnn"], USAGE, "method cnn needs --weights"),
+    (["fly", "--method", "cnn", "--weights", "@corrupt.npz"], DATA, "cannot read CNN weights"),
+    # sweep and tune: flags, --config and --out
+    (["sweep", "--cells", "0x5"], USAGE, "cells must be in [1, 256]"),
+    (["sweep", "--cells", "1000x1000"], USAGE, "cells must be in [1, 256]"),
+    (["sweep", "--chunk", "0"], USAGE, "chunk must be an integer in [1, 1048576]"),
+    (["sweep", "--episodes", "1000000000"], USAGE, "episodes must be an integer in [1, 4096]"),
+    (["sweep", "--duration", "inf"], USAGE, "duration must be a number in [0, 3600]"),
+    (["sweep", "--out", "@file"], USAGE, "--out: "),
+    (["sweep", "--tunnel", "@clutter.json"], USAGE, "clutter must be in [0, 200]"),
+    (["tune", "--population", "4096", "--episodes", "4096"], USAGE, "episodes per generation"),
+    (["tune", "--horizon", "0"], USAGE, "horizon must be a number in (0, 3600]"),
+    (["tune", "--learning-rate", "nan"], USAGE, "learning_rate must be a number"),
+    (["tune", "--seed", "-5"], USAGE, "--seed: must be an integer in [0, "),
+    (["tune", "--out", "@file/report"], USAGE, "is a file, so"),
+    (["tune", "--config", "@config_list.json"], USAGE, "expected a JSON object of settings"),
+    (["tune", "--config", "@missing.json"], USAGE, "cannot read it as JSON"),
+    (["tune", "--config", "@config_seed.json"], USAGE, "seed must be an integer in [0, "),
+    (["tune", "--config", "@config_episodes.json"], USAGE, "episodes must be an integer"),
+    (["tune", "--config", "@config_estimator.json"], USAGE, "estimator must be an object"),
+    (["tune", "--config", "@config_tunnel.json"], USAGE, "tunnel must be a string"),
+    (["tune", "--config", "@config_method.json"], USAGE, "method must be a string"),
+    (["tune", "--config", "@config_duration.json"], USAGE, "duration must be a number"),
+    (["tune", "--config", "@config_out.json"], USAGE, "out must be a string"),
+    # train-cnn
+    (["train-cnn", "--render", "10x10"], USAGE, "--render: frames must be 16 to 1280 px"),
+    (["train-cnn", "--render", "100000x100000"], USAGE, "--render: frames must be 16 to 1280"),
+    (["train-cnn", "--widths", "0,abc"], USAGE, "--widths: expected filters per block"),
+    (["train-cnn", "--widths", "0"], USAGE, "widths[0] is an integer in [1, 1024]"),
+    (["train-cnn", "--dense", "1000000"], USAGE, "dense is an integer in [1, 8192]"),
+    (["train-cnn", "--batch", "100000"], USAGE, "--batch: must be an integer in [1, 1024]"),
+    (["train-cnn", "--decay", "nan"], USAGE, "decay one >= 0"),
+    (["train-cnn", "--out", "@file"], USAGE, "--out: "),
+    # replay: the bag is data
+    (["replay", "@random.bag", "--bundle", "@lidar_bundle", "--out", "@new"], DATA,
+     "random.bag: not a readable ROS1 .bag or ROS2 bag"),
+    (["replay", "@empty", "--bundle", "@lidar_bundle", "--out", "@new"], DATA,
+     "a folder without metadata.yaml is no ROS2 bag"),
+    (["replay", "@random.bag", "--bundle", "@empty", "--out", "@new"], DATA,
+     "no manifest.json"),
+    (["replay", "@random.bag", "--bundle", "@lidar_bundle", "--out", "@file"], USAGE, "--out: "),
+    # demo and the top level
+    (["demo", "--out", "@file"], USAGE, "--out: "),
+    (["demo", "--yaw", "nan"], USAGE, "--yaw: must be within +-89 deg"),
+    (["demo", "--offset", "5"], USAGE, "--offset: must be within +-1.4 m"),
+    (["fly-faster"], USAGE, "command: invalid choice"),
+]
+
+
+@pytest.mark.parametrize("argv, code, message", CASES,
+                         ids=[" ".join(a).replace("@", "") for a, _, _ in CASES])
+def test_hostile_input_fails_in_one_line(argv, code, message, d, capsys):
+    try:
+        rc = cli.main(_expand(argv, d))
+    except SystemExit as exit_:  # argparse's usage errors exit from parse_args
+        rc = exit_.code
+    err = capsys.readouterr().err
+    assert rc == code, err
+    assert err.startswith("jaxheading: ") and err.count("\n") == 1, err
+    assert "Traceback" not in err and message in err, err
+    assert not (d / "new").exists()  # nothing written on the way out
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads and writes anything")
+def test_unreadable_input_and_unwritable_out(d, tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    scan = tmp_path / "scan.npz"
+    np.savez(scan, ranges=np.ones(8), angles=np.arange(8.0))
+    scan.chmod(0)
+    locked.chmod(0o500)
+    assert cli.main(["estimate", "lidar", str(scan)]) == DATA
+    assert "permission denied" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--out", str(locked / "demo")])
+    assert "is not writable" in capsys.readouterr().err
+
+
+def test_estimate_batch_keeps_going_past_bad_inputs(d, tmp_path, capsys):
+    """Corrupt, empty and missing scans among good ones: the good ones are all estimated,
+    each bad one is one line, the exit code is 1; same-named inputs get their own overlay."""
+    ranges, angles = tunnel_scan(yaw=0.25)
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        np.savez(tmp_path / sub / "scan.npz", ranges=ranges, angles=angles)
+    inputs = [tmp_path / "a" / "scan.npz", d / "corrupt.npz", d / "header.csv",
+              tmp_path / "b" / "scan.npz", d / "missing.npz"]
+    out = tmp_path / "overlays"
+    rc = cli.main(["estimate", "lidar", *map(str, inputs), "--json", "--overlay", str(out)])
+    captured = capsys.readouterr()
+    assert rc == DATA
+    records = [json.loads(line) for line in captured.out.splitlines()]
+    assert [r["file"] for r in records] == [str(inputs[0]), str(inputs[3])]
+    assert records[0]["yaw_rate"] == records[1]["yaw_rate"] < 0
+    errors = captured.err.splitlines()
+    assert len(errors) == 3 and all(e.startswith("jaxheading: ") for e in errors)
+    assert ["corrupt.npz" in errors[0], "header.csv" in errors[1],
+            "missing.npz" in errors[2]] == [True] * 3
+    assert sorted(p.name for p in out.iterdir()) == ["a_scan_lidar.png", "b_scan_lidar.png"]
+    assert {r["overlay"] for r in records} == {str(p) for p in out.iterdir()}
+
+
+def test_overlay_names_are_unique():
+    from pathlib import Path
+
+    paths = [Path(p) for p in ("a/x.png", "b/x.png", "x.jpg", "c/y.png", "a/x.png")]
+    names = _overlay_names(paths, "depth")
+    assert len(set(names)) == len(names)
+    assert names[:2] == ["a_x_depth.png", "b_x_depth.png"] and names[3] == "y_depth.png"
+
+
+def test_memory_check_refuses_what_cannot_fit(monkeypatch):
+    import jax
+    import jax.numpy as jnp
+
+    batch = jax.ShapeDtypeStruct((64, 1000), jnp.float32)
+    exe = jax.jit(jax.vmap(lambda x: jnp.sort(jnp.outer(x, x).ravel())[:4])).lower(
+        batch).compile()
+    need = memory.needed_bytes(exe)
+    assert need >= 64 * 1000 * 1000 * 4  # the (1000, 1000) outer product of each row
+    monkeypatch.setattr(memory, "_host_free", lambda: need // 4)
+    with pytest.raises(memory.MemoryLimitError, match=r"64 drones need .* at most about 1[56] "
+                       r"fit") as info:
+        memory.check_fits(exe, 64, "drones", devices=jax.devices("cpu")[:1])
+    assert info.value.largest in (15, 16)
+    monkeypatch.setattr(memory, "_host_free", lambda: 2 * need)
+    memory.check_fits(exe, 64, "drones", devices=jax.devices("cpu")[:1])  # fits: no error
+    monkeypatch.setattr(memory, "_host_free", lambda: None)  # unknown: the run goes ahead
+    memory.check_fits(exe, 64, "drones", devices=jax.devices("cpu")[:1])
+
+
+@pytest.mark.slow
+def test_fly_too_big_for_memory_says_what_fits(d, monkeypatch, capsys):
+    """Compiles one short flight (a minute on a laptop CPU), refused before it allocates."""
+    monkeypatch.setattr(memory, "_host_free", lambda: 10_000_000)
+    tiny = d / "tiny.json"
+    tiny.write_text(json.dumps({"length": 6.0, "s_amplitude": 0.3, "s_wavelength": 12.0}))
+    assert cli.main(["fly", "--tunnel", str(tiny), "--drones", "512", "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxheading: fly: 512 drones need ") and err.count("\n") == 1, err
+    assert "at most about" in err and "ask for fewer" in err
+
+
+def test_frames_fixture_is_a_real_jpeg_with_a_png_name(tmp_path):
+    """A JPEG named .png is decoded by its content (Pillow reads the header), not refused."""
+    import imageio.v3 as iio
+
+    from jaxheading import io
+
+    frame = tunnel_frame(64, 48)
+    path = tmp_path / "photo.png"
+    path.write_bytes(iio.imwrite("<bytes>", frame, extension=".jpg"))
+    assert io.load_image(path).shape == (48, 64, 3)
