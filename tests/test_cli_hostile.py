@@ -40,6 +40,10 @@ def d(tmp_path_factory):
     (d / "corrupt.npz").write_bytes(b"PK\x03\x04" + b"\x00" * 64)  # a zip header, then junk
     (d / "pickled.npz").write_bytes(b"\x80\x04junk")
     (d / "header.csv").write_text("angle,range\n")
+    import imageio.v3 as iio
+
+    iio.imwrite(d / "wide.png", np.zeros((16, 9000, 3), np.uint8))  # past 8192 px a side
+    np.savez(d / "long_scan.npz", ranges=np.ones(70000), angles=np.zeros(70000))
     (d / "random.bag").write_bytes(np.random.default_rng(0).bytes(4096))
     (d / "empty").mkdir()
     (d / "folder.png").mkdir()
@@ -67,6 +71,8 @@ CASES = [
     (["estimate", "lidar", "@empty"], DATA, "not a scan file"),
     (["estimate", "contour", "@folder.png"], DATA, "folder.png: is a folder, not a file"),
     (["estimate", "contour", "@missing.png"], DATA, "missing.png: no such file"),
+    (["estimate", "contour", "@wide.png"], DATA, "9000x16 px is too large (at most 8192"),
+    (["estimate", "lidar", "@long_scan.npz"], DATA, "70000 beams is too long"),
     (["estimate", "cnn", "@random.bag", "--weights", "@corrupt.npz"], DATA,
      "corrupt.npz: cannot read CNN weights: not a valid .npz"),
     (["estimate", "cnn", "x.png", "--weights", "@empty"], DATA, "weights.npz: no such file"),
@@ -129,6 +135,8 @@ CASES = [
     (["tune", "--learning-rate", "nan"], USAGE, "learning_rate must be a number"),
     (["tune", "--seed", "-5"], USAGE, "--seed: must be an integer in [0, "),
     (["tune", "--out", "@file/report"], USAGE, "is a file, so"),
+    (["tune", "--method", "cnn", "--weights", "@corrupt.npz"], DATA, "cannot read CNN weights"),
+    (["sweep", "--method", "cnn"], USAGE, "method cnn needs --weights"),
     (["tune", "--config", "@config_list.json"], USAGE, "expected a JSON object of settings"),
     (["tune", "--config", "@missing.json"], USAGE, "cannot read it as JSON"),
     (["tune", "--config", "@config_seed.json"], USAGE, "seed must be an integer in [0, "),

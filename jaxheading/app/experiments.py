@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from jaxheading.app.common import (
+    DATA,
     CliError,
     add_weights,
     at_most,
@@ -60,6 +61,13 @@ def _run_experiment(args, name: str) -> int:
     problem = check_output(settings["out"])
     if problem:
         raise CliError("--out", problem)
+    if settings.get("weights"):  # read once now: a bad file is a data error, before compiling
+        from jaxheading.cnn import load_model
+
+        try:
+            load_model(settings["weights"])
+        except ValueError as err:
+            raise CliError(None, err, DATA) from None  # names the file
     if name == "tune":
         tune.run_tune(settings)
         return 0
