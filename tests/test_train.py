@@ -75,11 +75,11 @@ class SharedRunners:
     def key(world, config, size, devices=None):
         return id(world), config, size, tuple(devices or jax.devices())
 
-    def __call__(self, world, config, size, devices=None):
+    def __call__(self, world, config, size, devices=None, what="episodes per batch"):
         self.requests += 1
         key = self.key(world, config, size, devices)
         if key not in self.cache:
-            self.cache[key] = BatchRunner(world, config, size, devices)
+            self.cache[key] = BatchRunner(world, config, size, devices, what)
         return self.cache[key]
 
 
