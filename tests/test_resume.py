@@ -96,7 +96,7 @@ def test_a_diverged_run_stops_and_exports_nothing(shards, tmp_path, monkeypatch,
     assert cli.main(["train-cnn", "--out", str(tmp_path / "cli"), "--lr", "1e30"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    assert [line for line in err.splitlines() if line.startswith("jaxheading train-cnn:")
+    assert [line for line in err.splitlines() if line.startswith("jaxheading: train-cnn")
             and "diverged" in line]
     assert not (tmp_path / "cli" / "bundle").exists()
 
