@@ -200,3 +200,14 @@ def test_paper_presets_are_the_papers():
     assert schema.METHODS["contour"].setting("beta").default == 2.5
     assert (schema.PAPER.range_min, schema.PAPER.range_max) == (0.15, 12.0)
     assert schema.PAPER.image_width == 640 and schema.PAPER.vx == 0.5
+
+
+def test_setting_checks_refuse_odd_types_with_a_setting_error():
+    sector = schema.METHODS["lidar"].setting("centre_sector")
+    theta = schema.METHODS["lidar"].setting("theta_geom")
+    for bad in ({"0": 1, "1": 2}, "ab", [1.0], 3.0, [0.5, 0.1], [float("nan"), 1.0]):
+        with pytest.raises(schema.SettingError):
+            sector.check(bad)
+    for bad in (10**400, float("inf"), True, "1.0", None, [1.0]):
+        with pytest.raises(schema.SettingError):
+            theta.check(bad)

@@ -62,7 +62,10 @@ class SettingError(ValueError):
 def _real(value) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise SettingError("a number")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer of hundreds of digits
+        raise SettingError("a finite number") from None
     if not math.isfinite(value):
         raise SettingError("a finite number")
     return value
@@ -105,7 +108,7 @@ def _odd(value, most: int) -> int:
 
 
 def _sector(value) -> list:
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:  # a dict has a len too
         raise SettingError("[lo, hi] in radians")
     lo, hi = _real(value[0]), _real(value[1])
     if not lo < hi:
