@@ -103,7 +103,7 @@ def replay(bag, bundle, out, scan_topic: str = "/scan",
                 msg = reader.deserialize(raw, connection.msgtype)
                 try:
                     result = _step(runtime, msg, clockwise)
-                except ValueError as err:
+                except (ValueError, TypeError) as err:  # the adapters' one-line refusals
                     raise ReplayError(f"{bag}: {topic} message at {time_ns} ns: {err}") \
                         from None
                 rows.append({"time": (time_ns - start) / 1e9, "stamp": _stamp(msg),

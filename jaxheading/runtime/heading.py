@@ -62,16 +62,24 @@ def _as_weight_sets(weights) -> dict:
 
 def _image_rgb(image, encoding: str | None) -> np.ndarray:
     """An image as the estimators take it: RGB `(H, W, 3)` or grey `(H, W)`."""
-    image = np.asarray(image)
+    try:
+        image = np.asarray(image)
+    except (TypeError, ValueError) as err:  # a ragged nest of lists
+        raise ValueError(f"image must be an array of pixels ({err})") from None
     if not (image.dtype == np.uint8 or np.issubdtype(image.dtype, np.floating)):
         raise TypeError(f"image must be uint8 in [0, 255] or float in [0, 1], got dtype "
                         f"{image.dtype}")
+    if encoding is not None and not isinstance(encoding, str):
+        raise TypeError(f"encoding must be a string or None, got {type(encoding).__name__}")
     if image.ndim == 3 and image.shape[-1] == 1:
         image = image[..., 0]
     channels = 1 if image.ndim == 2 else (image.shape[-1] if image.ndim == 3 else None)
     if channels not in (1, 3, 4):
         raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got "
                          f"shape {image.shape}")
+    if image.shape[0] * image.shape[1] > ros.MAX_PIXELS:  # the estimators' working memory
+        raise ValueError(f"image of {image.shape[1]}x{image.shape[0]} px exceeds the "
+                         f"{ros.MAX_PIXELS} supported")
     if encoding is None:  # inferred from the shape, colour in RGB(A) order
         encoding = {1: "mono8", 3: "rgb8", 4: "rgba8"}[channels]
     if encoding not in ros.IMAGE_ENCODINGS:

@@ -18,11 +18,15 @@ by holding something close on the MAV's left: its beams must have positive angle
 from __future__ import annotations
 
 import math
+import numbers
+import struct
 
 import numpy as np
 
-__all__ = ["laserscan_arrays", "image_array", "compressed_image_array",
-           "IMAGE_ENCODINGS"]
+from jaxheading.runtime.conventions import MAX_BEAMS, MAX_PIXELS
+
+__all__ = ["laserscan_arrays", "image_array", "compressed_image_array", "beam_array",
+           "real_number", "IMAGE_ENCODINGS", "MAX_BEAMS", "MAX_PIXELS"]
 
 # encoding -> (channels, index of R, G, B in a pixel); None for grey
 IMAGE_ENCODINGS = {"rgb8": (3, (0, 1, 2)), "bgr8": (3, (2, 1, 0)), "mono8": (1, None),
@@ -42,6 +46,42 @@ def _field(msg, name: str, kind: str, default=_MISSING):
     return value
 
 
+def real_number(value, name: str) -> float:
+    """`value` as a float (NaN and inf pass: judging them is the caller's rule); a
+    TypeError for anything that is not a real number (a string, None, a bool, a list)."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    return float(value)
+
+
+def _count(msg, name: str, kind: str, default=_MISSING) -> int:
+    value = _field(msg, name, kind, default)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{kind} {name} must be an integer, got {type(value).__name__}")
+    return int(value)
+
+
+def beam_array(values, name: str) -> np.ndarray:
+    """`(N,)` float32 of real numbers (NaN / inf kept), 1 <= N <= MAX_BEAMS.
+
+    TypeError for non-numbers (strings, None entries, bools), ValueError for any other
+    shape. float64 beyond float32 becomes inf, as JAX's conversion makes it.
+    """
+    try:
+        array = np.asarray(values)
+    except (TypeError, ValueError) as err:  # a ragged list
+        raise ValueError(f"{name} must be a flat sequence of numbers ({err})") from None
+    if array.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must be numbers, got dtype {array.dtype}")
+    if array.ndim != 1 or not 1 <= array.size <= MAX_BEAMS:
+        raise ValueError(f"{name} must be (N,) with 1 <= N <= {MAX_BEAMS}, got shape "
+                         f"{array.shape}")
+    with np.errstate(over="ignore"):
+        return array.astype(np.float32)
+
+
 def _wrap(angles: np.ndarray) -> np.ndarray:
     """Angles to [-pi, pi) (float64 in, float64 out)."""
     return angles - 2.0 * math.pi * np.floor((angles + math.pi) / (2.0 * math.pi))
@@ -57,15 +97,17 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
         negated here so the result is counter-clockwise.
     Returns:
       {"ranges": (N,) float32 m, as sent (inf, 0 and NaN are the estimator's business),
-       "angles": (N,) float32 rad CCW in [-pi, pi), "range_min", "range_max": float m,
+       "angles": (N,) float32 rad CCW in [-pi, pi), "range_min", "range_max": float m, as
+       sent (`HeadingRuntime.step_scan` decides whether to trust them),
        "intensities": (N,) float32 or None}
+    Raises:
+      TypeError for an ill-typed field, ValueError for a missing one, no or more than
+      MAX_BEAMS ranges, a non-finite angle_min / angle_increment or a zero increment.
     """
     kind = "LaserScan"
-    ranges = np.asarray(_field(msg, "ranges", kind), dtype=np.float32).ravel()
-    angle_min = float(_field(msg, "angle_min", kind))
-    increment = float(_field(msg, "angle_increment", kind))
-    if ranges.size == 0:
-        raise ValueError("LaserScan has no ranges")
+    ranges = beam_array(_field(msg, "ranges", kind), f"{kind} ranges")
+    angle_min = real_number(_field(msg, "angle_min", kind), f"{kind} angle_min")
+    increment = real_number(_field(msg, "angle_increment", kind), f"{kind} angle_increment")
     if not (math.isfinite(angle_min) and math.isfinite(increment)) or increment == 0:
         raise ValueError(f"LaserScan angle_min {angle_min} and angle_increment {increment} "
                          f"must be finite, the increment non-zero")
@@ -73,54 +115,97 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
     if clockwise:
         angles = -angles  # clockwise from +x -> counter-clockwise (REP-103)
     intensities = _field(msg, "intensities", kind, None)
+    if intensities is not None and np.size(intensities) == 0:
+        intensities = None  # the field is optional and often sent empty
     if intensities is not None:
-        intensities = np.asarray(intensities, dtype=np.float32).ravel()
-        if intensities.size == 0:
-            intensities = None  # the field is optional and often sent empty
-        elif intensities.size != ranges.size:
+        intensities = beam_array(intensities, f"{kind} intensities")
+        if intensities.size != ranges.size:
             raise ValueError(f"LaserScan has {intensities.size} intensities for "
                              f"{ranges.size} ranges")
-    return {"ranges": ranges, "angles": _wrap(angles).astype(np.float32),
-            "range_min": float(_field(msg, "range_min", kind)),
-            "range_max": float(_field(msg, "range_max", kind)),
+    # A huge angle wraps to a meaningless but finite value, or to NaN (the beam is then
+    # excluded): the warnings say nothing the estimator does not handle.
+    with np.errstate(over="ignore", invalid="ignore"):
+        angles = _wrap(angles).astype(np.float32)
+    return {"ranges": ranges, "angles": angles,
+            "range_min": real_number(_field(msg, "range_min", kind), f"{kind} range_min"),
+            "range_max": real_number(_field(msg, "range_max", kind), f"{kind} range_max"),
             "intensities": intensities}
 
 
-def _as_bytes(data) -> np.ndarray:
+def _as_bytes(data, kind: str) -> np.ndarray:
     """The data field as a flat uint8 array (bytes, bytearray, list, array.array, ndarray)."""
     if isinstance(data, (bytes, bytearray, memoryview)):
         return np.frombuffer(data, dtype=np.uint8)
-    return np.asarray(data, dtype=np.uint8).ravel()
+    try:
+        array = np.asarray(data)
+    except (TypeError, ValueError):
+        array = np.asarray(None)
+    if array.ndim == 1 and array.size == 0:
+        return np.zeros(0, np.uint8)
+    if array.ndim == 1 and (array.dtype == np.uint8 or (
+            array.dtype.kind in "iu" and array.min() >= 0 and array.max() <= 255)):
+        return array.astype(np.uint8, copy=False)
+    raise TypeError(f"{kind} data must be bytes or a flat sequence of values 0..255, got "
+                    f"{type(data).__name__} of dtype {array.dtype}")
 
 
 def image_array(msg) -> np.ndarray:
     """`sensor_msgs/Image` -> RGB `(H, W, 3)` uint8, or grey `(H, W)` uint8 for mono8.
 
     Encodings rgb8, bgr8, rgba8, bgra8 (alpha dropped), mono8 and 8UC1 (grey). Each row is
-    `step` bytes, of which the first width * channels are pixels (drivers may pad rows).
+    `step` bytes, of which the first width * channels are pixels (drivers may pad rows);
+    data must be exactly height * step bytes, and height * width at most MAX_PIXELS
+    (checked before anything is allocated). ValueError or TypeError otherwise.
     """
     kind = "Image"
-    encoding = str(_field(msg, "encoding", kind))
+    encoding = _field(msg, "encoding", kind)
+    if not isinstance(encoding, str):
+        raise TypeError(f"Image encoding must be a string, got {type(encoding).__name__}")
     if encoding not in IMAGE_ENCODINGS:
         raise ValueError(f"Image encoding {encoding!r} is not supported; use one of "
                          f"{', '.join(IMAGE_ENCODINGS)}")
     channels, order = IMAGE_ENCODINGS[encoding]
-    height, width = int(_field(msg, "height", kind)), int(_field(msg, "width", kind))
-    step = int(_field(msg, "step", kind, width * channels) or width * channels)
-    data = _as_bytes(_field(msg, "data", kind))
+    height, width = _count(msg, "height", kind), _count(msg, "width", kind)
+    step = _count(msg, "step", kind, 0) or width * channels  # 0: unset, unpadded rows
     if height < 1 or width < 1:
         raise ValueError(f"Image of {width}x{height} px is empty")
+    if height * width > MAX_PIXELS:
+        raise ValueError(f"Image of {width}x{height} px exceeds the {MAX_PIXELS} supported")
     if step < width * channels:
         raise ValueError(f"Image step {step} is shorter than a {width}-px {encoding} row "
                          f"({width * channels} bytes)")
-    if data.size < height * step:
+    data = _as_bytes(_field(msg, "data", kind), kind)
+    if data.size != height * step:  # a short or a long buffer: the header is wrong
         raise ValueError(f"Image data has {data.size} bytes, {height} rows of {step} "
                          f"need {height * step}")
-    rows = data[:height * step].reshape(height, step)[:, :width * channels]
+    rows = data.reshape(height, step)[:, :width * channels]
     pixels = rows.reshape(height, width, channels)
     if order is None:
         return np.ascontiguousarray(pixels[..., 0])
     return np.ascontiguousarray(pixels[..., list(order)])
+
+
+def _encoded_size(data: bytes):
+    """(height, width) from a PNG or baseline/progressive JPEG header; None if not found.
+
+    Read before decoding so that a small message claiming a huge image is refused before
+    the decoder allocates it.
+    """
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        width, height = struct.unpack(">II", data[16:24])  # IHDR comes first
+        return height, width
+    i = 2 if data[:2] == b"\xff\xd8" else len(data)
+    while i + 9 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+            return struct.unpack(">HH", data[i + 5:i + 9])
+        if marker == 0xFF:  # fill byte
+            i += 1
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            i += 2
+        else:
+            i += 2 + struct.unpack(">H", data[i + 2:i + 4])[0]
+    return None
 
 
 def _decode(data: bytes) -> np.ndarray:
@@ -154,15 +239,22 @@ def compressed_image_array(msg) -> np.ndarray:
     fmt = str(_field(msg, "format", kind, "")).lower()
     if "compresseddepth" in fmt:
         raise ValueError(f"CompressedImage format {fmt!r}: depth images are not supported")
-    data = _field(msg, "data", kind)
-    data = bytes(data) if not isinstance(data, np.ndarray) else data.astype(np.uint8).tobytes()
+    data = _as_bytes(_field(msg, "data", kind), kind).tobytes()
     if not data:
         raise ValueError("CompressedImage has no data")
+    size = _encoded_size(data)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise ValueError(f"CompressedImage of {size[1]}x{size[0]} px exceeds the "
+                         f"{MAX_PIXELS} supported")
     image = _decode(data)
     if image.dtype == np.uint16:
         image = (image // 257).astype(np.uint8)
-    if image.dtype != np.uint8:
-        raise ValueError(f"CompressedImage decoded to {image.dtype}; expected 8-bit pixels")
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"CompressedImage decoded to {image.dtype} {image.shape}; expected "
+                         f"8-bit pixels")
+    if image.shape[0] * image.shape[1] > MAX_PIXELS:
+        raise ValueError(f"CompressedImage of {image.shape[1]}x{image.shape[0]} px exceeds "
+                         f"the {MAX_PIXELS} supported")
     if image.ndim == 3 and image.shape[-1] == 1:
         image = image[..., 0]
     if image.ndim == 3:
