@@ -13,6 +13,9 @@ Invalid-return policy (one rule for every input path):
     counts as open space at range_max;
   - excluded: NaN, negative values (-inf included) and 0 < r < range_min; they add nothing.
 A scan with no usable beam in the three sectors gives yaw_rate 0 and valid=False.
+Limits that come with a message (`lidar_heading_laserscan`) pass through
+`conventions.scan_limits` first, as in the NumPy runtime: a limit that is not finite and
+>= 0 is replaced by the params', and a pair that is not min < max by the params' pair.
 
 The optional median filter (paper section 4.4) runs over `median_window` neighbouring
 beams in index order (wrapping around, as a 360-degree scan does); excluded beams do not
@@ -157,8 +160,12 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
     """`lidar_heading` from `sensor_msgs/LaserScan` fields.
 
     The beam angles are angle_min + i * angle_increment (CCW, REP-103: a clockwise RPLidar
-    must be converted by its adapter first). `range_min`/`range_max`, when given, replace
-    the params' limits, as the message's own limits describe its sensor.
+    must be converted by its adapter first); a non-finite angle_min or increment leaves
+    every beam without a direction, so valid=False (the NumPy adapter raises instead).
+    `range_min`/`range_max`, when given, replace the params' limits, as the message's own
+    limits describe its sensor, under `conventions.scan_limits`: a limit that is not finite
+    and >= 0 is ignored, and a pair that is not min < max gives way to the params' pair.
+    They may be traced (a batch of messages under vmap).
     """
     ranges = jnp.asarray(ranges)
     if ranges.ndim < 1:
@@ -167,10 +174,10 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
         raise ValueError("angle_increment must be non-zero")
     n = ranges.shape[-1]
     angles = angle_min + angle_increment * jnp.arange(n, dtype=jnp.float32)
-    if range_min is not None:
-        params = params.replace(range_min=range_min)
-    if range_max is not None:
-        params = params.replace(range_max=range_max)
+    if range_min is not None or range_max is not None:
+        lo, hi = conventions.scan_limits(range_min, range_max, params.range_min,
+                                         params.range_max, jnp)
+        params = params.replace(range_min=lo, range_max=hi)
     return lidar_heading(params, ranges, angles)
 
 

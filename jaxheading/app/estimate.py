@@ -54,11 +54,17 @@ def _scan_record(path, result):
 
 
 def _estimate_one(args, params, estimate, path: Path):
+    import numpy as np
+
     from jaxheading import io, overlay
+    from jaxheading.runtime.conventions import scan_limits
 
     if args.method == "lidar":
         scan = io.load_scan(path)
-        p = params.replace(**{k: scan[k] for k in ("range_min", "range_max") if k in scan})
+        # the file's limits under the runtime's rule: untrustworthy ones give way to params'
+        lo, hi = scan_limits(scan.get("range_min"), scan.get("range_max"), params.range_min,
+                             params.range_max, np)
+        p = params.replace(range_min=float(lo), range_max=float(hi))
         if p.median_window > scan["ranges"].size:
             raise io.InputError(f"median window {p.median_window} is longer than the "
                                 f"{scan['ranges'].size}-beam scan")

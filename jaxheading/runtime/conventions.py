@@ -1,6 +1,7 @@
-"""Numbers the JAX estimators and their NumPy twins must share to decide alike.
+"""Numbers and rules the JAX estimators and their NumPy twins must share to decide alike.
 
-NumPy-free constants, imported by both sides (the JAX modules sit above the runtime).
+NumPy-free: imported by both sides (the JAX modules sit above the runtime); a rule takes
+its array namespace `xp` (numpy or jax.numpy).
 """
 
 GREY_WEIGHTS = (9798, 19235, 3735)  # BT.601 luma in 15-bit fixed point, as OpenCV >= 5
@@ -12,3 +13,22 @@ BIG = 1e9  # sorts excluded beams to the end of a median window; finite, so no i
 # exact in int32 up to 255 * 8.4e6 pixels, and no 2D lidar sends more beams per scan.
 MAX_PIXELS = 8_000_000
 MAX_BEAMS = 65_536
+
+
+def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
+    """The (range_min, range_max) a scan is judged by, as float32 `xp` scalars.
+
+    A message's limit (a LaserScan's, or one passed with a scan) is used only if it is
+    finite and >= 0; a missing (None) or untrustworthy one is replaced by the fallback's
+    (the bundle's or the params'). If the pair is then not min < max, both limits come from
+    the fallback. So a message can narrow or widen the limits but never turn them into
+    nonsense (a negative range_max would make every return "open space" behind the MAV).
+    """
+    f32 = lambda v: xp.asarray(v, xp.float32)
+    lo_f, hi_f = f32(fallback_min), f32(fallback_max)
+    lo = lo_f if range_min is None else f32(range_min)
+    hi = hi_f if range_max is None else f32(range_max)
+    lo = xp.where(xp.isfinite(lo) & (lo >= 0), lo, lo_f)
+    hi = xp.where(xp.isfinite(hi) & (hi >= 0), hi, hi_f)
+    ordered = lo < hi
+    return xp.where(ordered, lo, lo_f), xp.where(ordered, hi, hi_f)

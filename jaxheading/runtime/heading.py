@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxheading.runtime import ros, schema
+from jaxheading.runtime import conventions, ros, schema
 from jaxheading.runtime.bundle import (
     Bundle,
     _as_arrays,
@@ -174,21 +174,26 @@ class HeadingRuntime:
         Args:
           ranges: `(N,)` metres; inf, 0 and beyond range_max are open space, NaN and
             below range_min are dropped (the lidar method's invalid-return policy).
-          angles: `(N,)` body-frame beam angles, rad, counter-clockwise from +x (REP-103).
-          range_min, range_max: the sensor's limits, m; when given they replace the
-            bundle's (a LaserScan's own limits describe its sensor).
+          angles: `(N,)` body-frame beam angles, rad, counter-clockwise from +x (REP-103);
+            a NaN or inf angle drops its beam. 1 <= N <= `ros.MAX_BEAMS`.
+          range_min, range_max: the sensor's limits, m (a LaserScan's own describe its
+            sensor). Each replaces the bundle's only if it is finite and >= 0, and the
+            pair only if then min < max; otherwise the bundle's stand
+            (`conventions.scan_limits`, the rule `lidar_heading_laserscan` applies too).
+        Raises:
+          TypeError for non-numbers, ValueError for shapes that are not (N,) alike.
         """
         self._need("lidar", "step_scan")
-        ranges = np.asarray(ranges, dtype=np.float32).ravel()
-        angles = np.asarray(angles, dtype=np.float32).ravel()
-        if ranges.size == 0 or angles.shape != ranges.shape:
-            raise ValueError(f"ranges and angles must be (N,) with N >= 1, got "
-                             f"{ranges.shape} and {angles.shape}")
-        settings = dict(self.estimator)
-        if range_min is not None:
-            settings["range_min"] = float(range_min)
-        if range_max is not None:
-            settings["range_max"] = float(range_max)
+        ranges, angles = ros.beam_array(ranges, "ranges"), ros.beam_array(angles, "angles")
+        if angles.shape != ranges.shape:
+            raise ValueError(f"ranges and angles must be (N,) alike, got {ranges.shape} and "
+                             f"{angles.shape}")
+        given = [None if v is None else ros.real_number(v, name)
+                 for v, name in ((range_min, "range_min"), (range_max, "range_max"))]
+        with np.errstate(over="ignore"):  # beyond float32 is inf, and so not trusted
+            lo, hi = conventions.scan_limits(*given, self.estimator["range_min"],
+                                             self.estimator["range_max"], np)
+        settings = {**self.estimator, "range_min": float(lo), "range_max": float(hi)}
         return self._step((ranges, angles), settings)
 
     def step_laserscan(self, msg, clockwise: bool = False) -> HeadingResult:
@@ -196,7 +201,8 @@ class HeadingRuntime:
 
         `clockwise=True` for drivers that report clockwise angles (some RPLidar drivers):
         `ros.laserscan_arrays` converts them to REP-103 before the estimator sees them.
-        The message's range_min/range_max replace the bundle's; intensities are unused.
+        The message's range_min/range_max replace the bundle's under `step_scan`'s rule;
+        intensities are unused.
         """
         self._need("lidar", "step_laserscan")
         scan = ros.laserscan_arrays(msg, clockwise=clockwise)
