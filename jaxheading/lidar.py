@@ -11,8 +11,11 @@ a [0, 2 pi) scan cannot move it) counts once: centre first, then left, then righ
 Invalid-return policy (one rule for every input path):
   - "no return": +inf, exactly 0 (the RPLidar's own code for no echo) or r > range_max
     counts as open space at range_max;
-  - excluded: NaN, negative values (-inf included) and 0 < r < range_min; they add nothing.
-A scan with no usable beam in the three sectors gives yaw_rate 0 and valid=False.
+  - excluded: NaN, negative values (-inf included), 0 < r < range_min, and any beam whose
+    angle is NaN or +-inf (it has no direction); they add nothing and do not vote in the
+    median. Subnormal ranges and limits (below 1.2e-38) count as 0.
+A scan with no usable beam in the three sectors, or whose sum vector is shorter than
+`conventions.MIN_VECTOR` (a micron: no direction), gives yaw_rate 0 and valid=False.
 Limits that come with a message (`lidar_heading_laserscan`) pass through
 `conventions.scan_limits` first, as in the NumPy runtime: a limit that is not finite and
 >= 0 is replaced by the params', and a pair that is not min < max by the params' pair.
@@ -36,7 +39,7 @@ from jaxheading.runtime import conventions
 
 __all__ = ["LidarParams", "LidarResult", "lidar_heading", "lidar_heading_laserscan"]
 
-_EDGE_TOL, _BIG = conventions.EDGE_TOL, conventions.BIG
+_EDGE_TOL, _BIG, _MIN_VECTOR = conventions.EDGE_TOL, conventions.BIG, conventions.MIN_VECTOR
 
 
 LidarParams = params_class("lidar")  # every field, default and check: the schema's
@@ -66,12 +69,15 @@ def _wrap_angle(a):
     return a - 2.0 * jnp.pi * jnp.floor((a + jnp.pi) / (2.0 * jnp.pi))
 
 
-def _apply_policy(params, ranges):
-    """(effective range, usable mask) under the module's invalid-return policy."""
-    no_return = (ranges == jnp.inf) | (ranges == 0.0) | (ranges > params.range_max)
-    usable = no_return | ((ranges >= params.range_min) & (ranges <= params.range_max))
+def _apply_policy(params, ranges, aimed):
+    """(effective range, usable mask) under the module's invalid-return policy; `aimed`
+    marks the beams with a finite angle."""
+    flush = lambda x: conventions.flush_subnormal(jnp.asarray(x, ranges.dtype), jnp)
+    ranges, lo, hi = flush(ranges), flush(params.range_min), flush(params.range_max)
+    no_return = (ranges == jnp.inf) | (ranges == 0.0) | (ranges > hi)
+    usable = (no_return | ((ranges >= lo) & (ranges <= hi))) & aimed
     # Sanitise before any arithmetic so NaN/inf never reach a product (gradient safety).
-    r = jnp.where(no_return, params.range_max, jnp.where(usable, ranges, 0.0))
+    r = jnp.where(usable, jnp.where(no_return, hi, ranges), 0.0)
     return r, usable
 
 
@@ -92,10 +98,13 @@ def _masked_median(values, mask, window: int):
 
 
 def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
-    r, usable = _apply_policy(params, ranges)
+    aimed = jnp.isfinite(angles)
+    r, usable = _apply_policy(params, ranges, aimed)
     if params.median_window > 1:
         r, usable = _masked_median(r, usable, params.median_window)
-    theta = _wrap_angle(angles)
+        usable &= aimed  # the median fills a range, never a direction
+    # 0 * cos(NaN) would be NaN and spoil its whole sector sum: no NaN angle goes further.
+    theta = _wrap_angle(jnp.where(aimed, angles, 0.0))
 
     def inside(sector):
         lo, hi = sector
@@ -113,7 +122,7 @@ def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
     d_c, d_l, d_r = sector_sum(in_c), sector_sum(in_l), sector_sum(in_r)
     d = d_c + d_l + d_r
     n_beams = ((in_c | in_l | in_r) & usable).sum()
-    nonzero = (jnp.abs(d[0]) + jnp.abs(d[1])) > 0
+    nonzero = (jnp.abs(d[0]) + jnp.abs(d[1])) > _MIN_VECTOR
     valid = (n_beams > 0) & nonzero
     # atan2 has no gradient at (0, 0): swap in (1, 0) before calling it, not after.
     heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))

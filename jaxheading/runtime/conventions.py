@@ -9,10 +9,22 @@ GREY_SHIFT = 15
 TINY = 1e-12  # keeps divisors (alpha, beta, theta_geom) positive
 EDGE_TOL = 1e-5  # rad: a beam this close to a sector edge is on it, whatever the rounding
 BIG = 1e9  # sorts excluded beams to the end of a median window; finite, so no inf * 0
+# m: a lidar sum vector d shorter than this (|x| + |y|) points nowhere, so the scan is not
+# valid. Exactly 0 is not enough: XLA's CPU flushes float32 subnormals (ranges of 1e-40 m)
+# to 0 where NumPy keeps them, and a micron is no direction either.
+MIN_VECTOR = 1e-6
+# float32's smallest normal number. XLA's CPU reads smaller (subnormal) values as 0 in some
+# ops and not in others, NumPy never: both sides flush ranges and limits below it to 0.
+FLT_MIN = 2.0**-126  # 1.18e-38
 # Input limits, checked before anything is allocated for an input: the Otsu sums stay
 # exact in int32 up to 255 * 8.4e6 pixels, and no 2D lidar sends more beams per scan.
 MAX_PIXELS = 8_000_000
 MAX_BEAMS = 65_536
+
+
+def flush_subnormal(x, xp):
+    """x with |x| < FLT_MIN set to 0 (NaN and inf pass)."""
+    return xp.where(xp.abs(x) < FLT_MIN, xp.zeros((), x.dtype), x)
 
 
 def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
@@ -21,10 +33,11 @@ def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
     A message's limit (a LaserScan's, or one passed with a scan) is used only if it is
     finite and >= 0; a missing (None) or untrustworthy one is replaced by the fallback's
     (the bundle's or the params'). If the pair is then not min < max, both limits come from
-    the fallback. So a message can narrow or widen the limits but never turn them into
-    nonsense (a negative range_max would make every return "open space" behind the MAV).
+    the fallback. Subnormal values count as 0 (`flush_subnormal`). So a message can narrow
+    or widen the limits but never turn them into nonsense (a negative range_max would make
+    every return "open space" behind the MAV).
     """
-    f32 = lambda v: xp.asarray(v, xp.float32)
+    f32 = lambda v: flush_subnormal(xp.asarray(v, xp.float32), xp)
     lo_f, hi_f = f32(fallback_min), f32(fallback_max)
     lo = lo_f if range_min is None else f32(range_min)
     hi = hi_f if range_max is None else f32(range_max)

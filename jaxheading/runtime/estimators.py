@@ -41,6 +41,7 @@ __all__ = ["grey_levels", "centroid_to_yaw_rate", "lidar_yaw_rate", "depth_centr
 _F32 = np.float32
 _GREY_WEIGHTS, _GREY_SHIFT = conventions.GREY_WEIGHTS, conventions.GREY_SHIFT
 _TINY, _EDGE_TOL, _BIG = conventions.TINY, conventions.EDGE_TOL, conventions.BIG
+_MIN_VECTOR = conventions.MIN_VECTOR
 _CONTOUR_MODES = schema.CONTOUR_MODES
 
 
@@ -152,7 +153,7 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     Args:
       ranges: `(N,)` metres (inf / 0 / > range_max: no return; NaN, negative and
         0 < r < range_min: excluded; as `jaxheading.lidar`).
-      angles: `(N,)` body-frame CCW beam angles, radians.
+      angles: `(N,)` body-frame CCW beam angles, radians; a NaN / inf angle excludes its beam.
       settings: the fields of `jaxheading.lidar.LidarParams`.
     Returns:
       (rate, diag): rate a float, 0.0 when no usable beam; diag holds valid, heading (rad),
@@ -170,12 +171,16 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
         raise ValueError(f"median_window must be an odd int >= 1, got {window!r}")
     if window > ranges.size:
         raise ValueError(f"median_window {window} exceeds the {ranges.size} beams of the scan")
-    range_min, range_max = _F32(range_min), _F32(range_max)
+    flush = lambda x: conventions.flush_subnormal(np.asarray(x, _F32), np)  # as XLA reads them
+    ranges, range_min, range_max = flush(ranges), flush(range_min), flush(range_max)
     no_return = (ranges == np.inf) | (ranges == 0) | (ranges > range_max)
-    usable = no_return | ((ranges >= range_min) & (ranges <= range_max))
-    r = np.where(no_return, range_max, np.where(usable, ranges, _F32(0)))
+    aimed = np.isfinite(angles)  # a beam with a NaN / inf angle has no direction: excluded
+    usable = (no_return | ((ranges >= range_min) & (ranges <= range_max))) & aimed
+    r = np.where(usable, np.where(no_return, range_max, ranges), _F32(0))
+    angles = np.where(aimed, angles, _F32(0))
     if window > 1:
         r, usable = _masked_median(r, usable, window)
+        usable &= aimed  # the median fills a range, never a direction
     # Wrap to [-pi, pi) in float32 as jitted JAX does it: / (2 pi) becomes * (1 / (2 pi)).
     two_pi = _F32(2 * math.pi)
     theta = angles - two_pi * np.floor((angles + _F32(math.pi)) * (_F32(1) / two_pi))
@@ -193,7 +198,7 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     d_c, d_l, d_r = (xy[member & usable].sum(0) for member in (in_c, in_l, in_r))
     d = d_c + d_l + d_r
     n_beams = int(((in_c | in_l | in_r) & usable).sum())
-    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > 0
+    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > _MIN_VECTOR
     heading = math.atan2(d[1], d[0]) if valid else 0.0
     rate = float(np.clip(heading / max(float(theta_geom), _TINY), -max_rate, max_rate))
     diag = {"valid": valid, "heading": heading, "n_beams": n_beams, "d_centre": d_c,
