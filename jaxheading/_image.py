@@ -54,6 +54,19 @@ def map_images(fn, image, name: str = "image"):
     return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
 
 
+def finite_image(image):
+    """(image, every pixel finite): a float image holding NaN or inf is no measurement.
+
+    The estimators run on a copy with those pixels at 0, so nothing non-finite reaches their
+    arithmetic (or a gradient), and report the image invalid (rate 0). Per image, so under
+    vmap one bad frame leaves the others alone.
+    """
+    if image.dtype == jnp.uint8:
+        return image, jnp.asarray(True)
+    finite = jnp.isfinite(image)
+    return jnp.where(finite, image, jnp.zeros((), image.dtype)), finite.all()
+
+
 def grey_levels(image) -> jax.Array:
     """Grey levels 0..255 as int32 `(H, W)`, bit-identical to OpenCV (>= 5) RGB2GRAY on uint8.
 

@@ -30,7 +30,7 @@ import numpy as np
 from flax import nnx
 
 from jaxheading import rate as _rate
-from jaxheading._image import grey_levels, map_images, split_batch
+from jaxheading._image import finite_image, grey_levels, map_images, split_batch
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime.resize import area_weights
@@ -89,13 +89,18 @@ class HeadingCNN(nnx.Module):
         self.dropout = nnx.Dropout(arch.dropout)
         self.head = nnx.Linear(arch.dense, 1, rngs=rngs)
 
-    def __call__(self, x, key=None):
-        """`key` turns dropout on (training); without it the network is deterministic."""
+    def logit(self, x, key=None):
+        """(B,) the head's output before the sigmoid: what says whether the net is sane
+        (a NaN or inf logit has a sigmoid that may still look like a position)."""
         for conv in self.convs:
             x = nnx.max_pool(nnx.relu(conv(x)), (2, 2), strides=(2, 2))
         x = nnx.relu(self.dense(x.reshape(x.shape[0], -1)))
         x = self.dropout(x, deterministic=key is None, rngs=key)
-        return nnx.sigmoid(self.head(x))[:, 0]
+        return self.head(x)[:, 0]
+
+    def __call__(self, x, key=None):
+        """`key` turns dropout on (training); without it the network is deterministic."""
+        return nnx.sigmoid(self.logit(x, key))
 
 
 CnnParams = params_class("cnn")  # every field, default and check: the schema's
@@ -131,10 +136,16 @@ def preprocess_grey(grey, size: int = INPUT_SIZE):
 
 def _cnn_core(params: CnnParams, model: HeadingCNN, image) -> CnnResult:
     width = image.shape[1]
-    sx_unit = model(preprocess(image, params.size)[None])[0]
+    image, finite = finite_image(image)
+    levels = grey_levels(image)
+    z = model.logit(preprocess_grey(levels.astype(jnp.float32), params.size)[None])[0]
+    # As the other camera methods: a constant image has nothing to see, and a NaN / inf
+    # pixel or logit is no estimate; then the centre and rate 0.
+    valid = finite & (levels.max() > levels.min()) & jnp.isfinite(z)
+    sx_unit = jnp.where(valid, nnx.sigmoid(jnp.where(valid, z, 0.0)), 0.5)
     rate = _rate.centroid_to_yaw_rate(sx_unit, 1.0, params.beta, params.max_yaw_rate)
-    return CnnResult(sx=sx_unit * width, sx_unit=sx_unit, yaw_rate=rate,
-                     valid=jnp.isfinite(sx_unit))
+    return CnnResult(sx=sx_unit * width, sx_unit=sx_unit,
+                     yaw_rate=jnp.where(valid, rate, 0.0), valid=valid)
 
 
 def cnn_heading(params: CnnParams, model: HeadingCNN, image) -> CnnResult:

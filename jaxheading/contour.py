@@ -25,9 +25,16 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxheading import rate as _rate
-from jaxheading._image import grey_levels, map_images, pixel_grid, split_batch
+from jaxheading._image import (
+    finite_image,
+    grey_levels,
+    map_images,
+    pixel_grid,
+    split_batch,
+)
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
+from jaxheading.runtime import conventions
 from jaxheading.runtime.schema import CONTOUR_MODES
 
 MODES = CONTOUR_MODES  # the variants of the module docstring
@@ -36,7 +43,7 @@ __all__ = [
     "ContourParams", "ContourResult", "contour_heading", "otsu_threshold", "label_components",
 ]
 
-_MAX_PIXELS = 8_000_000  # the Otsu sums stay exact in int32 up to 255 * 8.4e6
+_MAX_PIXELS = conventions.MAX_PIXELS  # the Otsu sums stay exact in int32 up to 255 * 8.4e6
 
 
 ContourParams = params_class("contour")  # every field, default and check: the schema's
@@ -46,8 +53,8 @@ ContourParams = params_class("contour")  # every field, default and check: the s
 class ContourResult:
     """Per image. Coordinates in pixels, continuous (centre of pixel i at i + 0.5).
 
-    valid is False for an image with a single grey level (nothing to separate); then the
-    dark class is the whole image, sx, sy sit at the image centre and yaw_rate is 0.
+    valid is False for an image with a single grey level (nothing to separate) or a NaN /
+    inf pixel; then sx, sy sit at the image centre and yaw_rate is 0.
     """
 
     sx: jax.Array
@@ -231,6 +238,7 @@ def _dark_class(params: ContourParams, levels):
 
 
 def _contour_core(params: ContourParams, image) -> ContourResult:
+    image, finite = finite_image(image)
     levels = grey_levels(image)
     h, w = levels.shape
     dark, threshold, contrast = _dark_class(params, levels)
@@ -242,7 +250,7 @@ def _contour_core(params: ContourParams, image) -> ContourResult:
         cx, cy = (xs * region).sum() / n, (ys * region).sum() / n
     else:  # box centre in continuous coordinates: OpenCV's x + width / 2
         cx, cy = (box[0] + box[2] + 1) / 2.0, (box[1] + box[3] + 1) / 2.0
-    contrast &= area > 0
+    contrast &= (area > 0) & finite
     sx = jnp.where(contrast, cx, w / 2.0).astype(jnp.float32)
     sy = jnp.where(contrast, cy, h / 2.0).astype(jnp.float32)
     alpha = w if params.alpha is None else params.alpha

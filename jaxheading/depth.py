@@ -23,7 +23,13 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxheading import rate as _rate
-from jaxheading._image import as_float, map_images, pixel_grid, split_batch
+from jaxheading._image import (
+    as_float,
+    finite_image,
+    map_images,
+    pixel_grid,
+    split_batch,
+)
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 
@@ -40,8 +46,8 @@ DepthParams = params_class("depth")  # every field, default and check: the schem
 class DepthResult:
     """Per image. sx, sy: centroid of the far cluster, px (continuous coordinates).
 
-    valid is False when the closed depth map is constant (no structure to cluster);
-    then sx, sy sit at the image centre and yaw_rate is 0.
+    valid is False when the closed depth map is constant (no structure to cluster) or a
+    pixel is NaN / inf; then sx, sy sit at the image centre and yaw_rate is 0.
     """
 
     sx: jax.Array
@@ -137,6 +143,7 @@ def _airlight(image, dark, fraction: float):
 
 
 def _depth_core(params: DepthParams, image) -> DepthResult:
+    image, finite = finite_image(image)
     image = as_float(image)  # (H, W, C)
     h, w, _ = image.shape
     dark = dark_channel(image, params.patch)
@@ -151,7 +158,7 @@ def _depth_core(params: DepthParams, image) -> DepthResult:
     mask = (labels == far).reshape(h, w)
     xs, ys = pixel_grid(h, w)
     n = jnp.maximum(mask.sum(), 1).astype(jnp.float32)
-    contrast = closed.max() > closed.min()
+    contrast = (closed.max() > closed.min()) & finite
     sx = jnp.where(contrast, (xs * mask).sum() / n, w / 2.0)
     sy = jnp.where(contrast, (ys * mask).sum() / n, h / 2.0)
     alpha = w if params.alpha is None else params.alpha

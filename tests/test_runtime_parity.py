@@ -279,7 +279,7 @@ def test_cnn_parity(images, case):
         want = run_jax(lambda x, m: jh.cnn_heading(params, m, x), batch, model)
         for i, image in enumerate(batch):
             unit, diag = rt.cnn_centroid(image, weights, arch.to_dict())
-            assert diag["valid"]
+            assert diag["valid"] == bool(want.valid[i])  # False for the constant image
             worst = max(worst, abs(unit - float(want.sx_unit[i])))
             spread.append(unit)
     assert worst <= CNN_SX

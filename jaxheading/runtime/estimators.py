@@ -73,6 +73,18 @@ def _check_image(image) -> np.ndarray:
     return image
 
 
+def _finite_image(image):
+    """(image, every pixel finite), as `jaxheading._image.finite_image`: a float image with
+    NaN or inf is no measurement; it is estimated with those pixels at 0 (as JAX does, so
+    the diagnostics agree) and reported invalid."""
+    if image.dtype == np.uint8:
+        return image, True
+    finite = np.isfinite(image)
+    if finite.all():
+        return image, True
+    return np.where(finite, image, image.dtype.type(0)), False
+
+
 def grey_levels(image) -> np.ndarray:
     """Grey levels 0..255, `(H, W)` int32, bit-identical to `jaxheading._image.grey_levels`.
 
@@ -299,14 +311,15 @@ def depth_centroid(image, settings: dict):
     """Method a on one image: the far cluster's centroid x (px, continuous) and diagnostics.
 
     settings: the fields of `jaxheading.depth.DepthParams` (beta, alpha, max_yaw_rate are
-    not used here). diag: sy (px), valid (False for a constant closed depth map: then
-    sx, sy are the image centre), airlight (C,), centres (K,) float32, far (index of the
-    far cluster), mask (H, W) bool (its pixels), closed (H, W) float32 (what is clustered).
+    not used here). diag: sy (px), valid (False for a constant closed depth map or a
+    non-finite pixel: then sx, sy are the image centre), airlight (C,), centres (K,)
+    float32, far (index of the far cluster), mask (H, W) bool (its pixels), closed (H, W)
+    float32 (what is clustered).
     """
     omega, t_min, scattering, patch, closing, k, iterations, fraction = _setting(
         settings, "omega", "t_min", "scattering", "patch", "closing_size", "k", "iterations",
         "airlight_fraction")
-    raw = _check_image(image)
+    raw, finite = _finite_image(_check_image(image))
     image = _as_float(raw)
     h, w, c = image.shape
     if min(h, w) < max(patch, closing) // 2 + 1:
@@ -333,7 +346,7 @@ def depth_centroid(image, settings: dict):
     counts = np.bincount(labels, minlength=k)
     far = int(np.argmin(np.where(counts > 0, centres, np.inf)))
     mask = (labels == far).reshape(h, w)
-    valid = bool(closed.max() > closed.min())
+    valid = bool(closed.max() > closed.min()) and finite
     sx, sy, _ = _centroid(mask)
     if not valid:
         sx, sy = w / 2.0, h / 2.0
@@ -409,13 +422,14 @@ def contour_centroid(image, settings: dict):
     settings: the fields of `jaxheading.contour.ContourParams` (mode, band; beta, alpha and
     max_yaw_rate are not used here). The chosen region is the largest 8-connected one,
     the first in raster order on ties, as the JAX code. diag: sy, valid (False without two
-    grey levels or without a region: sx, sy are then the image centre), threshold (int,
-    dark is grey <= threshold), box (x0, y0, x1, y1) inclusive ints, area (px),
-    mask (H, W) bool of the region.
+    grey levels, without a region or with a non-finite pixel: sx, sy are then the image
+    centre), threshold (int, dark is grey <= threshold), box (x0, y0, x1, y1) inclusive
+    ints, area (px), mask (H, W) bool of the region.
     """
     mode, band = _setting(settings, "mode", "band")
     if mode not in _CONTOUR_MODES:
         raise ValueError(f"mode must be one of {_CONTOUR_MODES}, got {mode!r}")
+    image, finite = _finite_image(_check_image(image))
     levels = grey_levels(image)
     h, w = levels.shape
     hist = np.bincount(levels.ravel(), minlength=256)
@@ -451,7 +465,7 @@ def contour_centroid(image, settings: dict):
         edges[f] = 1
         edges[g + 1] = -1
         region = np.cumsum(edges[:-1], dtype=np.int8).reshape(h, stride)[:, 1:-1] > 0
-    valid = valid and area > 0
+    valid = valid and area > 0 and finite
     sx, sy = (cx, cy) if valid else (w / 2.0, h / 2.0)
     diag = {"sy": sy, "valid": valid, "threshold": threshold, "box": box, "area": area,
             "mask": region}
@@ -486,22 +500,29 @@ def cnn_centroid(image, weights: dict, arch: dict):
     per width -> flatten (H, W, C) row-major -> dense + ReLU -> head -> sigmoid.
     weights: `jaxheading.cnn.weights_dict`'s keys (convs.i.kernel HWIO, convs.i.bias,
     dense.kernel (F, D), dense.bias, head.kernel (D, 1), head.bias); arch:
-    `Architecture.to_dict()`. diag: sx (px of the input image), valid (finite output).
+    `Architecture.to_dict()`. diag: sx (px of the input image), valid (False for a
+    constant or non-finite image or a non-finite logit, as `jaxheading.cnn`: sx is then
+    the image centre, 0.5).
     """
-    image = _check_image(image)
+    image, finite = _finite_image(_check_image(image))
     size = int(arch["size"])
     width = image.shape[1]
-    x = resize_area(grey_levels(image), size, size) * _F32(1 / 255)  # XLA's / 255
+    levels = grey_levels(image)
+    x = resize_area(levels, size, size) * _F32(1 / 255)  # XLA's / 255
     x = x[..., None]
     get = lambda name: np.asarray(weights[name], _F32)
-    for i in range(len(arch["widths"])):
-        x = _max_pool(np.maximum(_conv_valid(x, get(f"convs.{i}.kernel"),
-                                             get(f"convs.{i}.bias")), 0))
-    x = np.maximum(x.reshape(-1) @ get("dense.kernel") + get("dense.bias"), 0)
-    z = float((x @ get("head.kernel") + get("head.bias"))[0])
+    with np.errstate(all="ignore"):  # NaN / inf weights: the logit says so, judged below
+        for i in range(len(arch["widths"])):
+            x = _max_pool(np.maximum(_conv_valid(x, get(f"convs.{i}.kernel"),
+                                                 get(f"convs.{i}.bias")), 0))
+        x = np.maximum(x.reshape(-1) @ get("dense.kernel") + get("dense.bias"), 0)
+        z = float((x @ get("head.kernel") + get("head.bias"))[0])
+    valid = finite and levels.max() > levels.min() and math.isfinite(z)
+    if not valid:
+        return 0.5, {"sx": 0.5 * width, "valid": False}
     e = math.exp(-abs(z))  # the stable sigmoid: math.exp overflows for z < -709
     sx = 1.0 / (1.0 + e) if z >= 0 else e / (1.0 + e)
-    return sx, {"sx": sx * width, "valid": math.isfinite(sx)}
+    return sx, {"sx": sx * width, "valid": True}
 
 
 # --------------------------------------------------------------------------- steps
