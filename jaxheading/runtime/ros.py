@@ -111,9 +111,13 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
     if not (math.isfinite(angle_min) and math.isfinite(increment)) or increment == 0:
         raise ValueError(f"LaserScan angle_min {angle_min} and angle_increment {increment} "
                          f"must be finite, the increment non-zero")
-    angles = angle_min + increment * np.arange(ranges.size, dtype=np.float64)
-    if clockwise:
-        angles = -angles  # clockwise from +x -> counter-clockwise (REP-103)
+    # A huge angle_min or increment makes meaningless but finite angles, or inf / NaN ones
+    # (those beams are then excluded): the warnings say nothing the estimator does not handle.
+    with np.errstate(over="ignore", invalid="ignore"):
+        angles = angle_min + increment * np.arange(ranges.size, dtype=np.float64)
+        if clockwise:
+            angles = -angles  # clockwise from +x -> counter-clockwise (REP-103)
+        angles = _wrap(angles).astype(np.float32)
     intensities = _field(msg, "intensities", kind, None)
     if intensities is not None and np.size(intensities) == 0:
         intensities = None  # the field is optional and often sent empty
@@ -122,10 +126,6 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
         if intensities.size != ranges.size:
             raise ValueError(f"LaserScan has {intensities.size} intensities for "
                              f"{ranges.size} ranges")
-    # A huge angle wraps to a meaningless but finite value, or to NaN (the beam is then
-    # excluded): the warnings say nothing the estimator does not handle.
-    with np.errstate(over="ignore", invalid="ignore"):
-        angles = _wrap(angles).astype(np.float32)
     return {"ranges": ranges, "angles": angles,
             "range_min": real_number(_field(msg, "range_min", kind), f"{kind} range_min"),
             "range_max": real_number(_field(msg, "range_max", kind), f"{kind} range_max"),
