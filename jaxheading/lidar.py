@@ -14,8 +14,9 @@ Invalid-return policy (one rule for every input path):
   - excluded: NaN, negative values (-inf included), 0 < r < range_min, and any beam whose
     angle is NaN or +-inf (it has no direction); they add nothing and do not vote in the
     median. Subnormal ranges and limits (below 1.2e-38) count as 0.
-A scan with no usable beam in the three sectors, or whose sum vector is shorter than
-`conventions.MIN_VECTOR` (a micron: no direction), gives yaw_rate 0 and valid=False.
+A scan with no usable beam in the three sectors, or whose beams cancel (|d| within
+`conventions.MIN_VECTOR` + `CANCEL` x the sum of their ranges: no direction, only
+rounding), gives yaw_rate 0 and valid=False.
 Limits that come with a message (`lidar_heading_laserscan`) pass through
 `conventions.scan_limits` first, as in the NumPy runtime: a limit that is not finite and
 >= 0 is replaced by the params', and a pair that is not min < max by the params' pair.
@@ -121,8 +122,10 @@ def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
 
     d_c, d_l, d_r = sector_sum(in_c), sector_sum(in_l), sector_sum(in_r)
     d = d_c + d_l + d_r
-    n_beams = ((in_c | in_l | in_r) & usable).sum()
-    nonzero = (jnp.abs(d[0]) + jnp.abs(d[1])) > _MIN_VECTOR
+    counted = (in_c | in_l | in_r) & usable
+    n_beams = counted.sum()
+    noise = _MIN_VECTOR + conventions.CANCEL * jnp.where(counted, r, 0.0).sum()
+    nonzero = (jnp.abs(d[0]) + jnp.abs(d[1])) > noise  # else d is rounding, not a direction
     valid = (n_beams > 0) & nonzero
     # atan2 has no gradient at (0, 0): swap in (1, 0) before calling it, not after.
     heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))

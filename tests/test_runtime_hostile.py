@@ -335,6 +335,10 @@ def _bad_scans():
         "some angles NaN": (ranges, some),  # valid: the other beams still count
         "NaN ranges and angles": (np.where(np.arange(N) % 2 == 0, np.nan, ranges)
                                   .astype(np.float32), some),
+        # Own probe (found by the fuzz): two beams at +-90 deg cancel; float32 cos(pi/2)
+        # (-4e-8) pointed d backwards and NumPy gave +1.0 rad/s valid from 12 m on.
+        "two beams cancelling at +-90 deg": (np.where(np.isin(np.arange(N), (90, 270)), 12.0,
+                                                      np.nan).astype(np.float32), angles),
     }
 
 
@@ -357,7 +361,9 @@ def test_lidar_nan_paths_agree(window):
         assert got.valid == bool(want.valid[i]), name
         assert got.diagnostics["n_beams"] == int(want.n_beams[i]), name
         assert abs(got.yaw_rate - float(want.yaw_rate[i])) <= RATE, name
-        assert got.valid == name.startswith(("some", "NaN ranges")), name
+        # (with the median, the two +-90 deg beams fill their neighbours, which do not cancel)
+        assert got.valid == (name.startswith(("some", "NaN ranges"))
+                             or (name.startswith("two") and window > 1)), name
         if not got.valid:
             assert got.yaw_rate == 0.0 == float(want.yaw_rate[i])
     # a beam without a direction counts nowhere, even where the median fills its range

@@ -9,10 +9,13 @@ GREY_SHIFT = 15
 TINY = 1e-12  # keeps divisors (alpha, beta, theta_geom) positive
 EDGE_TOL = 1e-5  # rad: a beam this close to a sector edge is on it, whatever the rounding
 BIG = 1e9  # sorts excluded beams to the end of a median window; finite, so no inf * 0
-# m: a lidar sum vector d shorter than this (|x| + |y|) points nowhere, so the scan is not
-# valid. Exactly 0 is not enough: XLA's CPU flushes float32 subnormals (ranges of 1e-40 m)
-# to 0 where NumPy keeps them, and a micron is no direction either.
-MIN_VECTOR = 1e-6
+# The lidar sum vector d points nowhere, and the scan is not valid, unless
+# |d_x| + |d_y| > MIN_VECTOR + CANCEL * (sum of the ranges it adds up). Exactly 0 is not
+# enough: beams that cancel (one at +90 deg, one at -90) leave float32 rounding of cos(pi/2)
+# (4e-8 per metre), which pointed d backwards and gave a full-rate turn; and XLA's CPU
+# flushes subnormal products to 0 where NumPy keeps them.
+MIN_VECTOR = 1e-6  # m
+CANCEL = 1e-4
 # float32's smallest normal number. XLA's CPU reads smaller (subnormal) values as 0 in some
 # ops and not in others, NumPy never: both sides flush ranges and limits below it to 0.
 FLT_MIN = 2.0**-126  # 1.18e-38

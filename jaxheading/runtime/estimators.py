@@ -41,7 +41,7 @@ __all__ = ["grey_levels", "centroid_to_yaw_rate", "lidar_yaw_rate", "depth_centr
 _F32 = np.float32
 _GREY_WEIGHTS, _GREY_SHIFT = conventions.GREY_WEIGHTS, conventions.GREY_SHIFT
 _TINY, _EDGE_TOL, _BIG = conventions.TINY, conventions.EDGE_TOL, conventions.BIG
-_MIN_VECTOR = conventions.MIN_VECTOR
+_MIN_VECTOR, _CANCEL = conventions.MIN_VECTOR, conventions.CANCEL
 _CONTOUR_MODES = schema.CONTOUR_MODES
 
 
@@ -209,8 +209,10 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     xy = np.stack([r64 * np.cos(t64), r64 * np.sin(t64)], axis=-1)
     d_c, d_l, d_r = (xy[member & usable].sum(0) for member in (in_c, in_l, in_r))
     d = d_c + d_l + d_r
-    n_beams = int(((in_c | in_l | in_r) & usable).sum())
-    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > _MIN_VECTOR
+    counted = (in_c | in_l | in_r) & usable
+    n_beams = int(counted.sum())
+    noise = _MIN_VECTOR + _CANCEL * float(r64[counted].sum())  # below it d is rounding
+    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > noise
     heading = math.atan2(d[1], d[0]) if valid else 0.0
     rate = float(np.clip(heading / max(float(theta_geom), _TINY), -max_rate, max_rate))
     diag = {"valid": valid, "heading": heading, "n_beams": n_beams, "d_centre": d_c,
