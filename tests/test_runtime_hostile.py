@@ -98,7 +98,7 @@ def _attempt(step, *args, **kwargs):
     try:
         out = step(*args, **kwargs)
     except REFUSED as err:
-        event(f"refused: {type(err).__name__}")
+        event(f"refused: {type(err).__name__}: {' '.join(str(err).split()[:2])}")
         return None
     event("valid" if out.valid else "not valid")
     return out
@@ -634,7 +634,8 @@ def _trusted(lo, hi, bundle_lo=0.15, bundle_hi=12.0):
 
 SPECIAL = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e-40, -1.0, 0.1, 0.15, 12.0, 30.0,
            1e39, -1e39]
-range_values = st.one_of(st.floats(-2.0, 20.0, width=32), st.sampled_from(SPECIAL),
+range_values = st.one_of(st.floats(-2.0, 20.0, width=32),  # float32 arrays: no 1e39 here
+                         st.sampled_from([v for v in SPECIAL if abs(v) != 1e39]),
                          st.floats(width=32))
 limit_values = st.one_of(st.floats(-2.0, 30.0), st.sampled_from(SPECIAL), st.floats())
 angle_min_values = st.one_of(st.floats(-10.0, 10.0), st.sampled_from([-math.pi, 0.0]),
@@ -643,10 +644,17 @@ increment_values = st.one_of(st.floats(-0.1, 0.1), st.sampled_from([INCREMENT, -
                              st.floats())
 
 
+def beams(n):
+    """(n,) float32 ranges: any values, or a sparse scan (a few beams in NaN or inf)."""
+    return st.one_of(hnp.arrays(np.float32, n, elements=range_values),
+                     hnp.arrays(np.float32, n, elements=range_values,
+                                fill=st.sampled_from([math.nan, math.inf, 0.0])))
+
+
 @st.composite
 def laserscans(draw):
     n = draw(st.integers(1, 400))
-    ranges = draw(hnp.arrays(np.float32, n, elements=range_values))
+    ranges = draw(beams(n))
     msg = {"ranges": ranges if draw(st.booleans()) else ranges.tolist(),
            "angle_min": draw(angle_min_values), "angle_increment": draw(increment_values),
            "range_min": draw(limit_values), "range_max": draw(limit_values)}
@@ -684,7 +692,7 @@ def test_fuzz_laserscan(case):
 
 
 @FUZZ_SETTINGS
-@given(ranges=hnp.arrays(np.float32, N, elements=range_values), lo=limit_values,
+@given(ranges=beams(N), lo=limit_values,
        hi=limit_values, clockwise=st.booleans(), start=st.sampled_from([-math.pi, 0.0]))
 def test_fuzz_laserscan_jax_agrees(ranges, lo, hi, clockwise, start):
     """The JAX `lidar_heading_laserscan` with the same message (traced limits) agrees."""
@@ -707,12 +715,18 @@ _JAX_SCAN = jax.jit(lambda r, a0, da, lo, hi: jh.lidar_heading_laserscan(
 POISON = st.sampled_from([math.nan, math.inf, -math.inf, 2.0, -1.0, 1e30])
 
 
+def _mostly(common, rare):
+    """`common` four times in five, else `rare` (valid inputs must not be the exception)."""
+    return st.integers(0, 4).flatmap(lambda i: rare if i == 0 else common)
+
+
 @st.composite
 def images(draw):
-    dtype = draw(st.sampled_from([np.uint8, np.float16, np.float32, np.float64, np.uint8,
-                                  np.float32, np.int16, np.bool_]))
-    h, w = draw(st.integers(0, 40)), draw(st.integers(0, 40))
-    channels = draw(st.sampled_from([None, 1, 3, 3, 4, 2]))
+    dtype = draw(_mostly(st.sampled_from([np.uint8, np.float32]),
+                         st.sampled_from([np.float16, np.float64, np.int16, np.bool_])))
+    side = _mostly(st.integers(8, 40), st.integers(0, 7))  # depth needs >= 8 px
+    h, w = draw(side), draw(side)
+    channels = draw(_mostly(st.sampled_from([None, 3]), st.sampled_from([1, 4, 2])))
     shape = (h, w) if channels is None else (h, w, channels)
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     if draw(st.integers(0, 4)) == 0:  # a constant image
@@ -722,11 +736,14 @@ def images(draw):
     if np.issubdtype(dtype, np.floating):
         x = x.astype(dtype)
         for _ in range(draw(st.integers(0, 3)) if x.size else 0):
-            x.flat[draw(st.integers(0, x.size - 1))] = draw(POISON)
+            with np.errstate(over="ignore"):  # 1e30 is inf in float16
+                x.flat[draw(st.integers(0, x.size - 1))] = draw(POISON)
     else:
         x = (x * 255).astype(dtype)
-    encoding = draw(st.sampled_from([None, None, "rgb8", "bgr8", "mono8", "rgba8", "bgra8",
-                                     "yuv422"]))
+    channels = 1 if x.ndim == 2 else x.shape[-1]
+    right = {1: "mono8", 3: "bgr8", 4: "bgra8"}.get(channels, "rgb8")
+    encoding = draw(_mostly(st.sampled_from([None, right]),
+                            st.sampled_from(["rgb8", "mono8", "rgba8", "yuv422"])))
     return x, encoding
 
 
@@ -754,15 +771,15 @@ def test_fuzz_images(case, method):
 
 @st.composite
 def image_messages(draw):
-    encoding = draw(st.sampled_from(["rgb8", "bgr8", "mono8", "rgba8", "bgra8", "8UC1",
-                                     "16UC1", "rgb16"]))
+    encoding = draw(_mostly(st.sampled_from(["rgb8", "bgr8", "mono8", "rgba8", "bgra8",
+                                             "8UC1"]), st.sampled_from(["16UC1", "rgb16"])))
     channels = {"mono8": 1, "8UC1": 1, "rgba8": 4, "bgra8": 4}.get(encoding, 3)
-    h = draw(st.one_of(st.integers(-2, 30), st.sampled_from([10**5, 10**9])))
-    w = draw(st.one_of(st.integers(-2, 30), st.sampled_from([10**5, 10**9])))
-    step = draw(st.one_of(st.just(max(w, 0) * channels), st.integers(-1, 130),
-                          st.just(max(w, 0) * channels + 3)))
+    side = _mostly(st.integers(8, 30), st.sampled_from([-2, 0, 1, 10**5, 10**9]))
+    h, w = draw(side), draw(side)
+    row = max(w, 0) * channels
+    step = draw(_mostly(st.sampled_from([row, row + 3]), st.integers(-1, 130)))
     size = h * step if 0 < h * step <= 20_000 else draw(st.integers(0, 100))
-    size = max(size + draw(st.sampled_from([0, 0, 0, -1, 1, 7])), 0)
+    size = max(size + draw(_mostly(st.just(0), st.sampled_from([-1, 1, 7]))), 0)
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     data = rng.integers(0, 256, size, dtype=np.uint8)
     if draw(st.booleans()):  # a one-level image
@@ -778,7 +795,8 @@ def test_fuzz_image_messages(msg, method):
     runtime = RUNTIMES[method]
     try:
         image = image_array(msg)
-    except REFUSED:
+    except REFUSED as err:
+        event(f"adapter refused: {type(err).__name__}: {' '.join(str(err).split()[:2])}")
         return
     assert image.dtype == np.uint8 and image.shape[:2] == (msg["height"], msg["width"])
     out = _attempt(runtime.step_image_msg, msg)
