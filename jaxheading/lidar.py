@@ -18,8 +18,8 @@ A scan with no usable beam in the three sectors, or whose beams cancel (|d| with
 `conventions.MIN_VECTOR` + `CANCEL` x the sum of their ranges: no direction, only
 rounding), gives yaw_rate 0 and valid=False.
 Limits that come with a message (`lidar_heading_laserscan`) pass through
-`conventions.scan_limits` first, as in the NumPy runtime: a limit that is not finite and
->= 0 is replaced by the params', and a pair that is not min < max by the params' pair.
+`conventions.scan_limits` first, as in the NumPy runtime: a limit that is not finite and in
+[0, 1e4] m is replaced by the params', and a pair that is not min < max by the params'.
 
 The optional median filter (paper section 4.4) runs over `median_window` neighbouring
 beams in index order (wrapping around, as a 360-degree scan does); excluded beams do not
@@ -176,7 +176,7 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
     every beam without a direction, so valid=False (the NumPy adapter raises instead).
     `range_min`/`range_max`, when given, replace the params' limits, as the message's own
     limits describe its sensor, under `conventions.scan_limits`: a limit that is not finite
-    and >= 0 is ignored, and a pair that is not min < max gives way to the params' pair.
+    and in [0, 1e4] m is ignored, and a pair that is not min < max gives way to the params'.
     They may be traced (a batch of messages under vmap).
     """
     ranges = jnp.asarray(ranges)

@@ -2,7 +2,7 @@
 
 The rules under test (README, "Conventions" and "Load and step"):
   - message limits: a range_min / range_max from a LaserScan (or passed to step_scan /
-    lidar_heading_laserscan) is used only if finite and >= 0, else the bundle's (params')
+    lidar_heading_laserscan) is used only if finite and in [0, 1e4 m], else the bundle's (params')
     stands in; if the pair is then not min < max, the bundle's pair is used;
   - a beam whose angle is NaN / inf is excluded, as a NaN range is;
   - a float image with a NaN / inf pixel, a constant image (one grey level) and a
@@ -40,7 +40,7 @@ from jaxheading.runtime import (
     laserscan_arrays,
 )
 from jaxheading.runtime import estimators as rt
-from jaxheading.runtime.conventions import FLT_MIN, MAX_BEAMS, MAX_PIXELS
+from jaxheading.runtime.conventions import FLT_MIN, MAX_BEAMS, MAX_PIXELS, MAX_RANGE
 from jaxheading.synthetic import tunnel_frame, tunnel_scan
 
 FUZZ = int(os.environ.get("JAXHEADING_FUZZ_EXAMPLES", "200"))
@@ -130,7 +130,7 @@ BAD_LIMITS = {  # (range_min, range_max) a message may send; none of them is tru
     "negative max": (0.15, -1.0), "inverted": (20.0, 10.0), "zero max": (0.15, 0.0),
     "NaN max": (0.15, math.nan), "inf max": (0.15, math.inf), "both negative": (-1.0, -2.0),
     "NaN min, max below the bundle's min": (math.nan, 0.1), "-inf, inf": (-math.inf, math.inf),
-    "beyond float32": (0.15, 1e39), "equal": (3.0, 3.0),
+    "beyond float32": (0.15, 1e39), "equal": (3.0, 3.0), "beyond 10 km": (0.15, 2e4),
 }
 
 
@@ -627,8 +627,9 @@ def _trusted(lo, hi, bundle_lo=0.15, bundle_hi=12.0):
         return 0.0 if abs(v) < FLT_MIN else v
 
     lo, hi = f32(lo), f32(hi)
-    lo = lo if math.isfinite(lo) and lo >= 0 else f32(bundle_lo)
-    hi = hi if math.isfinite(hi) and hi >= 0 else f32(bundle_hi)
+    trusted = lambda v: math.isfinite(v) and 0 <= v <= MAX_RANGE
+    lo = lo if trusted(lo) else f32(bundle_lo)
+    hi = hi if trusted(hi) else f32(bundle_hi)
     return (lo, hi) if lo < hi else (f32(bundle_lo), f32(bundle_hi))
 
 

@@ -23,6 +23,9 @@ FLT_MIN = 2.0**-126  # 1.18e-38
 # exact in int32 up to 255 * 8.4e6 pixels, and no 2D lidar sends more beams per scan.
 MAX_PIXELS = 8_000_000
 MAX_BEAMS = 65_536
+# m: a range limit a message sends is not a 2D lidar's beyond this (and float32 sums of
+# MAX_BEAMS such ranges stay finite, so JAX and NumPy still agree).
+MAX_RANGE = 1e4
 
 
 def flush_subnormal(x, xp):
@@ -34,7 +37,8 @@ def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
     """The (range_min, range_max) a scan is judged by, as float32 `xp` scalars.
 
     A message's limit (a LaserScan's, or one passed with a scan) is used only if it is
-    finite and >= 0; a missing (None) or untrustworthy one is replaced by the fallback's
+    finite and in [0, MAX_RANGE]; a missing (None) or untrustworthy one is replaced by the
+    fallback's
     (the bundle's or the params'). If the pair is then not min < max, both limits come from
     the fallback. Subnormal values count as 0 (`flush_subnormal`). So a message can narrow
     or widen the limits but never turn them into nonsense (a negative range_max would make
@@ -44,7 +48,8 @@ def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
     lo_f, hi_f = f32(fallback_min), f32(fallback_max)
     lo = lo_f if range_min is None else f32(range_min)
     hi = hi_f if range_max is None else f32(range_max)
-    lo = xp.where(xp.isfinite(lo) & (lo >= 0), lo, lo_f)
-    hi = xp.where(xp.isfinite(hi) & (hi >= 0), hi, hi_f)
+    trusted = lambda v: xp.isfinite(v) & (v >= 0) & (v <= MAX_RANGE)
+    lo = xp.where(trusted(lo), lo, lo_f)
+    hi = xp.where(trusted(hi), hi, hi_f)
     ordered = lo < hi
     return xp.where(ordered, lo, lo_f), xp.where(ordered, hi, hi_f)

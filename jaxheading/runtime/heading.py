@@ -177,7 +177,7 @@ class HeadingRuntime:
           angles: `(N,)` body-frame beam angles, rad, counter-clockwise from +x (REP-103);
             a NaN or inf angle drops its beam. 1 <= N <= `ros.MAX_BEAMS`.
           range_min, range_max: the sensor's limits, m (a LaserScan's own describe its
-            sensor). Each replaces the bundle's only if it is finite and >= 0, and the
+            sensor). Each replaces the bundle's only if it is finite and in [0, 1e4], and the
             pair only if then min < max; otherwise the bundle's stand
             (`conventions.scan_limits`, the rule `lidar_heading_laserscan` applies too).
         Raises:
