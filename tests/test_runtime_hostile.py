@@ -2,9 +2,10 @@
 
 The rules under test (README, "Conventions" and "Load and step"):
   - message limits: a range_min / range_max from a LaserScan (or passed to step_scan /
-    lidar_heading_laserscan) is used only if finite and in [0, 1e4 m], else the bundle's (params')
-    stands in; if the pair is then not min < max, the bundle's pair is used;
-  - a beam whose angle is NaN / inf is excluded, as a NaN range is;
+    lidar_heading_laserscan) is used only if finite and in [0, 1e4 m], else the bundle's
+    (params') stands in; if the pair is then not min < max, the bundle's pair is used;
+  - a beam whose angle is NaN / inf is excluded, as a NaN range is; beams that cancel
+    (their sum is rounding) give no direction; subnormal ranges and limits count as 0;
   - a float image with a NaN / inf pixel, a constant image (one grey level) and a
     non-finite CNN logit give valid=False, rate 0 and sx at the image centre, in JAX and
     in NumPy, for every camera method; in a JAX batch one bad input changes nothing else;
