@@ -41,6 +41,7 @@ __all__ = ["grey_levels", "centroid_to_yaw_rate", "lidar_yaw_rate", "depth_centr
 _F32 = np.float32
 _GREY_WEIGHTS, _GREY_SHIFT = conventions.GREY_WEIGHTS, conventions.GREY_SHIFT
 _TINY, _EDGE_TOL, _BIG = conventions.TINY, conventions.EDGE_TOL, conventions.BIG
+_MIN_VECTOR, _CANCEL = conventions.MIN_VECTOR, conventions.CANCEL
 _CONTOUR_MODES = schema.CONTOUR_MODES
 
 
@@ -70,6 +71,18 @@ def _check_image(image) -> np.ndarray:
     if image.shape[0] < 2 or image.shape[1] < 2:
         raise ValueError(f"image must be at least 2x2 pixels, got shape {image.shape}")
     return image
+
+
+def _finite_image(image):
+    """(image, every pixel finite), as `jaxheading._image.finite_image`: a float image with
+    NaN or inf is no measurement; it is estimated with those pixels at 0 (as JAX does, so
+    the diagnostics agree) and reported invalid."""
+    if image.dtype == np.uint8:
+        return image, True
+    finite = np.isfinite(image)
+    if finite.all():
+        return image, True
+    return np.where(finite, image, image.dtype.type(0)), False
 
 
 def grey_levels(image) -> np.ndarray:
@@ -152,7 +165,7 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     Args:
       ranges: `(N,)` metres (inf / 0 / > range_max: no return; NaN, negative and
         0 < r < range_min: excluded; as `jaxheading.lidar`).
-      angles: `(N,)` body-frame CCW beam angles, radians.
+      angles: `(N,)` body-frame CCW beam angles, radians; a NaN / inf angle excludes its beam.
       settings: the fields of `jaxheading.lidar.LidarParams`.
     Returns:
       (rate, diag): rate a float, 0.0 when no usable beam; diag holds valid, heading (rad),
@@ -170,12 +183,16 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
         raise ValueError(f"median_window must be an odd int >= 1, got {window!r}")
     if window > ranges.size:
         raise ValueError(f"median_window {window} exceeds the {ranges.size} beams of the scan")
-    range_min, range_max = _F32(range_min), _F32(range_max)
+    flush = lambda x: conventions.flush_subnormal(np.asarray(x, _F32), np)  # as XLA reads them
+    ranges, range_min, range_max = flush(ranges), flush(range_min), flush(range_max)
     no_return = (ranges == np.inf) | (ranges == 0) | (ranges > range_max)
-    usable = no_return | ((ranges >= range_min) & (ranges <= range_max))
-    r = np.where(no_return, range_max, np.where(usable, ranges, _F32(0)))
+    aimed = np.isfinite(angles)  # a beam with a NaN / inf angle has no direction: excluded
+    usable = (no_return | ((ranges >= range_min) & (ranges <= range_max))) & aimed
+    r = np.where(usable, np.where(no_return, range_max, ranges), _F32(0))
+    angles = np.where(aimed, angles, _F32(0))
     if window > 1:
         r, usable = _masked_median(r, usable, window)
+        usable &= aimed  # the median fills a range, never a direction
     # Wrap to [-pi, pi) in float32 as jitted JAX does it: / (2 pi) becomes * (1 / (2 pi)).
     two_pi = _F32(2 * math.pi)
     theta = angles - two_pi * np.floor((angles + _F32(math.pi)) * (_F32(1) / two_pi))
@@ -192,8 +209,10 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     xy = np.stack([r64 * np.cos(t64), r64 * np.sin(t64)], axis=-1)
     d_c, d_l, d_r = (xy[member & usable].sum(0) for member in (in_c, in_l, in_r))
     d = d_c + d_l + d_r
-    n_beams = int(((in_c | in_l | in_r) & usable).sum())
-    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > 0
+    counted = (in_c | in_l | in_r) & usable
+    n_beams = int(counted.sum())
+    noise = _MIN_VECTOR + _CANCEL * float(r64[counted].sum())  # below it d is rounding
+    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > noise
     heading = math.atan2(d[1], d[0]) if valid else 0.0
     rate = float(np.clip(heading / max(float(theta_geom), _TINY), -max_rate, max_rate))
     diag = {"valid": valid, "heading": heading, "n_beams": n_beams, "d_centre": d_c,
@@ -294,14 +313,15 @@ def depth_centroid(image, settings: dict):
     """Method a on one image: the far cluster's centroid x (px, continuous) and diagnostics.
 
     settings: the fields of `jaxheading.depth.DepthParams` (beta, alpha, max_yaw_rate are
-    not used here). diag: sy (px), valid (False for a constant closed depth map: then
-    sx, sy are the image centre), airlight (C,), centres (K,) float32, far (index of the
-    far cluster), mask (H, W) bool (its pixels), closed (H, W) float32 (what is clustered).
+    not used here). diag: sy (px), valid (False for a constant closed depth map or a
+    non-finite pixel: then sx, sy are the image centre), airlight (C,), centres (K,)
+    float32, far (index of the far cluster), mask (H, W) bool (its pixels), closed (H, W)
+    float32 (what is clustered).
     """
     omega, t_min, scattering, patch, closing, k, iterations, fraction = _setting(
         settings, "omega", "t_min", "scattering", "patch", "closing_size", "k", "iterations",
         "airlight_fraction")
-    raw = _check_image(image)
+    raw, finite = _finite_image(_check_image(image))
     image = _as_float(raw)
     h, w, c = image.shape
     if min(h, w) < max(patch, closing) // 2 + 1:
@@ -328,7 +348,7 @@ def depth_centroid(image, settings: dict):
     counts = np.bincount(labels, minlength=k)
     far = int(np.argmin(np.where(counts > 0, centres, np.inf)))
     mask = (labels == far).reshape(h, w)
-    valid = bool(closed.max() > closed.min())
+    valid = bool(closed.max() > closed.min()) and finite
     sx, sy, _ = _centroid(mask)
     if not valid:
         sx, sy = w / 2.0, h / 2.0
@@ -404,13 +424,14 @@ def contour_centroid(image, settings: dict):
     settings: the fields of `jaxheading.contour.ContourParams` (mode, band; beta, alpha and
     max_yaw_rate are not used here). The chosen region is the largest 8-connected one,
     the first in raster order on ties, as the JAX code. diag: sy, valid (False without two
-    grey levels or without a region: sx, sy are then the image centre), threshold (int,
-    dark is grey <= threshold), box (x0, y0, x1, y1) inclusive ints, area (px),
-    mask (H, W) bool of the region.
+    grey levels, without a region or with a non-finite pixel: sx, sy are then the image
+    centre), threshold (int, dark is grey <= threshold), box (x0, y0, x1, y1) inclusive
+    ints, area (px), mask (H, W) bool of the region.
     """
     mode, band = _setting(settings, "mode", "band")
     if mode not in _CONTOUR_MODES:
         raise ValueError(f"mode must be one of {_CONTOUR_MODES}, got {mode!r}")
+    image, finite = _finite_image(_check_image(image))
     levels = grey_levels(image)
     h, w = levels.shape
     hist = np.bincount(levels.ravel(), minlength=256)
@@ -446,7 +467,7 @@ def contour_centroid(image, settings: dict):
         edges[f] = 1
         edges[g + 1] = -1
         region = np.cumsum(edges[:-1], dtype=np.int8).reshape(h, stride)[:, 1:-1] > 0
-    valid = valid and area > 0
+    valid = valid and area > 0 and finite
     sx, sy = (cx, cy) if valid else (w / 2.0, h / 2.0)
     diag = {"sy": sy, "valid": valid, "threshold": threshold, "box": box, "area": area,
             "mask": region}
@@ -481,22 +502,29 @@ def cnn_centroid(image, weights: dict, arch: dict):
     per width -> flatten (H, W, C) row-major -> dense + ReLU -> head -> sigmoid.
     weights: `jaxheading.cnn.weights_dict`'s keys (convs.i.kernel HWIO, convs.i.bias,
     dense.kernel (F, D), dense.bias, head.kernel (D, 1), head.bias); arch:
-    `Architecture.to_dict()`. diag: sx (px of the input image), valid (finite output).
+    `Architecture.to_dict()`. diag: sx (px of the input image), valid (False for a
+    constant or non-finite image or a non-finite logit, as `jaxheading.cnn`: sx is then
+    the image centre, 0.5).
     """
-    image = _check_image(image)
+    image, finite = _finite_image(_check_image(image))
     size = int(arch["size"])
     width = image.shape[1]
-    x = resize_area(grey_levels(image), size, size) * _F32(1 / 255)  # XLA's / 255
+    levels = grey_levels(image)
+    x = resize_area(levels, size, size) * _F32(1 / 255)  # XLA's / 255
     x = x[..., None]
     get = lambda name: np.asarray(weights[name], _F32)
-    for i in range(len(arch["widths"])):
-        x = _max_pool(np.maximum(_conv_valid(x, get(f"convs.{i}.kernel"),
-                                             get(f"convs.{i}.bias")), 0))
-    x = np.maximum(x.reshape(-1) @ get("dense.kernel") + get("dense.bias"), 0)
-    z = float((x @ get("head.kernel") + get("head.bias"))[0])
+    with np.errstate(all="ignore"):  # NaN / inf weights: the logit says so, judged below
+        for i in range(len(arch["widths"])):
+            x = _max_pool(np.maximum(_conv_valid(x, get(f"convs.{i}.kernel"),
+                                                 get(f"convs.{i}.bias")), 0))
+        x = np.maximum(x.reshape(-1) @ get("dense.kernel") + get("dense.bias"), 0)
+        z = float((x @ get("head.kernel") + get("head.bias"))[0])
+    valid = finite and levels.max() > levels.min() and math.isfinite(z)
+    if not valid:
+        return 0.5, {"sx": 0.5 * width, "valid": False}
     e = math.exp(-abs(z))  # the stable sigmoid: math.exp overflows for z < -709
     sx = 1.0 / (1.0 + e) if z >= 0 else e / (1.0 + e)
-    return sx, {"sx": sx * width, "valid": math.isfinite(sx)}
+    return sx, {"sx": sx * width, "valid": True}
 
 
 # --------------------------------------------------------------------------- steps
