@@ -45,7 +45,9 @@ from jaxheading.runtime.conventions import FLT_MIN, MAX_BEAMS, MAX_PIXELS, MAX_R
 from jaxheading.synthetic import tunnel_frame, tunnel_scan
 
 FUZZ = int(os.environ.get("JAXHEADING_FUZZ_EXAMPLES", "200"))
+# The default run (CI) draws the same examples every time; a long run draws fresh ones.
 FUZZ_SETTINGS = settings(max_examples=FUZZ, deadline=None, database=None,
+                         derandomize="JAXHEADING_FUZZ_EXAMPLES" not in os.environ,
                          suppress_health_check=[HealthCheck.too_slow,
                                                 HealthCheck.data_too_large])
 REFUSED = (ValueError, TypeError)  # the only ways a step may refuse an input
