@@ -6,7 +6,7 @@
     laserscan_arrays, image_array, compressed_image_array        ROS message adapters
     moore_boundary                     the Moore-neighbour boundary tracer (method b)
 
-Nothing here imports JAX, Flax or MuJoCo (tests/test_bundle.py checks it).
+Nothing here imports JAX, Flax or MuJoCo (tests/runtime/test_bundle.py checks it).
 """
 
 from jaxheading.runtime.bundle import (

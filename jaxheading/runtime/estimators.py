@@ -19,7 +19,7 @@ lidar sector membership. Not bit for bit: sums (XLA's float32 reductions run in 
 of their own, which even changes with the batch size; ours run in float64), XLA's float32
 log / sin / cos / atan2 (a few ulp from the correctly rounded values NumPy gives) and the
 CNN's matmuls. Centroids agree to ~1e-5 px, CNN outputs to ~1e-6 and yaw rates to ~1e-7
-rad/s: tests/test_runtime_parity.py holds them to 1e-3 px, 1e-5 and 1e-6 rad/s.
+rad/s: tests/runtime/test_runtime_parity.py holds them to 1e-3 px, 1e-5 and 1e-6 rad/s.
 
 Nothing here imports JAX: this module and `jaxheading.runtime.resize` need only NumPy.
 """

@@ -28,7 +28,7 @@ from jaxheading.train.sweep import (
     owned_items,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 # 2x2 cells x 2 episodes = 8 items in chunks of 2: 4 chunks, 2 per process
 SWEEP = ["sweep", "--tunnel", "straight", "--cells", "2x2", "--episodes", "2", "--chunk", "2",
          "--duration", "2"]

@@ -4,7 +4,7 @@ Also: written bundles are readable by other users, a re-export is atomic for a c
 reader and for a writer killed at any moment, and a fuzz over manifests. The fuzz runs
 JAXHEADING_FUZZ_EXAMPLES examples per test (default 300); the long run is
 
-    JAXHEADING_FUZZ_EXAMPLES=10000 python -m pytest -q tests/test_bundle_hostile.py -k fuzz
+    JAXHEADING_FUZZ_EXAMPLES=10000 python -m pytest -q tests/runtime/test_bundle_hostile.py -k fuzz
 """
 
 import collections
@@ -43,8 +43,8 @@ from jaxheading.runtime.bundle import (
     write_bundle,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-FIXTURE = Path(__file__).parent / "fixtures" / "bundle_v1_lidar"
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURE = Path(__file__).parents[1] / "fixtures" / "bundle_v1_lidar"
 FUZZ_EXAMPLES = int(os.environ.get("JAXHEADING_FUZZ_EXAMPLES", "300"))
 SMALL_ARCH = {"widths": [4, 8], "dense": 16, "kernel": 3, "dropout": 0.5, "size": 32}
 

@@ -426,7 +426,7 @@ def test_export_cli_errors(argv, message, tmp_path, capsys):
 def test_a_bundle_written_before_the_schema_still_loads(tmp_path):
     # tests/fixtures/bundle_v1_lidar: `jaxheading tune`'s bundle as the release before the
     # settings schema wrote it (schema_version 1)
-    path = Path(__file__).parent / "fixtures" / "bundle_v1_lidar"
+    path = Path(__file__).parents[1] / "fixtures" / "bundle_v1_lidar"
     manifest = json.loads((path / "manifest.json").read_text())
     bundle = read_bundle(path)
     assert bundle.schema_version == 1 and bundle.estimator == manifest["estimator"]

@@ -2,7 +2,7 @@
 and the NumPy twin the runtime dispatches to (`schema.Method.numpy` via HeadingRuntime).
 
 One table drives it: a method is covered as soon as it is registered. The detailed,
-input-by-input parity (masks, thresholds, boxes) is tests/test_runtime_parity.py.
+input-by-input parity (masks, thresholds, boxes) is tests/runtime/test_runtime_parity.py.
 """
 
 import jax

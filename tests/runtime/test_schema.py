@@ -18,7 +18,7 @@ from jaxheading.params import default_params
 from jaxheading.runtime import schema
 from jaxheading.runtime.bundle import default_estimator
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("name", schema.method_names())
