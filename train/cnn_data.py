@@ -41,7 +41,7 @@ from jaxheading.train.files import write_atomic
 __all__ = ["DataSettings", "TunnelSet", "tunnel_set", "sample", "sample_batch", "generate",
            "save_shards", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
 
-LABEL_SIZE = 512  # paper: the offline labels come from 512x512 images
+LABEL_SIZE = PAPER.cnn_label_size  # paper: the offline labels come from 512x512 images
 FIELDS = ("x", "label", "truth", "truth_ok")
 
 

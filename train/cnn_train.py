@@ -35,6 +35,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
+from jaxheading.runtime.schema import PAPER
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
 __all__ = ["TrainSettings", "mape", "make_optimizer", "make_step", "replicate", "evaluate", "train",
@@ -47,8 +48,8 @@ _EPS = 1e-7  # Keras clips |y| at epsilon in MAPE
 class TrainSettings:
     """Everything that defines a training run (saved as OUT/settings.json)."""
 
-    epochs: int = 200
-    steps: int = 150  # per epoch
+    epochs: int = PAPER.cnn_epochs
+    steps: int = PAPER.cnn_steps  # per epoch
     batch: int = 32
     lr: float = 1e-3
     decay: float = 5e-6

@@ -21,7 +21,7 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "SENSORS", "CONTOUR_MODES", "Search", "Setting", "Method", "METHODS",
+__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "Search", "Setting", "Method", "METHODS",
            "SettingError", "method", "method_names", "camera_methods"]
 
 
@@ -42,9 +42,43 @@ class _Paper:
     mass: float = 1.5  # kg
     cnn_mape_train: float = 10.4  # %, the CNN's reported error against label (i)
     cnn_mape_validation: float = 12.9
+    cnn_images: int = 5067  # 2.2.3: frames of 50 m of tunnel, shuffled, 70% train / 30% val
+    cnn_tunnel_length: float = 50.0  # m
+    cnn_label_size: int = 512  # px: the offline labels come from 512x512 images
+    cnn_epochs: int = 200  # 2.2.3: trained for 200 epochs of 150 steps
+    cnn_steps: int = 150
+    figure_duration: float = 100.0  # s: the time axis of Figs 8, 10, 12 and 13
+    trials: tuple = ()  # the field trials of section 4, one `Trial` per method
+
+    def trial(self, method: str) -> Trial:
+        for t in self.trials:
+            if t.method == method:
+                return t
+        raise KeyError(method)
 
 
-PAPER = _Paper()
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    """One field trial of section 4: where a method flew and the figures that show it.
+
+    `site` is a sim tunnel preset (`jaxheading.sim.tunnel.PRESETS`); `axis` is the yaw-rate
+    axis of its command figure, rad/s: None where it is the method's own span 0.5 / beta.
+    """
+
+    method: str
+    letter: str  # the paper's a) - d)
+    site: str
+    rate_figure: int  # the heading-rate command against time
+    frame_figure: int | None = None  # onboard frames with the estimate
+    axis: float | None = None
+
+
+PAPER = _Paper(trials=(
+    Trial("depth", "a", "mjolkudd", rate_figure=8, frame_figure=7),
+    Trial("contour", "b", "mjolkudd", rate_figure=10, frame_figure=9),
+    Trial("cnn", "c", "mine790", rate_figure=12, frame_figure=11),
+    Trial("lidar", "d", "mjolkudd", rate_figure=13, axis=0.2),  # Fig. 13's axis: +-0.2 rad/s
+))
 SENSORS = ("camera", "lidar")
 CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour's docstring
 
