@@ -22,6 +22,7 @@ from mujoco import mjx
 from jaxheading import methods
 from jaxheading.sim.camera import render
 from jaxheading.sim.lidar import beam_angles, lidar_scan
+from jaxheading.sim.paper_stats import alive_ticks
 from jaxheading.sim.tunnel import PRESETS
 
 __all__ = ["trace_arrays", "alive_ticks", "tunnel_name", "tick_dt", "static_data", "drone_params",
@@ -41,12 +42,6 @@ def trace_arrays(trace):
         raise ValueError("this report needs a trace: fly with FlightConfig(trace=True)")
     return {f.name: np.asarray(jax.device_get(getattr(trace, f.name)))
             for f in dataclasses.fields(trace)}
-
-
-def alive_ticks(alive_row) -> int:
-    """Ticks before the first dead one (alive is True from tick 0 until a crash or finish)."""
-    dead = np.flatnonzero(~np.asarray(alive_row, bool))
-    return int(dead[0]) if dead.size else len(alive_row)
 
 
 def tunnel_name(spec) -> str:
