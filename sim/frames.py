@@ -4,7 +4,8 @@ Camera frames are re-rendered from the traced poses (`Trace.pos`, `Trace.quat`: 
 at each sensor tick, before that tick's physics steps) with fresh sensor noise drawn from
 `seed`, so the drawn estimate can differ from the flown one by the noise; captions give
 the yaw rate that was actually commanded (`Trace.yaw_rate`, after `FlightConfig.yaw_sign`).
-Shared by the figures (`sim.plots`) and the video (`sim.video`).
+Shared by the figures (`sim.plots`) and the video (`sim.video`). `true_scans` re-casts
+noise-free lidar scans at the traced poses (the geometry's truth, for `sim.paper_stats`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from jaxheading.sim.paper_stats import alive_ticks
 from jaxheading.sim.tunnel import PRESETS
 
 __all__ = ["trace_arrays", "alive_ticks", "tunnel_name", "tick_dt", "static_data", "drone_params",
-           "frames", "lidar_line_x", "MARK_TEXT"]
+           "frames", "true_scans", "lidar_line_x", "MARK_TEXT"]
 
 _BATCH = 16  # camera frames rendered per vmapped call (one compile serves strip and video)
 MARK_TEXT = {
@@ -38,6 +39,9 @@ MARK_TEXT = {
 
 
 def trace_arrays(trace):
+    """{field: NumPy array} of a `sim.rollout.Trace` (a dict of them is returned as it is)."""
+    if isinstance(trace, dict):
+        return trace
     if trace is None:
         raise ValueError("this report needs a trace: fly with FlightConfig(trace=True)")
     return {f.name: np.asarray(jax.device_get(getattr(trace, f.name)))
@@ -107,6 +111,8 @@ def _estimate_batch(world, config, params, d, images, qpos, keys):
     out = {"sx": res.sx, "sy": sy, "valid": res.valid}
     if hasattr(res, "mask") and config.method == "contour":
         out["mask"] = res.mask
+    if config.method == "depth":
+        out["depth"] = res.depth
     return out
 
 
@@ -144,6 +150,30 @@ def frames(world, config, params, trace, drone, ticks, seed, progress=None):
             yield int(ticks[start + j]), images[j], {k: v[j] for k, v in est.items()}
         if progress is not None:
             progress(count)
+
+
+@jax.jit
+def _scan_batch(world, sensor, d, qpos):
+    """True ranges `(B, beams)` (inf: no return) at poses qpos `(B, 7)`."""
+    key = jax.random.PRNGKey(0)  # unused: the truth carries no noise
+    return jax.vmap(lambda q: lidar_scan(world, sensor, d, q, key)[1])(qpos)
+
+
+def true_scans(world, config, trace, drone, ticks, batch: int = 64):
+    """Noise-free lidar ranges `(len(ticks), beams)` at the traced poses of `drone`: what
+    the tunnel's geometry gives (inf where a beam hits nothing), whatever the method flown.
+
+    `batch` poses per call, the last call padded (one compile per world)."""
+    tr = trace_arrays(trace)
+    ticks = np.asarray(ticks, int)
+    qpos = np.concatenate([tr["pos"][drone, ticks], tr["quat"][drone, ticks]], -1)
+    d = static_data(world)
+    out = []
+    for start in range(0, len(ticks), batch):
+        idx = np.arange(start, start + batch).clip(max=len(ticks) - 1)
+        ranges = _scan_batch(world, config.lidar, d, jnp.asarray(qpos[idx], jnp.float32))
+        out.append(np.asarray(ranges)[: min(batch, len(ticks) - start)])
+    return np.concatenate(out) if out else np.zeros((0, config.lidar.n_beams))
 
 
 def lidar_line_x(heading: float, width: int, fov: float) -> float:

@@ -4,6 +4,8 @@
     save_yaw_rates(path, trace, tick_dt, method)     commanded yaw rate vs time (paper Figs 8-13)
     save_camera_strip(path, world, config, params, trace, drone, n_frames, seed)
                                                      onboard frames with the estimator's result
+    save_rate_panels(path, panels, duration)         the paper's Figs 8/10/12/13, one panel each
+    save_paper_frames(path, world, config, ...)      the paper's Figs 7/9/11 from a flight
 
 Host side: NumPy + matplotlib (Agg, through `Figure`, no pyplot state). `trace` is a
 `sim.rollout.Trace` with leaves `(drones, ticks, ...)`; `metrics` a `sim.rollout.Metrics`
@@ -34,7 +36,7 @@ from jaxheading.sim.metrics import metrics_arrays
 from jaxheading.sim.tunnel import CRATE_RGBA, PIPE_RGBA
 
 __all__ = ["save_topdown", "save_yaw_rates", "save_camera_strip", "new_figure", "draw_plan",
-           "plan_span"]
+           "plan_span", "save_rate_panels", "save_paper_frames"]
 
 _OUTCOME_COLOURS = {"success": "tab:green", "crash": "#d62728", "timeout": "0.55"}
 
@@ -258,3 +260,123 @@ def save_camera_strip(path, world, config, params, trace, drone=0, n_frames=6, s
                  f"{MARK_TEXT[config.method]}", fontsize=10)
     return _save(fig, path)
 
+
+
+# ------------------------------------------------------------------ the paper's figures
+
+
+def save_rate_panels(path, panels, duration: float) -> Path:
+    """The yaw-rate command against time, one panel per flight (the paper's Figs 8-13).
+
+    `panels`: dicts with `title`, `dt` (s per tick), `rates` (a list of per-drone alive
+    series, rad/s), `axis` (the panel's +- limit, rad/s) and optional `guides` (dashed
+    levels, rad/s). Time runs 0..max(`duration`, the longest series); drone 0 bold, up to
+    7 more thin; commands beyond the axis are drawn at its edge and counted in the title.
+    """
+    longest = max((len(r) * p["dt"] for p in panels for r in p["rates"]), default=0.0)
+    span = max(float(duration), longest)
+    fig = new_figure(7.0, 1.55 * len(panels) + 0.5, layout="constrained")
+    axes = np.atleast_1d(fig.subplots(len(panels), 1, sharex=True, squeeze=False)).ravel()
+    for ax, panel in zip(axes, panels, strict=True):
+        axis = float(panel["axis"])
+        beyond = 0
+        for i, rates in enumerate(panel["rates"][:8]):
+            rates = np.asarray(rates, np.float64)
+            beyond += int(np.count_nonzero(np.abs(rates) > axis))
+            t = np.arange(len(rates)) * panel["dt"]
+            bold = i == 0
+            ax.plot(t, np.clip(rates, -axis, axis), "-", color="tab:blue" if bold else "0.4",
+                    lw=1.0 if bold else 0.6, alpha=1.0 if bold else 0.4, zorder=3 if bold else 2)
+        for level in panel.get("guides", ()):
+            for sign in (-1, 1):
+                ax.axhline(sign * level, color="tab:orange", ls="--", lw=0.8, zorder=1)
+        ax.axhline(0.0, color="0.5", lw=0.6, zorder=1)
+        ax.set_ylim(-1.1 * axis, 1.1 * axis)
+        ax.set_yticks([-axis, 0.0, axis])
+        ax.set_xlim(0.0, span)
+        ax.grid(alpha=0.3)
+        note = f"   ({beyond} ticks beyond the axis, drawn at its edge)" if beyond else ""
+        ax.set_title(panel["title"] + note, fontsize=9, loc="left")
+        ax.set_ylabel(r"$\dot\psi_d$ [rad/s]", fontsize=8)
+        ax.tick_params(labelsize=8)
+    axes[-1].set_xlabel("time [s]", fontsize=9)
+    return _save(fig, path)
+
+
+def _circle(ax, x, y, colour):
+    ax.plot([x], [y], "o", ms=9, mfc="none", mec=colour, mew=2.0)
+
+
+def save_paper_frames(path, world, config, params, trace, title: str, drone: int = 0,
+                      n_frames: int = 4, seed: int = 0, compare=None) -> tuple[Path, list]:
+    """Onboard frames of one flight, marked as the paper's Figs 7, 9 and 11; returns the
+    path and one record per frame (tick, t, sx, sy, yaw rate; the figure's numbers).
+    The frames are evenly spaced over 10-80% of the drone's alive ticks (clear of the
+    start and of the tunnel's black open end).
+
+    Method depth: the frame with the red far-cluster centroid beside the depth map (Fig. 7);
+    contour: the dark region's outline and box centre in red (Fig. 9); cnn: the CNN's sx
+    as a blue circle beside the centroid method's in red, both at the centroid's height
+    (Fig. 11; `compare` is that method's (params, name), run on the same frame).
+    """
+    import jax
+
+    from jaxheading import methods
+    from jaxheading.sim.rollout import camera_params
+
+    tr = trace_arrays(trace)
+    cam = camera_params(config)
+    w, h = cam.width, cam.height
+    n_alive = alive_ticks(tr["alive"][drone])
+    ticks = np.unique(np.round(np.linspace(0.1, 0.8, max(1, n_frames)) * (n_alive - 1)
+                               ).astype(int))
+    dt = tick_dt(world, config)
+    shots = list(frames(world, config, params, tr, drone, ticks, seed))
+    ref = None
+    if compare is not None:
+        ref_params, ref_name = compare
+        est = methods.get(ref_name)
+        run = jax.jit(lambda p, im: est.run(p, im))
+        ref = jax.device_get(run(ref_params, np.stack([image for _, image, _ in shots])))
+    depth = config.method == "depth"
+    ncols = 2 if depth else min(len(shots), 2)
+    nrows = len(shots) if depth else math.ceil(len(shots) / ncols)
+    panel = 2.6
+    fig = new_figure(ncols * panel, nrows * (panel * h / w + 0.45) + 0.45, layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False))
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    records = []
+    for j, (tick, image, est) in enumerate(shots):
+        ax = axes[j, 0] if depth else axes.ravel()[j]
+        ax.imshow(image, extent=(0, w, h, 0), interpolation="nearest")
+        sx, sy = float(est["sx"]), float(est["sy"])
+        rate = float(tr["yaw_rate"][drone, tick])
+        record = dict(tick=int(tick), t=round(tick * dt, 3), sx=round(sx, 2),
+                      yaw_rate=round(rate, 5), valid=bool(est["valid"]))
+        if ref is not None:
+            ref_sx, ref_sy = float(ref.sx[j]), float(ref.sy[j])
+            _circle(ax, ref_sx, ref_sy, "red")
+            _circle(ax, sx, ref_sy, "tab:blue")
+            record.update(sy=round(ref_sy, 2), centroid_sx=round(ref_sx, 2))
+            label = f"CNN {sx:.0f} px, centroid {ref_sx:.0f} px"
+        else:
+            if "mask" in est:
+                boundary = moore_boundary(est["mask"])
+                if len(boundary):
+                    closed = np.vstack([boundary, boundary[:1]]) + 0.5  # pixel centres
+                    ax.plot(closed[:, 0], closed[:, 1], "-", color="red", lw=1.0)
+            _circle(ax, sx, sy, "red")
+            record["sy"] = round(sy, 2)
+            label = f"sx {sx:.0f} px"
+        if depth:
+            axes[j, 1].imshow(est["depth"], cmap="gray", extent=(0, w, h, 0))
+            _circle(axes[j, 1], sx, sy, "red")
+            axes[j, 1].set_title("depth map (far = dark)\n", fontsize=8)
+        for a in axes[j] if depth else (ax,):
+            a.set_xlim(0, w)
+            a.set_ylim(h, 0)
+        ax.set_title(f"t = {tick * dt:.1f} s, {rate:+.3f} rad/s\n{label}", fontsize=8)
+        records.append(record)
+    fig.suptitle(title, fontsize=9)
+    return _save(fig, path), records
