@@ -1,11 +1,17 @@
-"""The paper's statements as statistics of a trace (sim.paper_stats), on synthetic traces."""
+"""`jaxheading paper`: the statistics on synthetic traces, the one-line errors, and one tiny
+run of the command end to end."""
 
+import json
 import math
+import types
 
 import numpy as np
 import pytest
 from scipy import stats as sps
 
+from jaxheading.app import cli
+from jaxheading.app import paper as paper_app
+from jaxheading.runtime.schema import PAPER
 from jaxheading.sim import paper_stats as ps
 
 DT = 0.05  # s, the camera's 20 Hz tick
@@ -93,3 +99,75 @@ def test_statements_set_the_measured_numbers_against_fixed_criteria():
     d1 = rows[-1]
     assert d1["cause"] == "because" and d1["measured"] == "0.400" and d1["figure"] == 13
     assert all(r["cause"] == "" for r in rows if r["verdict"] != "disagrees")
+
+
+def _args(**kw):
+    base = dict(methods=None, weights=None)
+    return types.SimpleNamespace(**{**base, **kw})
+
+
+def test_the_plan_skips_c_without_a_bundle_and_says_how_to_get_one():
+    methods, model, notes = paper_app._plan(_args())
+    assert methods == ["depth", "contour", "lidar"] and model is None
+    assert len(notes) == 1 and "jaxheading train-cnn" in notes[0]
+    assert paper_app._plan(_args(methods="d,b"))[0] == ["contour", "lidar"]  # paper order
+    assert [k for k, *_ in paper_app._flights(["depth", "cnn", "lidar"])] == [
+        "depth", "cnn", "cnn@mjolkudd", "lidar"]
+    assert [t.site for t in PAPER.trials] == ["mjolkudd", "mjolkudd", "mine790", "mjolkudd"]
+    assert paper_app._span("depth") == pytest.approx(0.4)
+    assert paper_app._span("cnn") == paper_app._span("contour") == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("argv, code, text", [
+    (["--methods", "depth,sonar"], 2, "unknown method 'sonar'"),
+    (["--methods", "cnn"], 2, "jaxheading train-cnn"),
+    (["--methods", "lidar", "--weights", "x"], 2, "not in --methods"),
+    (["--methods", "cnn", "--weights", "{missing}"], 1, "cannot read CNN weights"),
+    (["--methods", "c", "--weights", "{corrupt}"], 1, "manifest.json"),
+])
+def test_bad_arguments_are_one_line_errors(tmp_path, capsys, argv, code, text):
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "manifest.json").write_text("{not json")
+    argv = [a.format(missing=tmp_path / "nope", corrupt=corrupt) for a in argv]
+    assert cli.main(["paper", "--out", str(tmp_path / "out"), *argv]) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxheading paper: ") and text in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_tiny_run_writes_the_figures_paper_json_and_the_table(tmp_path, capsys):
+    from flax import nnx
+
+    from jaxheading.cnn import Architecture, CnnParams, HeadingCNN
+    from jaxheading.export import export_bundle
+
+    bundle = tmp_path / "cnn"
+    model = HeadingCNN(Architecture(widths=(2, 4), dense=4, size=32), rngs=nnx.Rngs(0))
+    export_bundle(bundle, CnnParams(size=32), model=model,
+                  provenance={"created": "2026-01-01T00:00:00+00:00",
+                              "jaxheading_version": "0", "metrics": {"val_mape": 9.5},
+                              "settings": {"images": 100, "epochs": 2, "steps": 3,
+                                           "batch": 4, "data": {"width": 64, "height": 48,
+                                                                "label_size": 512}}})
+    out = tmp_path / "paper"
+    assert cli.main(["paper", "--out", str(out), "--methods", "b,c", "--weights", str(bundle),
+                     "--duration", "0.5", "--camera", "32x24", "--drones", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "32x24" in text and "640x480" in text  # says it flew smaller than the paper
+    for name in ("yaw_rates.png", "fig09_contour.png", "fig11_cnn.png", "report.md"):
+        assert (out / name).stat().st_size > 1000, name
+    record = json.loads((out / "paper.json").read_text())
+    assert {"settings", "statements", "cnn", "figures", "flights"} <= set(record)
+    assert {"fig10", "fig12", "cnn_mjolkudd_rates", "fig09", "fig11"} <= set(record["figures"])
+    assert set(record["flights"]) == {"contour", "cnn", "cnn@mjolkudd"}
+    assert [r["id"] for r in record["statements"]] == ["a1", "a2", "a3", "b1", "b2", "c1",
+                                                      "c2", "d1"]
+    assert len(record["figures"]["fig12"]["yaw_rate"][0]) == 10  # 0.5 s at 20 Hz
+    assert len(record["figures"]["fig11"]["frames"]) == 4
+    assert record["cnn"]["mape_validation"] == 9.5 and record["cnn"]["images"] == 100
+    for key, flight in record["flights"].items():  # the statistic is the rollout's metric
+        assert flight["stats"]["sign_flips_per_s"] == pytest.approx(
+            flight["metrics"]["sign_flips_per_s"], abs=1e-5), key
+        assert flight["stats"]["ticks"] == 10 and "toward_open" in flight["stats"]
+    assert "c1" in text and "not measured" in text

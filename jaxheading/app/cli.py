@@ -14,6 +14,8 @@
                       [--weights W.npz | --bundle B] --out DIR
     jaxheading replay BAG --bundle B [--scan-topic /scan] [--image-topic TOPIC]
                       [--clockwise] --out DIR
+    jaxheading paper [--out DIR] [--full] [--methods M,M] [--weights CNN] [--drones N]
+                     [--duration S] [--camera WxH]
 
 The estimator flags (--theta-geom, --beta, --median-window, --contour-mode, ...) are
 generated from the settings schema (`jaxheading.app.flags`). The top floor: it may import
@@ -26,14 +28,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxheading.app import bundles, estimate, experiments, flight
+from jaxheading.app import bundles, estimate, experiments, flight, paper
 from jaxheading.app.common import parse_tunnel
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxheading", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for group in (estimate, flight, experiments, bundles):
+    for group in (estimate, flight, experiments, bundles, paper):
         group.add_parsers(sub)
     return parser
 

@@ -7,7 +7,7 @@ import math
 
 from jaxheading.runtime import schema
 
-__all__ = ["positive", "count", "add_tunnel", "parse_tunnel", "add_weights",
+__all__ = ["positive", "count", "frame_size", "add_tunnel", "parse_tunnel", "add_weights",
            "check_weights_flag"]
 
 
@@ -29,6 +29,17 @@ def count(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
     return value
+
+
+def frame_size(text: str) -> tuple[int, int]:
+    """WxH, such as 640x480, at least 16x16."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH such as 640x480, got {text!r}") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"frames must be at least 16x16, got {text}")
+    return w, h
 
 
 def add_weights(parser) -> None:

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-from jaxheading.app.common import add_weights, count, positive
+from jaxheading.app.common import add_weights, count, frame_size, positive
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import schema
 
@@ -102,16 +101,6 @@ def _add_distributed_args(parser):
     group.add_argument("--distributed", action="store_true",
                        help="jax.distributed.initialize() from the environment (Slurm, "
                             "Open MPI, JAX_COORDINATOR_ADDRESS)")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH such as 640x480, got {text!r}") from None
-    if w < 16 or h < 16:
-        raise argparse.ArgumentTypeError(f"frames must be at least 16x16, got {text}")
-    return w, h
 
 
 def _train_cnn_settings(args):
@@ -233,7 +222,7 @@ def add_parsers(sub) -> None:
     tc.add_argument("--test-tunnels", type=count, dest="test_tunnels",
                     help="held-out tunnels (random:900 on)")
     tc.add_argument("--eval-images", type=count, dest="eval_images")
-    tc.add_argument("--render", type=_size, metavar="WxH", help="frame size before resizing")
+    tc.add_argument("--render", type=frame_size, metavar="WxH", help="frame size before resizing")
     tc.add_argument("--widths", help="conv filters per block, e.g. 32,64 (the default)")
     tc.add_argument("--dense", type=count, help="dense units (default 128)")
     tc.add_argument("--lr", type=positive)
