@@ -212,13 +212,14 @@ CAUSES = {
     "c1": "this CNN reproduces method a's centroid closely on clean sim frames (its "
           "validation MAPE is in the CNN table; the paper's was 12.9% on real frames), so "
           "its command is smooth, while method b as published jumps whenever its dark "
-          "region joins the unlit ceiling and the box centre moves. The paper's noisier "
-          "network would flip a near-zero command's sign more often.",
-    "c2": "in the sim the flip rate follows how near zero the command sits, not the width: "
-          "mine790's bends are six times gentler than mjolkudd's (curvature A (2 pi / "
-          "lambda)^2 = 0.011 against 0.066 1/m), so there the command hovers at 0 and "
-          "small wobbles flip its sign, while mjolkudd's S holds it on one side for "
-          "seconds. The paper's width/field-of-view mechanism does not show in the sim.",
+          "region joins the unlit ceiling and the box centre moves. A network with the "
+          "paper's error on real frames adds noise that flips a near-zero command's sign.",
+    "c2": "in the sim the raw flip rate follows how near zero the command sits rather than "
+          "the width: mine790's bends are six times gentler than mjolkudd's (curvature "
+          "A (2 pi / lambda)^2 = 0.011 against 0.066 1/m), so there the CNN's command "
+          "mostly stays within 0.01 rad/s of zero and tiny wobbles flip its sign, while "
+          "mjolkudd's S holds it on one side for seconds. Compare the counts beyond the "
+          "+-0.01 deadband, which leave such wobbles out.",
 }
 
 

@@ -243,26 +243,24 @@ def _cnn_rows(cnn) -> list[tuple[str, str, str]]:
     ]
 
 
-def _table_text(rows) -> str:
-    head = ("id", "flight", "measure", "measured", "verdict")
-    body = [(r["id"], r["flight"], r["measure"], r["measured"],
-             r["verdict"] + (f" ({r['criterion']})" if r["verdict"] != "not measured" else ""))
-            for r in rows]
-    widths = [min(max(len(x[i]) for x in [head, *body]), cap)
-              for i, cap in enumerate((3, 12, 52, 22, 60))]
+def _table_text(rows, width: int = 100) -> str:
+    """The statements as blocks: the paper's words, then the measure, value and verdict."""
+    import textwrap
 
-    def line(cells):
-        parts, rest = [], list(cells)
-        for cell, w in zip(rest, widths, strict=True):
-            parts.append(cell if len(cell) <= w else cell[: w - 1] + "~")
-        return "  ".join(p.ljust(w) for p, w in zip(parts, widths, strict=True)).rstrip()
-
-    lines = [line(head), line(["-" * w for w in widths])]
-    for r, cells in zip(rows, body, strict=True):
-        lines.append(line(cells))
-        if r["verdict"] == "disagrees" and r["cause"]:
-            lines.append(" " * (widths[0] + 2) + "likely cause: " + r["cause"])
-    return "\n".join(lines)
+    wrap = lambda text, indent: textwrap.fill(text, width, initial_indent=indent,
+                                              subsequent_indent="    ")
+    blocks = []
+    for r in rows:
+        trial = PAPER.trial(r["flight"])
+        lines = [wrap(f"{r['id']}  {trial.letter}) {r['flight']} in {trial.site}, Fig. "
+                      f"{r['figure']}: \"{r['paper']}\"", ""),
+                 wrap(f"{r['measure']}: {r['measured']}", "    "),
+                 wrap(f"-> {r['verdict'].upper()}" + (f" (criterion: {r['criterion']})"
+                      if r["verdict"] != "not measured" else ""), "    ")]
+        if r["verdict"] == "disagrees":
+            lines.append(wrap(f"likely cause: {r['cause'] or 'not established'}", "    "))
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
 
 
 def _report_md(rows, cnn, notes, setup, flights) -> str:
@@ -272,9 +270,11 @@ def _report_md(rows, cnn, notes, setup, flights) -> str:
     out += ["## Statements", "",
             "| id | fig. | the paper says | measure | measured | criterion | verdict |",
             "| --- | --- | --- | --- | --- | --- | --- |"]
+    cell = lambda text: str(text).replace("|", "\\|")  # a bar would end the cell
     for r in rows:
-        out.append(f"| {r['id']} | {r['figure']} | \"{r['paper']}\" | {r['measure']} | "
-                   f"{r['measured']} | {r['criterion']} | **{r['verdict']}** |")
+        out.append(f"| {r['id']} | {r['figure']} | \"{cell(r['paper'])}\" | "
+                   f"{cell(r['measure'])} | {cell(r['measured'])} | {cell(r['criterion'])} | "
+                   f"**{r['verdict']}** |")
     disagree = [r for r in rows if r["verdict"] == "disagrees"]
     if disagree:
         out += ["", "## Where the simulator disagrees with the paper", ""]
@@ -287,13 +287,14 @@ def _report_md(rows, cnn, notes, setup, flights) -> str:
     out += ["", "## Flights", "",
             "Every statistic for every flight (drone means; `paper.json` has them per drone). "
             "`toward open` is d1's measure, also for the camera methods.", "",
-            "| flight | site | s | drones | success | within +-0.2 | median abs rate | "
-            "flips/s | flips/s beyond +-0.01 | wall Spearman | toward open |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "| flight | site | s | drones | crashed | progress m | within +-0.2 | "
+            "median abs rate | flips/s | flips/s beyond +-0.01 | wall Spearman | toward open |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for f in flights:
         m, st = f["metrics"], f["stats"]
         out.append(f"| {f['key']} | {f['site']} | {f['duration']:g} | {len(f['per_drone'])} | "
-                   f"{m['success_rate']:.0%} | {st['share_within_inner']:.3f} | "
+                   f"{m['crash_rate']:.0%} | {m['mean_progress']:.1f} | "
+                   f"{st['share_within_inner']:.3f} | "
                    f"{st['median_abs']:.4f} | {st['sign_flips_per_s']:.2f} | "
                    f"{st['sign_flips_deadband_per_s']:.2f} | {st['wall_spearman']:+.2f} | "
                    f"{st['toward_open']:.3f} |")
