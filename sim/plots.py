@@ -216,6 +216,14 @@ def save_yaw_rates(path, trace, tick_dt, method) -> Path:
     return _save(fig, path)
 
 
+def _outline(ax, mask, lw):
+    """The region's outer boundary (Moore tracing) in red, through the pixel centres."""
+    boundary = moore_boundary(mask)
+    if len(boundary):
+        closed = np.vstack([boundary, boundary[:1]]) + 0.5
+        ax.plot(closed[:, 0], closed[:, 1], "-", color="red", lw=lw)
+
+
 def save_camera_strip(path, world, config, params, trace, drone=0, n_frames=6, seed=0) -> Path:
     """`n_frames` onboard frames evenly spaced over drone `drone`'s alive ticks, with the
     estimator's result in red and each frame's time and commanded yaw rate."""
@@ -245,10 +253,7 @@ def save_camera_strip(path, world, config, params, trace, drone=0, n_frames=6, s
             ax.plot([x, x], [0, h], "-" if inside else "--", color="red", lw=2.0)
         else:
             if "mask" in est:
-                boundary = moore_boundary(est["mask"])
-                if len(boundary):
-                    closed = np.vstack([boundary, boundary[:1]]) + 0.5  # pixel centres
-                    ax.plot(closed[:, 0], closed[:, 1], "-", color="red", lw=1.2)
+                _outline(ax, est["mask"], lw=1.2)
             ax.plot([float(est["sx"])], [float(est["sy"])], "o", ms=10, mfc="none", mec="red",
                     mew=2.2)
         ax.set_xlim(0, w)
@@ -362,10 +367,7 @@ def save_paper_frames(path, world, config, params, trace, title: str, drone: int
             label = f"CNN {sx:.0f} px, centroid {ref_sx:.0f} px"
         else:
             if "mask" in est:
-                boundary = moore_boundary(est["mask"])
-                if len(boundary):
-                    closed = np.vstack([boundary, boundary[:1]]) + 0.5  # pixel centres
-                    ax.plot(closed[:, 0], closed[:, 1], "-", color="red", lw=1.0)
+                _outline(ax, est["mask"], lw=1.0)
             _circle(ax, sx, sy, "red")
             record["sy"] = round(sy, 2)
             label = f"sx {sx:.0f} px"
