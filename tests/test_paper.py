@@ -170,4 +170,4 @@ def test_a_tiny_run_writes_the_figures_paper_json_and_the_table(tmp_path, capsys
         assert flight["stats"]["sign_flips_per_s"] == pytest.approx(
             flight["metrics"]["sign_flips_per_s"], abs=1e-5), key
         assert flight["stats"]["ticks"] == 10 and "toward_open" in flight["stats"]
-    assert "c1" in text and "not measured" in text
+    assert "a1  a) depth in mjolkudd" in text and "-> NOT MEASURED" in text  # a, d not flown
