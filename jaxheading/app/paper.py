@@ -32,7 +32,8 @@ from jaxheading.runtime.schema import PAPER
 
 FULL_DRONES = 8
 TRAIN_HINT = ("train one with `jaxheading train-cnn --out reports/cnn` (CPU-sized, ~10 min on "
-              "2 cores) and pass `--weights reports/cnn/bundle`")
+              "2 free cores) and pass `--weights reports/cnn/bundle`")
+
 
 class _Usage(ValueError):
     """A bad argument: exit code 2."""
