@@ -13,7 +13,7 @@ from jaxheading.runtime import schema
 
 __all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
            "duration", "output_dir", "output_file", "check_output", "add_tunnel",
-           "parse_tunnel", "add_weights", "check_weights_flag"]
+           "parse_tunnel", "add_weights", "check_weights_flag", "frame_size", "RENDER_MAX"]
 
 USAGE, DATA = 2, 1  # exit codes: the command line (or a settings file) is wrong; a data file is
 
@@ -128,6 +128,21 @@ def _output_type(folder: bool):
 
 
 output_dir, output_file = _output_type(True), _output_type(False)
+
+
+RENDER_MAX = 1280  # px a side: twice the paper's 640x480; the CNN sees 128x128 after resizing
+
+
+def frame_size(text: str) -> tuple[int, int]:
+    """WxH, such as 640x480, 16 to RENDER_MAX px a side."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH such as 640x480, got {text!r}") from None
+    if not (16 <= w <= RENDER_MAX and 16 <= h <= RENDER_MAX):
+        raise argparse.ArgumentTypeError(f"frames must be 16 to {RENDER_MAX} px a side, got "
+                                         f"{text}")
+    return w, h
 
 
 def add_weights(parser) -> None:

@@ -14,6 +14,7 @@ from jaxheading.app.common import (
     at_most,
     check_output,
     count,
+    frame_size,
     output_dir,
     positive,
     seed,
@@ -124,20 +125,6 @@ def _add_distributed_args(parser):
     group.add_argument("--distributed", action="store_true",
                        help="jax.distributed.initialize() from the environment (Slurm, "
                             "Open MPI, JAX_COORDINATOR_ADDRESS)")
-
-
-RENDER_MAX = 1280  # px a side: twice the paper's 640x480; the CNN sees 128x128 after resizing
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH such as 640x480, got {text!r}") from None
-    if not (16 <= w <= RENDER_MAX and 16 <= h <= RENDER_MAX):
-        raise argparse.ArgumentTypeError(f"frames must be 16 to {RENDER_MAX} px a side, got "
-                                         f"{text}")
-    return w, h
 
 
 def _widths(text: str) -> tuple[int, ...]:
@@ -275,7 +262,7 @@ def add_parsers(sub) -> None:
                     help="held-out tunnels (random:900 on)")
     tc.add_argument("--eval-images", type=at_most(CNN_LIMITS["eval_images"]),
                     dest="eval_images")
-    tc.add_argument("--render", type=_size, metavar="WxH", help="frame size before resizing")
+    tc.add_argument("--render", type=frame_size, metavar="WxH", help="frame size before resizing")
     tc.add_argument("--widths", type=_widths,
                     help="conv filters per block, e.g. 32,64 (the default)")
     tc.add_argument("--dense", type=count, help="dense units (default 128)")
