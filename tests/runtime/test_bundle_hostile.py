@@ -414,10 +414,10 @@ PROBES = {
     "set name with a newline": (_edit(lambda m: m["weights"].update({"w\n": m["weights"]["w"]})),
                                 "weight set name 'w\\n' must be letters"),
     "sector an object": (_edit(lambda m: m["estimator"].update(centre_sector={"a": 0, "b": 1})),
-                         "manifest.json: estimator.centre_sector has the wrong type or size, "
+                         "manifest.json: estimator.centre_sector must be [lo, hi] in radians, "
                          "got {'a': 0, 'b': 1}"),
     "setting 10**400": (_edit(lambda m: m["estimator"].update(theta_geom=10**400)),
-                        "manifest.json: estimator.theta_geom has the wrong type or size"),
+                        "manifest.json: estimator.theta_geom must be a finite number"),
 }
 
 
