@@ -21,12 +21,11 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from jaxheading.app.common import add_weights, count, frame_size, positive
+from jaxheading.app.common import DATA, USAGE, CliError, add_weights, count, frame_size, positive
 from jaxheading.runtime import schema
 from jaxheading.runtime.schema import PAPER
 
@@ -326,11 +325,9 @@ def cmd_paper(args) -> int:
     try:
         methods, model, notes = _plan(args)
     except _Usage as err:
-        print(f"jaxheading paper: {err}", file=sys.stderr)
-        return 2
+        raise CliError("paper", err, USAGE) from None
     except ValueError as err:
-        print(f"jaxheading paper: {err}", file=sys.stderr)
-        return 1
+        raise CliError("paper", err, DATA) from None
     from tqdm import tqdm
 
     from jaxheading.sim import paper_stats

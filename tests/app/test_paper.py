@@ -132,7 +132,7 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys, argv, code, text):
     argv = [a.format(missing=tmp_path / "nope", corrupt=corrupt) for a in argv]
     assert cli.main(["paper", "--out", str(tmp_path / "out"), *argv]) == code
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("jaxheading paper: ") and text in err[0]
+    assert len(err) == 1 and err[0].startswith("jaxheading: paper: ") and text in err[0]
     assert not (tmp_path / "out").exists()
 
 
