@@ -122,7 +122,7 @@ def test_the_plan_skips_c_without_a_bundle_and_says_how_to_get_one():
     (["--methods", "depth,sonar"], 2, "unknown method 'sonar'"),
     (["--methods", "cnn"], 2, "jaxheading train-cnn"),
     (["--methods", "lidar", "--weights", "x"], 2, "not in --methods"),
-    (["--methods", "cnn", "--weights", "{missing}"], 1, "cannot read CNN weights"),
+    (["--methods", "cnn", "--weights", "{missing}"], 1, "nope: no such file"),
     (["--methods", "c", "--weights", "{corrupt}"], 1, "manifest.json"),
 ])
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys, argv, code, text):
