@@ -16,6 +16,7 @@ tests/runtime_only_check.py` puts tests/, not the root, on the path).
 
 from __future__ import annotations
 
+import importlib.machinery
 import importlib.util
 import math
 import sys
@@ -62,7 +63,11 @@ def main(argv: list[str]) -> int:
             if not ok:
                 failures.append(method)
     # sim/ and train/ install under the jaxheading namespace: no generic top-level names
-    generic = [m for m in ("sim", "train") if importlib.util.find_spec(m) is not None]
+    # (this script's own folder holds the test folders tests/sim and tests/train: not searched)
+    here = Path(__file__).resolve().parent
+    paths = [p for p in sys.path if Path(p or ".").resolve() != here]
+    generic = [m for m in ("sim", "train")
+               if importlib.machinery.PathFinder.find_spec(m, paths) is not None]
     if generic:
         print(f"runtime check: top-level modules {generic} are importable; they must "
               f"install as jaxheading.{generic[0]}")
