@@ -1,0 +1,322 @@
+"""Tunnel families: distributions over the tunnel generator's and the sensors' parameters.
+
+A `Family` gives every parameter it varies a closed range [lo, hi] (a single number pins
+it); `draw(family, seed)` picks one tunnel and one set of sensor nuisances from it,
+deterministically. Gains tuned on the family's train seeds are judged on its held-out
+seeds: tunnels never modelled (DESIGN.md, habit 14).
+
+Range keys, SI units:
+  - tunnel (`TunnelSpec` fields): width, height, length, segment_length, s_amplitude,
+    s_wavelength (m); inclination (rad); clutter (count, drawn as an integer);
+    albedo_variation (0..1). A key the family leaves out takes `TunnelSpec`'s default.
+  - `curvature` (1/m), INSTEAD of s_amplitude: the peak curvature s_amplitude * k^2 of the
+    centreline y = s_amplitude * sin(k x), k = 2 pi / s_wavelength; s_amplitude is derived
+    once s_wavelength is drawn.
+  - sensors (`SENSOR_FIELDS`): dust (1/m), led_power (W per bar), exposure (gain),
+    read_noise, shot_noise (fraction of full scale) of `CameraParams`; lidar_noise
+    (fraction of range) and lidar_dropout (probability) are `LidarSensor.noise`, `.dropout`.
+
+Bends: `TunnelSpec` refuses curvature * (width / 2 + 0.2 m) >= 0.8 (the outer wall boxes
+would open). A draw clips its curvature (and so its s_amplitude) to at most
+`BEND_MARGIN` = 0.9 of that bound for the width it drew, so every draw builds; a family
+whose lowest curvature or amplitude cannot fit its widest tunnel is refused instead, so
+the clip never takes a draw below its range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from jaxheading.sim.tunnel import LIMITS, TunnelSpec
+
+__all__ = ["Family", "Draw", "draw", "seeds", "FAMILIES", "fixed_family", "load_family",
+           "family_to_dict", "curvature_of", "TUNNEL_KEYS", "SENSOR_FIELDS", "BEND_MARGIN"]
+
+TUNNEL_KEYS = ("width", "height", "s_amplitude", "s_wavelength", "inclination", "clutter",
+               "albedo_variation", "segment_length", "length")
+# sensor key -> (sensor, field): "camera" is `sim.camera.CameraParams`, "lidar" `LidarSensor`
+SENSOR_FIELDS = {
+    "dust": ("camera", "dust"), "led_power": ("camera", "led_power"),
+    "exposure": ("camera", "exposure"), "read_noise": ("camera", "read_noise"),
+    "shot_noise": ("camera", "shot_noise"), "lidar_noise": ("lidar", "noise"),
+    "lidar_dropout": ("lidar", "dropout"),
+}
+# what each sensor range must lie in: (test, words)
+_SENSOR_RULES = {
+    "dust": (lambda v: v >= 0, ">= 0 1/m"), "led_power": (lambda v: v > 0, "> 0 W"),
+    "exposure": (lambda v: v > 0, "> 0"), "read_noise": (lambda v: v >= 0, ">= 0"),
+    "shot_noise": (lambda v: v >= 0, ">= 0"), "lidar_noise": (lambda v: v >= 0, ">= 0"),
+    "lidar_dropout": (lambda v: 0 <= v < 1, "in [0, 1)"),
+}
+_KNOWN = sorted((*TUNNEL_KEYS, "curvature", *SENSOR_FIELDS))
+_BEND = 0.8  # TunnelSpec's bound on curvature * (width / 2 + wall thickness)
+_WALL = 0.2  # m, the wall thickness in that bound
+BEND_MARGIN = 0.9  # draws keep curvature * (width / 2 + 0.2) <= 0.9 * 0.8
+_TRAIN, _HELDOUT = (0, 1_000_000), (1_000_000, 2_000_000)
+# A base tunnel against which one key's endpoints are checked: straight (amplitude 0) or
+# all but straight (a 1000 km wavelength), so only the key's own limits can fail.
+_SAFE = dict(length=30.0, width=3.5, height=3.0, s_amplitude=0.0, s_wavelength=1e6,
+             segment_length=1.0)
+
+
+def curvature_of(spec: TunnelSpec) -> float:
+    """Peak curvature (1/m) of the centreline: s_amplitude * (2 pi / s_wavelength)^2."""
+    return spec.s_amplitude * (2 * math.pi / spec.s_wavelength) ** 2
+
+
+def _max_curvature(width: float) -> float:
+    """Largest curvature (1/m) a draw of this width (m) keeps, BEND_MARGIN of the bound."""
+    return BEND_MARGIN * _BEND / (width / 2 + _WALL)
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """A named distribution of tunnels and sensor nuisances (see the module docstring).
+
+    ranges: key -> (lo, hi), closed, SI units; a single number v means (v, v).
+    train_seeds, heldout_seeds: half-open [a, b) seed ranges, disjoint.
+    Invalid families raise a one-line ValueError starting `bad tunnel family`.
+    """
+
+    name: str
+    ranges: dict[str, tuple[float, float]]
+    train_seeds: tuple[int, int] = _TRAIN
+    heldout_seeds: tuple[int, int] = _HELDOUT
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"bad tunnel family: name must be a non-empty string, "
+                             f"got {self.name!r}")
+        if not isinstance(self.ranges, dict):
+            raise _bad(self.name, f"ranges must be an object of key -> [min, max], "
+                                  f"got {type(self.ranges).__name__}")
+        ranges, problems = {}, []
+        for key in sorted(self.ranges, key=str):
+            lo_hi = _range(key, self.ranges[key], problems)
+            if lo_hi is not None:
+                ranges[key] = lo_hi
+        object.__setattr__(self, "ranges", ranges)
+        if not problems:
+            problems += _joint_problems(ranges)
+        for split in ("train_seeds", "heldout_seeds"):
+            pair = _seed_range(split, getattr(self, split), problems)
+            object.__setattr__(self, split, pair)
+        (a, b), (c, d) = self.train_seeds, self.heldout_seeds
+        if a < b and c < d and max(a, c) < min(b, d):
+            problems.append(f"train_seeds [{a}, {b}) and heldout_seeds [{c}, {d}) overlap")
+        if problems:
+            raise _bad(self.name, "; ".join(problems))
+
+
+@dataclasses.dataclass(frozen=True)
+class Draw:
+    """One member of a family: the tunnel (its seed = the draw's) and the sensor values."""
+
+    spec: TunnelSpec
+    sensors: dict[str, float]
+
+
+def _bad(name: str, problem: str) -> ValueError:
+    return ValueError(f"bad tunnel family {name!r}: {problem}".replace("\n", " "))
+
+
+def _number(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _range(key, value, problems):
+    """(lo, hi) as floats, or None after appending the problem (which names the key)."""
+    if key not in _KNOWN:
+        problems.append(f"unknown key {key!r}; known: {_KNOWN}")
+        return None
+    pair = (value, value) if _number(value) else value
+    if not (isinstance(pair, (list, tuple)) and len(pair) == 2 and all(map(_number, pair))):
+        problems.append(f"{key} must be a number or [min, max] of numbers, got {value!r}")
+        return None
+    try:
+        lo, hi = float(pair[0]), float(pair[1])
+    except OverflowError:  # an integer past float's range
+        lo = hi = math.inf
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        problems.append(f"{key} must be finite, got {value!r}")
+    elif lo > hi:
+        problems.append(f"{key} min {lo:g} > max {hi:g}")
+    elif key == "clutter" and not (lo.is_integer() and hi.is_integer()):
+        problems.append(f"clutter is a count: its range must be whole numbers, got {value!r}")
+    elif key in _SENSOR_RULES and not all(_SENSOR_RULES[key][0](v) for v in (lo, hi)):
+        problems.append(f"{key} range [{lo:g}, {hi:g}] must lie {_SENSOR_RULES[key][1]}")
+    elif key == "curvature" and lo < 0:
+        problems.append(f"curvature range [{lo:g}, {hi:g}] must lie >= 0 1/m")
+    elif key in TUNNEL_KEYS and (why := _outside_limits(key, lo, hi)):
+        problems.append(f"{key} range [{lo:g}, {hi:g}] is outside the generator's limits: "
+                        f"{why}")
+    else:
+        return lo, hi
+    return None
+
+
+def _outside_limits(key, lo, hi) -> str | None:
+    """TunnelSpec's own complaint about either endpoint of a tunnel key, or None."""
+    for v in (lo, hi):
+        try:
+            TunnelSpec(**{**_SAFE, key: int(v) if key == "clutter" else v})
+        except ValueError as err:
+            return str(err).removeprefix("bad tunnel: ")
+    return None
+
+
+def _joint_problems(ranges) -> list[str]:
+    """Limits that tie keys together: segment count, and bends at the widest tunnel."""
+    default = TunnelSpec()
+    get = lambda k: ranges.get(k, (getattr(default, k),) * 2)
+    problems = []
+    if "curvature" in ranges and "s_amplitude" in ranges:
+        problems.append("curvature replaces s_amplitude: give one of them, not both")
+        return problems
+    (_, length), (segment, _) = get("length"), get("segment_length")
+    if length / segment > LIMITS["segments"]:
+        problems.append(f"length up to {length:g} m in segment_length {segment:g} m segments "
+                        f"is more than {LIMITS['segments']} wall segments")
+    cap = _max_curvature(get("width")[1])
+    if "curvature" in ranges:
+        lowest, what = ranges["curvature"][0], f"curvature {ranges['curvature'][0]:g} 1/m"
+    else:  # an amplitude drawn low with a wavelength drawn short bends the most
+        lowest = get("s_amplitude")[0] * (2 * math.pi / get("s_wavelength")[0]) ** 2
+        what = f"s_amplitude {get('s_amplitude')[0]:g} m at s_wavelength " \
+               f"{get('s_wavelength')[0]:g} m"
+    if lowest > cap:
+        problems.append(f"{what} bends too sharply for width {get('width')[1]:g} m: peak "
+                        f"curvature must be <= {cap:.4g} 1/m ({BEND_MARGIN} of the bend limit)")
+    return problems
+
+
+def _whole(value) -> bool:
+    return (isinstance(value, numbers.Integral) and not isinstance(value, bool)) or (
+        isinstance(value, float) and value.is_integer())
+
+
+def _seed_range(split, value, problems):
+    if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(map(_whole, value))):
+        problems.append(f"{split} must be [first, end) of two integers, got {value!r}")
+        return (0, 0)
+    a, b = int(value[0]), int(value[1])
+    if not a < b:
+        problems.append(f"{split} [{a}, {b}) is empty")
+    elif a < 0 or b - 1 > LIMITS["seed"]:
+        problems.append(f"{split} [{a}, {b}) must lie in [0, {LIMITS['seed']}]")
+    return (a, b)
+
+
+def draw(family: Family, seed: int) -> Draw:
+    """The family's member number `seed` (an int in [0, 2**31 - 1]); same inputs, same Draw.
+
+    Every key is drawn uniformly in its range in sorted key order from
+    `np.random.default_rng([crc32(name), seed])`; clutter as an integer in [lo, hi].
+    Curvature is then clipped to `BEND_MARGIN` of the bend bound at the drawn width.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or \
+            not 0 <= seed <= LIMITS["seed"]:
+        raise ValueError(f"seed must be an integer in [0, {LIMITS['seed']}], got {seed!r}")
+    rng = np.random.default_rng([zlib.crc32(family.name.encode()), int(seed)])
+    values = {}
+    for key, (lo, hi) in sorted(family.ranges.items()):
+        values[key] = int(rng.integers(int(lo), int(hi) + 1)) if key == "clutter" \
+            else float(rng.uniform(lo, hi))
+    tunnel = {k: values[k] for k in TUNNEL_KEYS if k in values}
+    width = tunnel.get("width", TunnelSpec.width)
+    k2 = (2 * math.pi / tunnel.get("s_wavelength", TunnelSpec.s_wavelength)) ** 2
+    curvature = values.get("curvature", tunnel.get("s_amplitude", TunnelSpec.s_amplitude) * k2)
+    if curvature > _max_curvature(width) or "curvature" in values:
+        tunnel["s_amplitude"] = min(curvature, _max_curvature(width)) / k2
+    spec = TunnelSpec(**tunnel, seed=int(seed))
+    return Draw(spec, {k: values[k] for k in sorted(SENSOR_FIELDS) if k in values})
+
+
+def seeds(family: Family, split: str, n: int) -> list[int]:
+    """The first `n` seeds of the family's "train" or "heldout" range."""
+    if split not in ("train", "heldout"):
+        raise ValueError(f"split must be 'train' or 'heldout', got {split!r}")
+    a, b = getattr(family, f"{split}_seeds")
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+        raise ValueError(f"n must be an integer >= 0, got {n!r}")
+    if n > b - a:
+        raise ValueError(f"tunnel family {family.name!r}: {split} seeds [{a}, {b}) hold "
+                         f"{b - a}, fewer than the {n} asked for")
+    return list(range(a, a + n))
+
+
+def fixed_family(spec: TunnelSpec, name: str = "fixed") -> Family:
+    """A one-tunnel family: every tunnel key pinned to `spec` (its seed still varies)."""
+    return Family(name, {k: getattr(spec, k) for k in TUNNEL_KEYS})
+
+
+_MIXED_SENSORS = dict(dust=(0.02, 0.12), led_power=(6.0, 14.0), exposure=(0.35, 0.7),
+                      read_noise=(0.002, 0.008), lidar_noise=(0.005, 0.02),
+                      lidar_dropout=(0.0, 0.05))
+FAMILIES = {
+    # around PRESETS["mjolkudd"] (3.5 x 3 x 30 m, wavelength 30 m, amplitude 1.5 m)
+    "mjolkudd": Family("mjolkudd", dict(
+        width=(3.0, 4.0), height=(2.8, 3.2), length=30.0, s_amplitude=(1.0, 2.0),
+        s_wavelength=(25.0, 35.0), inclination=0.0, clutter=(0, 2),
+        albedo_variation=(0.15, 0.25), segment_length=2.0, dust=(0.03, 0.08),
+        led_power=(8.0, 12.0), exposure=(0.4, 0.6), read_noise=(0.003, 0.006),
+        shot_noise=(0.008, 0.015), lidar_noise=(0.008, 0.015), lidar_dropout=(0.01, 0.03))),
+    # around PRESETS["mine790"] (6 x 4 x 150 m, wavelength 150 m, amplitude 6 m), cut to
+    # 60-100 m for short flights; amplitude / wavelength kept near the preset's 0.04
+    "mine790": Family("mine790", dict(
+        width=(5.0, 7.0), height=(3.5, 4.5), length=(60.0, 100.0), s_amplitude=(4.0, 8.0),
+        s_wavelength=(100.0, 200.0), inclination=(-0.03, 0.03), clutter=(4, 12),
+        albedo_variation=(0.2, 0.4), segment_length=2.0, dust=(0.05, 0.15),
+        led_power=(8.0, 14.0), exposure=(0.4, 0.7), read_noise=(0.003, 0.008),
+        shot_noise=(0.008, 0.02), lidar_noise=(0.008, 0.02), lidar_dropout=(0.01, 0.05))),
+    # wide to tight bends; curvature clipped by the bend limit in the wider tunnels
+    "mixed": Family("mixed", dict(
+        width=(2.0, 6.0), height=(2.5, 4.5), length=30.0, s_wavelength=(12.0, 60.0),
+        curvature=(0.0, 0.35), inclination=(-0.05, 0.05), clutter=(0, 6),
+        albedo_variation=(0.1, 0.4), segment_length=1.0, **_MIXED_SENSORS)),
+}
+
+
+def family_to_dict(family: Family) -> dict:
+    """A JSON-ready dict that `load_family` reads back as an equal Family."""
+    return {"name": family.name, "ranges": {k: list(v) for k, v in family.ranges.items()},
+            "train_seeds": list(family.train_seeds),
+            "heldout_seeds": list(family.heldout_seeds)}
+
+
+def load_family(text: str) -> Family:
+    """A preset name of `FAMILIES`, or the path of a .json file written like
+    `family_to_dict` ("name" defaults to the file stem, the seeds to the presets')."""
+    if isinstance(text, str) and text in FAMILIES:
+        return FAMILIES[text]
+    if not isinstance(text, str) or Path(text).suffix.lower() != ".json":
+        raise ValueError(f"bad tunnel family {text!r}: use one of {sorted(FAMILIES)} or a "
+                         f".json file")
+    path = Path(text)
+    if not path.exists():
+        raise ValueError(f"bad tunnel family file {text}: it does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"bad tunnel family file {text}: cannot read it ({err})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"bad tunnel family file {text}: invalid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"bad tunnel family file {text}: expected a JSON object, got a "
+                         f"{type(data).__name__}")
+    known = ["heldout_seeds", "name", "ranges", "train_seeds"]
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(f"bad tunnel family file {text}: unknown keys {unknown}; known: "
+                         f"{known}")
+    if "ranges" not in data:
+        raise ValueError(f"bad tunnel family file {text}: it has no \"ranges\"")
+    return Family(data.get("name", path.stem), data["ranges"],
+                  data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT))
