@@ -1,4 +1,4 @@
-"""The RPLidar A2 on top of the MAV, cast with `mjx.ray` against the tunnel's geoms.
+"""The RPLidar A2 on top of the MAV, cast against the tunnel's geoms (`sim.rays`).
 
 Ranges come from `sim.rays.trace_rays`, so they are differentiable in the MAV's pose
 (the gradient path of the tuners) also in tunnels with pipes.
@@ -17,9 +17,11 @@ from mujoco import mjx
 
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
-from jaxheading.sim.rays import trace_rays
+from jaxheading.sim.rays import scene_of, trace_scene
 
-__all__ = ["LidarSensor", "beam_angles", "lidar_scan", "sensor_pose"]
+__all__ = ["LidarSensor", "beam_angles", "lidar_scan", "lidar_scan_scene", "sensor_pose"]
+
+_CUTOFF = 1.5  # casts stop at this multiple of range_max
 
 
 @pytree_dataclass
@@ -54,8 +56,9 @@ def sensor_pose(qpos, offset):
     return qpos[:3] + rot @ jnp.asarray(offset, jnp.float32), rot
 
 
-def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
-    """One scan: ranges (n_beams,) as the device reports them (0 = invalid), and the truth.
+def lidar_scan_scene(scene, sensor: LidarSensor, qpos, key):
+    """One scan of a `sim.rays.Scene` from the MAV pose `qpos`: ranges (n_beams,) as the
+    device reports them (0 = invalid), and the truth (inf: no echo within the cut-off).
 
     `key` drives the noise and the dropouts; pass `noise=0, dropout=0` for exact ranges.
     """
@@ -64,7 +67,9 @@ def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
     origin, rot = sensor_pose(qpos, LIDAR_OFFSET)
     angles = beam_angles(sensor.n_beams)
     body_dirs = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros_like(angles)], -1)
-    rng, _, hit = trace_rays(world, d, origin, body_dirs @ rot.T)
+    # a return past 1.5 x range_max reads in range only with a -33% range error (33 sigma
+    # at the default 1% noise): the cast stops there
+    rng, _, hit = trace_scene(scene, origin, body_dirs @ rot.T, _CUTOFF * sensor.range_max)
     truth = jnp.where(hit, rng, jnp.inf)
     k_noise, k_drop = jax.random.split(key)
     finite = jnp.where(hit, rng, 0.0)
@@ -73,3 +78,8 @@ def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
     invalid = (~hit | (noisy > sensor.range_max) | (noisy < sensor.range_min)
                | dropped)
     return jnp.where(invalid, 0.0, noisy), truth
+
+
+def lidar_scan(world, sensor: LidarSensor, d: mjx.Data, qpos, key):
+    """`lidar_scan_scene` on the world's tunnel (`d` unused: the tunnel is static)."""
+    return lidar_scan_scene(scene_of(world), sensor, qpos, key)

@@ -1,17 +1,40 @@
-"""Ray casting against the tunnel, and ranges with clean gradients.
+"""Ray casting against the tunnel, culled so its cost does not grow with the tunnel.
 
 A tunnel is static boxes and capsules. `Scene` holds them as a pytree of fixed-shape
 arrays (padded with dead entries), so one compiled renderer serves any tunnel with as
 many geoms or fewer, and a batch of different tunnels is one `vmap` (`stack_scenes`).
 
-`cast_scene` tests every ray against every geom in one elementwise (rays x geoms)
-expression followed by a min: slab tests for boxes, quadratics for capsules, each
-direction's local components written as three multiply-adds so XLA fuses the whole test
-into the reduction instead of materialising (rays, geoms, 3) tensors. It hits what
-`mjx.ray(geomgroup=tunnel, bodyexclude=MAV)` hits (tests compare with MuJoCo's C
-`mj_ray`), about 4x faster than `vmap(mjx.ray)` on CPU (benchmarks/raycast.py).
-Coplanar overlapping boxes at segment seams may report either box; the distance is the
-same.
+Culling. The centreline is cut into cells of `CELL` m. A cell's centre sits at mid-height;
+`radius` bounds the distance from a cell's centre to any point of its stretch of tunnel
+(walls included, plus `COVER_MARGIN` outside them), and is the same for every cell, so
+whichever cell centre is nearest to a point inside the tunnel is within `radius` of it.
+Each cell lists every geom whose bounding sphere comes within `radius + REACH` of its
+centre: all geometry within `REACH` of any point the cell covers. So a ray is cast in
+hops of `REACH` metres:
+
+  1. from the origin, against the list of the origin's cell (one list for all rays of the
+     sensor); a hit within `REACH` is the exact first hit;
+  2. the rays still open (no hit within what is cleared: rays down the tunnel) move a
+     march point `REACH` further along themselves, take the list of the cell nearest it
+     (searched in a window of cells around their last one) and test it; a hit within
+     the cleared distance plus `REACH` is exact. Open rays are compacted to a fixed
+     number of slots per round (`lax.while_loop` until none is open), so the few long
+     rays of a camera frame do not make every pixel pay for them;
+  3. a ray whose march point is past `exit` (a plane beyond all geometry, at the open
+     end) heading out reports no hit; so does one past `max_distance` (the lidar's
+     cut-off).
+
+Cost per ray is about one list (~4 wall boxes per metre of 2 (radius + REACH) + CELL,
+plus clutter) however long the tunnel is; only the nearest-cell search of each cast's
+origin is linear in the number of cells, and it is per sensor, not per ray.
+Exactness holds for origins within `COVER_MARGIN` of the tunnel (every sensor of a MAV
+that has not crashed: a crash is 0.3 m from a wall); from farther outside, a ray sees
+only the geometry its nearest cell lists. Tests compare with MuJoCo's C `mj_ray`.
+
+The hit tests are elementwise (rays x listed geoms) expressions followed by a min: slab
+tests for boxes, quadratics for capsules, each direction's local components written as
+three multiply-adds so XLA fuses the whole test into the reduction. Coplanar overlapping
+boxes at segment seams may report either box; the distance is the same.
 
 `trace_scene` casts on stop-gradient rays and gives the range its gradient by the
 implicit-function theorem on the hit surface's tangent plane: D = n . (p - o) / (n . v)
@@ -33,11 +56,15 @@ from jax import lax
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.sim.tunnel import WALL_GROUP
 
-__all__ = ["Scene", "scene_of", "stack_scenes", "cast_scene", "trace_scene", "scene_normals",
-           "cast_rays", "trace_rays"]
+__all__ = ["Scene", "scene_of", "stack_scenes", "scene_size", "cast_scene", "trace_scene",
+           "scene_normals", "cast_rays", "trace_rays", "CELL", "REACH", "COVER_MARGIN"]
 
 _EPS = 1e-12
 _BOX, _CAPSULE = int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+CELL = 2.0  # m of centreline per cell
+REACH = 12.0  # m cleared per hop: the lidar's range, so a scan is usually one hop
+COVER_MARGIN = 1.0  # m outside the walls still covered by the cells (exact casts from there)
+_FAR = 1e6  # m: the centre of a padding cell, never the nearest
 
 
 @pytree_dataclass
@@ -48,7 +75,11 @@ class Scene:
     Capsules: centre (C, 3), rotation (C, 3, 3) with the axis as local z, (radius, half
     length) (C, 2). Per geom: RGB albedo (geom rgba x material rgba), live flag and the
     MuJoCo geom id (-1 when dead). A hit is reported as a column: boxes first, then
-    capsules.
+    capsules. The last box (and capsule, if any) is always dead: lists pad with it.
+    Cells (module doc): centres (K, 3), box and capsule lists (K, Lb), (K, Lc) of
+    indices into the box and capsule arrays for REACH, and wide ones for 2 x REACH, the
+    common radius (m), the exit plane
+    (point, unit normal; no geometry beyond it) and a bound on hops (a safety stop).
     """
 
     box_pos: jax.Array
@@ -60,11 +91,54 @@ class Scene:
     albedo: jax.Array  # (B + C, 3)
     live: jax.Array  # (B + C,) bool
     geom: jax.Array  # (B + C,) int32
+    cell_centre: jax.Array  # (K, 3)
+    cell_boxes: jax.Array  # (K, Lb) int32
+    cell_caps: jax.Array  # (K, Lc) int32
+    wide_boxes: jax.Array  # (K, Wb) int32: the lists for 2 x REACH
+    wide_caps: jax.Array  # (K, Wc) int32
+    radius: jax.Array  # ()
+    exit_point: jax.Array  # (3,)
+    exit_normal: jax.Array  # (3,)
+    hops: jax.Array  # () int32
 
 
 def _pad(x, n, fill=0.0):
     x = np.asarray(x)
     return np.concatenate([x, np.full((n - x.shape[0],) + x.shape[1:], fill, x.dtype)])
+
+
+def _cells(meta, centres, radii):
+    """Cell centres, the common cover radius, per-cell geom lists (index arrays into
+    `centres`, whose bounding radii are `radii`), the exit plane and the hop bound."""
+    s, centre, tangent, normal = meta.s, meta.centre, meta.tangent, meta.normal
+    up = np.cross(tangent, normal)
+    n_cells = max(1, int(np.ceil(float(s[-1]) / CELL)))
+    mid = np.minimum((np.arange(n_cells) + 0.5) * CELL, s[-1])
+    pick = np.clip(np.searchsorted(s, mid), 0, len(s) - 1)
+    cell_centre = centre[pick] + 0.5 * meta.height * up[pick]
+    # the exit plane at the open end, pushed past the farthest geometry along the tangent
+    end_point, end_normal = centre[-1], tangent[-1] / np.linalg.norm(tangent[-1])
+    beyond = ((centres - end_point) @ end_normal + radii).max(initial=0.0)
+    exit_point = end_point + max(beyond, 0.0) * end_normal
+    # the cover: every point of each stretch, walls plus margin, out to the exit plane
+    extra = np.arange(0.0, max(beyond, 0.0) + 0.5, 0.1)
+    pts_s = np.concatenate([[-0.3], s, s[-1] + extra])
+    idx = np.clip(np.searchsorted(s, pts_s), 0, len(s) - 1)
+    along = (pts_s - s[idx])[:, None] * tangent[idx]  # past the ends: straight on
+    base = centre[idx] + along
+    wall = meta.spec.width / 2 + 0.2 + COVER_MARGIN
+    corners = [base + a * wall * normal[idx] + b * up[idx]
+               for a in (-1.0, 1.0) for b in (-0.2 - COVER_MARGIN,
+                                                meta.height + 0.2 + COVER_MARGIN)]
+    owner = np.clip((np.clip(pts_s, 0.0, None) // CELL).astype(int), 0, n_cells - 1)
+    radius = max(float(np.linalg.norm(c - cell_centre[owner], axis=-1).max()) for c in corners)
+    radius += 0.01
+    gap = np.linalg.norm(centres[None] - cell_centre[:, None], axis=-1) - radii[None]
+    lists = [[np.nonzero(row <= radius + reach)[0] for row in gap]
+             for reach in (REACH, 2 * REACH)]
+    diameter = float(np.linalg.norm(np.ptp(np.concatenate([centres, cell_centre]), 0)))
+    hops = int(np.ceil(diameter / REACH)) + 3
+    return cell_centre, radius, lists, exit_point, end_normal, hops
 
 
 @functools.lru_cache(maxsize=64)  # a World hashes by identity
@@ -86,55 +160,89 @@ def _scene_arrays(world):
     rot = data.geom_xmat[ids].reshape(-1, 3, 3).astype(np.float32)
     size = m.geom_size[ids].astype(np.float32)
     box, cap = types == _BOX, types == _CAPSULE
+    # bounding spheres: a box's half diagonal; a capsule's half length plus radius
+    bound = np.where(box, np.linalg.norm(size, axis=-1), size[:, 1] + size[:, 0])
+    order = np.concatenate([np.nonzero(box)[0], np.nonzero(cap)[0]])
+    cell_centre, radius, lists, exit_point, exit_normal, hops = _cells(
+        world.meta, pos[order].astype(np.float64), bound[order])
+    n_box = int(box.sum())
+    split = lambda level: ([c[c < n_box] for c in level], [c[c >= n_box] - n_box for c in level])
     return dict(box=(ids[box], pos[box], rot[box], size[box], albedo[box]),
-                cap=(ids[cap], pos[cap], rot[cap], size[cap][:, :2], albedo[cap]))
+                cap=(ids[cap], pos[cap], rot[cap], size[cap][:, :2], albedo[cap]),
+                cells=cell_centre, radius=radius, exit=(exit_point, exit_normal), hops=hops,
+                lists=[split(level) for level in lists])
 
 
-def scene_size(world) -> tuple[int, int]:
-    """(boxes, capsules) in the world's tunnel."""
-    arrays = _scene_arrays(world)
-    return len(arrays["box"][0]), len(arrays["cap"][0])
+def scene_size(world) -> tuple[int, ...]:
+    """(boxes, capsules, cells, then the longest box and capsule lists of each reach) of
+    the tunnel."""
+    a = _scene_arrays(world)
+    longest = [max(len(c) for c in kind) for level in a["lists"] for kind in level]
+    return (len(a["box"][0]), len(a["cap"][0]), len(a["cells"]), *longest)
 
 
-def scene_of(world, boxes: int | None = None, capsules: int | None = None) -> Scene:
-    """The world's tunnel as a Scene, padded to `boxes` and `capsules` entries."""
-    arrays = _scene_arrays(world)
-    n_box, n_cap = scene_size(world)
-    boxes, capsules = boxes or n_box, n_cap if capsules is None else capsules
-    if boxes < n_box or capsules < n_cap:
-        raise ValueError(f"tunnel has {n_box} boxes and {n_cap} capsules, more than the "
-                         f"{boxes} and {capsules} asked for")
+def scene_of(world, size: tuple | None = None) -> Scene:
+    """The world's tunnel as a Scene, padded to `size` (as `scene_size` gives; None: its own).
+
+    One dead box (and capsule, where there are capsules) is always added: lists pad with
+    it.
+    """
+    a = _scene_arrays(world)
+    own = scene_size(world)
+    size = own if size is None else tuple(size)
+    if any(want < have for want, have in zip(size, own)):
+        raise ValueError(f"tunnel of size {own} does not fit the {size} asked for")
+    n_box, n_cap, n_cells, *widths = size
+    boxes, capsules = n_box + 1, n_cap + (1 if n_cap else 0)
     eye = np.broadcast_to(np.eye(3, dtype=np.float32), (1, 3, 3))
-    b_ids, b_pos, b_rot, b_half, b_alb = arrays["box"]
-    c_ids, c_pos, c_rot, c_size, c_alb = arrays["cap"]
-    live = np.concatenate([_pad(np.ones(n_box, bool), boxes, False),
-                           _pad(np.ones(n_cap, bool), capsules, False)])
+    b_ids, b_pos, b_rot, b_half, b_alb = a["box"]
+    c_ids, c_pos, c_rot, c_size, c_alb = a["cap"]
+    nb, nc = len(b_ids), len(c_ids)
+    live = np.concatenate([_pad(np.ones(nb, bool), boxes, False),
+                           _pad(np.ones(nc, bool), capsules, False)])
+
+    def table(lists, width, dead):  # (cells, width) int32, padded with the dead entry
+        rows = [_pad(c, width, dead) for c in lists]
+        rows += [np.full(width, dead)] * (n_cells - len(rows))
+        return jnp.asarray(np.stack(rows).reshape(n_cells, width), jnp.int32)
+
+    (near_b, near_c), (wide_b, wide_c) = a["lists"]
+    exit_point, exit_normal = a["exit"]
     return Scene(
         box_pos=jnp.asarray(_pad(b_pos, boxes)),
-        box_rot=jnp.asarray(np.concatenate([b_rot, np.repeat(eye, boxes - n_box, 0)])),
+        box_rot=jnp.asarray(np.concatenate([b_rot, np.repeat(eye, boxes - nb, 0)])),
         box_half=jnp.asarray(_pad(b_half, boxes)),
         cap_pos=jnp.asarray(_pad(c_pos, capsules)),
-        cap_rot=jnp.asarray(np.concatenate([c_rot, np.repeat(eye, capsules - n_cap, 0)])),
+        cap_rot=jnp.asarray(np.concatenate([c_rot, np.repeat(eye, capsules - nc, 0)])),
         cap_size=jnp.asarray(_pad(c_size, capsules)),
         albedo=jnp.asarray(np.concatenate([_pad(b_alb, boxes), _pad(c_alb, capsules)])),
         live=jnp.asarray(live),
         geom=jnp.asarray(np.concatenate([_pad(b_ids, boxes, -1), _pad(c_ids, capsules, -1)]),
                          jnp.int32),
+        cell_centre=jnp.asarray(_pad(a["cells"], n_cells, _FAR), jnp.float32),
+        cell_boxes=table(near_b, widths[0], boxes - 1),
+        cell_caps=table(near_c, widths[1], capsules - 1),
+        wide_boxes=table(wide_b, widths[2], boxes - 1),
+        wide_caps=table(wide_c, widths[3], capsules - 1),
+        radius=jnp.float32(a["radius"]),
+        exit_point=jnp.asarray(exit_point, jnp.float32),
+        exit_normal=jnp.asarray(exit_normal, jnp.float32),
+        hops=jnp.int32(a["hops"]),
     )
 
 
 def stack_scenes(worlds) -> Scene:
     """Scenes of several worlds padded to a common size and stacked on a leading axis."""
-    sizes = np.array([scene_size(w) for w in worlds])
-    boxes, capsules = (int(v) for v in sizes.max(0))
-    scenes = [scene_of(w, boxes, capsules) for w in worlds]
+    size = tuple(int(v) for v in np.array([scene_size(w) for w in worlds]).max(0))
+    scenes = [scene_of(w, size) for w in worlds]
     return jax.tree.map(lambda *x: jnp.stack(x), *scenes)
 
 
 def _local_dir(dirs, axis):
-    """(N, K) components of ray directions (N, 3) along per-geom world axes (K, 3)."""
-    return (dirs[:, 0:1] * axis[None, :, 0] + dirs[:, 1:2] * axis[None, :, 1]
-            + dirs[:, 2:3] * axis[None, :, 2])
+    """Components of ray directions (N, 3) along per-geom world axes: axis (K, 3), shared
+    by all rays, gives (N, K); axis (N, K, 3), per ray, gives (N, K)."""
+    return (dirs[:, 0:1] * axis[..., 0] + dirs[:, 1:2] * axis[..., 1]
+            + dirs[:, 2:3] * axis[..., 2])
 
 
 def _safe(v):
@@ -142,20 +250,20 @@ def _safe(v):
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
-def _box_hits(s: Scene, origin, dirs):
-    """(N, B) distance to each box (inf: miss or dead); from inside a box, to its exit."""
-    local_o = jnp.einsum("kji,kj->ki", s.box_rot, origin - s.box_pos)  # (B, 3)
+def _box_hits(pos, rot, half, live, origin, dirs):
+    """(N, K) distance to each box (inf: miss or dead); from inside a box, to its exit.
+    Box arrays are (K, ...) shared by all rays or (N, K, ...) per ray."""
+    local_o = jnp.einsum("...ji,...j->...i", rot, origin - pos)
     near = far = None
     for a in range(3):
-        inv = 1.0 / _safe(_local_dir(dirs, s.box_rot[:, :, a]))
-        t1 = (-s.box_half[:, a] - local_o[:, a]) * inv
-        t2 = (s.box_half[:, a] - local_o[:, a]) * inv
+        inv = 1.0 / _safe(_local_dir(dirs, rot[..., :, a]))
+        t1 = (-half[..., a] - local_o[..., a]) * inv
+        t2 = (half[..., a] - local_o[..., a]) * inv
         lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
         near = lo if near is None else jnp.maximum(near, lo)
         far = hi if far is None else jnp.minimum(far, hi)
     t = jnp.where(near >= 0, near, far)
-    n_box = s.box_pos.shape[0]
-    return jnp.where((far >= jnp.maximum(near, 0.0)) & s.live[:n_box], t, jnp.inf)
+    return jnp.where((far >= jnp.maximum(near, 0.0)) & live, t, jnp.inf)
 
 
 def _closest_root(tc, miss2, radius, a=1.0):
@@ -171,28 +279,29 @@ def _closest_root(tc, miss2, radius, a=1.0):
     return jnp.where((h2 >= 0) & (t >= 0), t, jnp.inf)
 
 
-def _capsule_hits(s: Scene, origin, dirs):
+def _capsule_hits(pos, rot, size, live, origin, dirs):
     """(N, C) distance to each capsule (cylinder side or end spheres; inf: miss or dead),
-    solved in each capsule's local frame (axis z) like MuJoCo."""
-    o = jnp.einsum("kji,kj->ki", s.cap_rot, origin - s.cap_pos)  # (C, 3)
-    radius, half = s.cap_size[:, 0], s.cap_size[:, 1]
-    vx, vy, vz = (_local_dir(dirs, s.cap_rot[:, :, a]) for a in range(3))  # (N, C) each
+    solved in each capsule's local frame (axis z) like MuJoCo. Arrays as `_box_hits`."""
+    o = jnp.einsum("...ji,...j->...i", rot, origin - pos)
+    ox, oy, oz = o[..., 0], o[..., 1], o[..., 2]
+    radius, half = size[..., 0], size[..., 1]
+    vx, vy, vz = (_local_dir(dirs, rot[..., :, a]) for a in range(3))
     # side: the ray's xy projection against the circle of radius r, |z| <= half at the hit
     a_xy = jnp.maximum(vx * vx + vy * vy, 1e-12)
-    tc = -(o[:, 0] * vx + o[:, 1] * vy) / a_xy
-    mx, my = o[:, 0] + tc * vx, o[:, 1] + tc * vy
+    tc = -(ox * vx + oy * vy) / a_xy
+    mx, my = ox + tc * vx, oy + tc * vy
     t_side = _closest_root(tc, mx * mx + my * my, radius, a_xy)
-    hits = jnp.where(jnp.abs(o[:, 2] + t_side * vz) <= half, t_side, jnp.inf)
+    hits = jnp.where(jnp.abs(oz + t_side * vz) <= half, t_side, jnp.inf)
     for end in (-1.0, 1.0):  # the end spheres, centred at z = end * half
-        ez = o[:, 2] - end * half
-        tc = -(o[:, 0] * vx + o[:, 1] * vy + ez * vz)
-        mx, my, mz = o[:, 0] + tc * vx, o[:, 1] + tc * vy, ez + tc * vz
+        ez = oz - end * half
+        tc = -(ox * vx + oy * vy + ez * vz)
+        mx, my, mz = ox + tc * vx, oy + tc * vy, ez + tc * vz
         hits = jnp.minimum(hits, _closest_root(tc, mx * mx + my * my + mz * mz, radius))
-    return jnp.where(s.live[s.box_pos.shape[0]:], hits, jnp.inf)
+    return jnp.where(live, hits, jnp.inf)
 
 
-def _nearest(t, offset: int):
-    """Row-wise (min distance, column + offset of the min) of t (N, K).
+def _nearest(t):
+    """Row-wise (min distance, column of the min) of t (N, K).
 
     The column comes from a min over int32 keys that hold the float's bits (monotonic
     for t >= 0) with the low bits replaced by the column: one cheap integer reduction
@@ -203,18 +312,130 @@ def _nearest(t, offset: int):
     low = (1 << bits) - 1
     cols = jnp.arange(t.shape[1], dtype=jnp.int32)
     key = (lax.bitcast_convert_type(t, jnp.int32) & ~low) | cols
-    return jnp.min(t, -1), (jnp.min(key, -1) & low) + offset
+    return jnp.min(t, -1), jnp.min(key, -1) & low
 
 
-def cast_scene(s: Scene, origin, directions):
+def _listed_hits(s: Scene, boxes, caps, origin, dirs):
+    """(distance, scene column) of the first hit among listed geoms: index arrays (L,)
+    shared by all rays, or (N, L) per ray."""
+    n_box = s.box_pos.shape[0]
+    pick = (lambda a, i: a[i])
+    t = _box_hits(pick(s.box_pos, boxes), pick(s.box_rot, boxes), pick(s.box_half, boxes),
+                  pick(s.live, boxes), origin, dirs)
+    best, c = _nearest(t)
+    col = boxes[c] if boxes.ndim == 1 else jnp.take_along_axis(boxes, c[:, None], 1)[:, 0]
+    if caps.shape[-1]:
+        t = _capsule_hits(pick(s.cap_pos, caps), pick(s.cap_rot, caps), pick(s.cap_size, caps),
+                          pick(s.live, caps + n_box), origin, dirs)
+        tc, c = _nearest(t)
+        cc = caps[c] if caps.ndim == 1 else jnp.take_along_axis(caps, c[:, None], 1)[:, 0]
+        col = jnp.where(tc < best, cc + n_box, col)
+        best = jnp.minimum(tc, best)
+    return best, col
+
+
+def _small(s: Scene) -> bool:
+    """Static: the whole scene is at most 1.25 x a near list (a short tunnel)."""
+    every = s.box_pos.shape[0] + s.cap_pos.shape[0]
+    return every <= 1.25 * (s.cell_boxes.shape[-1] + s.cell_caps.shape[-1])
+
+
+def _ball_span(origin, dirs, centre, radius):
+    """(enter, leave) distances (N,) of unit rays through a ball; (inf, -inf) if they miss."""
+    oc = origin - centre
+    b = dirs @ oc
+    disc = b * b - (oc @ oc - radius * radius)
+    root = jnp.sqrt(jnp.maximum(disc, 0.0))
+    return jnp.where(disc >= 0, -b - root, jnp.inf), jnp.where(disc >= 0, -b + root, -jnp.inf)
+
+
+def _exit_distance(s: Scene, origin, dirs):
+    """Distance (N,) at which each ray is past the exit plane for good (inf: never)."""
+    along = dirs @ s.exit_normal
+    t = (s.exit_point - origin) @ s.exit_normal / jnp.where(along > 0, along, 1.0)
+    return jnp.where(along > 0, jnp.maximum(t, 0.0), jnp.inf)
+
+
+def cast_scene(s: Scene, origin, directions, max_distance=float("inf")):
     """Distances (N,) (m, inf: no hit) and scene columns (N,) (-1: no hit) of unit rays
-    `directions` (N, 3) from `origin` (3,). Unbatched; vmap over scenes and origins."""
-    n_box, n_cap = s.box_pos.shape[0], s.cap_pos.shape[0]
-    best, col = _nearest(_box_hits(s, origin, directions), 0)
-    if n_cap:
-        t, c = _nearest(_capsule_hits(s, origin, directions), n_box)
-        col = jnp.where(t < best, c, col)
-        best = jnp.minimum(t, best)
+    `directions` (N, 3) from `origin` (3,), culled by cells (module doc). Hits beyond
+    `max_distance` (m, may be traced) are reported as none. Unbatched; vmap over scenes
+    and origins."""
+    n = directions.shape[0]
+    if _small(s):  # one pass over every geom is as cheap as a list, and exact at any range
+        every = lambda k: jnp.arange(k, dtype=jnp.int32)
+        best, col = _listed_hits(s, every(s.box_pos.shape[0]), every(s.cap_pos.shape[0]),
+                                 origin, directions)
+        best = jnp.where(best <= max_distance, best, jnp.inf)
+        return best, jnp.where(jnp.isinf(best), -1, col)
+    n_cells = s.cell_centre.shape[0]
+    home = jnp.argmin(jnp.sum((s.cell_centre - origin) ** 2, -1)).astype(jnp.int32)
+    # A cell's list holds every geom that meets the ball of radius + reach around its
+    # centre, so once a ray has been tested against it, its hits inside that ball are
+    # known; `cleared` is how far each ray's path is covered by the balls it was tested
+    # in, and a hit within it is the first.
+    near_ball, wide_ball = s.radius + REACH, s.radius + 2 * REACH
+    stop = jnp.minimum(_exit_distance(s, origin, directions), max_distance)
+
+    def grow(cleared, dirs, centre, radius):
+        enter, leave = _ball_span(origin, dirs, centre, radius)
+        return jnp.where(enter <= cleared, jnp.maximum(cleared, leave), cleared)
+
+    best, col = _listed_hits(s, s.cell_boxes[home], s.cell_caps[home], origin, directions)
+    cleared = grow(jnp.zeros(n), directions, s.cell_centre[home], near_ball)
+    done = (best <= cleared) | (cleared >= stop)
+
+    def test(state, idx, boxes, caps, centre, radius):
+        """Test the rays `idx` (padded with n) against one shared list."""
+        best, col, cleared, done = state
+        take = lambda a: jnp.take(a, idx, axis=0, mode="clip")
+        put = lambda a, v: a.at[idx].set(v, mode="drop")
+        dirs = take(directions)
+        t, c = _listed_hits(s, boxes, caps, origin, dirs)
+        old = take(best)
+        t_best, grown = jnp.minimum(old, t), grow(take(cleared), dirs, centre, radius)
+        finished = (t_best <= grown) | (grown >= take(stop))
+        return (put(best, t_best), put(col, jnp.where(t < old, c, take(col))),
+                put(cleared, grown), put(done, finished))
+
+    # the open rays (a lidar scan's few long beams, a camera's view down the tunnel)
+    # against the home cell's wide list, shared: a quarter of the rays at most
+    slots = min(n, max(8, -(-n // 4)))
+    state = test((best, col, cleared, done), jnp.nonzero(~done, size=slots, fill_value=n)[0],
+                 s.wide_boxes[home], s.wide_caps[home], s.cell_centre[home], wide_ball)
+    # then sweep cells outwards from home, forward and back in turn, every 2 x REACH of
+    # centreline, each against all rays still open (a few slots at a time); once both
+    # sweeps have left the tunnel every geom has been tested and what is open missed
+    step = max(1, int(2 * REACH // CELL))
+
+    def sweep(carry, slots, enough):
+        def cond(c):
+            (_, _, _, done), _, fwd, back, _ = c
+            return jnp.any(~done) & ((fwd < n_cells) | (back >= 0)) & enough(done)
+
+        def body(c):
+            state, pending, fwd, back, forward = c
+            go_fwd = (forward & (fwd < n_cells)) | (back < 0)
+            cell = jnp.where(go_fwd, fwd, back)
+            idx = jnp.nonzero(pending, size=slots, fill_value=n)[0]
+            state = test(state, idx, s.wide_boxes[cell], s.wide_caps[cell],
+                         s.cell_centre[cell], wide_ball)
+            pending = pending.at[idx].set(False, mode="drop") & ~state[3]
+            moved = ~jnp.any(pending)  # every open ray has seen this cell: on to the next
+            fwd = jnp.where(moved & go_fwd, fwd + step, fwd)
+            back = jnp.where(moved & ~go_fwd, back - step, back)
+            return (state, jnp.where(moved, ~state[3], pending), fwd, back,
+                    jnp.where(moved, ~forward, forward))
+
+        return lax.while_loop(cond, body, carry)
+
+    carry = (state, ~state[3], home + step, home - step, jnp.bool_(True))
+    few = max(8, -(-n // 64))
+    if few < n // 8:  # many slots while many rays are open, then few for the long tail
+        carry = sweep(carry, -(-n // 8), lambda done: jnp.sum(~done) > few)
+    carry = sweep(carry, min(n, few), lambda done: True)
+    best, col = carry[0][0], carry[0][1]
+    best = jnp.where(best <= max_distance, best, jnp.inf)
     return best, jnp.where(jnp.isinf(best), -1, col)
 
 
@@ -252,11 +473,11 @@ def scene_normals(s: Scene, col, points, dirs):
     return jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
 
 
-def trace_scene(s: Scene, origin, directions):
+def trace_scene(s: Scene, origin, directions, max_distance=float("inf")):
     """(range, column, hit) like `cast_scene`, with the implicit-function gradient (module
     doc). Ranges of rays that hit nothing are 1.0 where `hit` is False: mask them."""
     o_s, v_s = lax.stop_gradient(origin), lax.stop_gradient(directions)
-    dist, col = cast_scene(lax.stop_gradient(s), o_s, v_s)
+    dist, col = cast_scene(lax.stop_gradient(s), o_s, v_s, lax.stop_gradient(max_distance))
     hit = col >= 0
     c = jnp.where(hit, col, 0)
     t_s = jnp.where(hit, dist, 1.0)
@@ -278,6 +499,6 @@ def cast_rays(world, d, origin, directions):
     return dist, jnp.where(col >= 0, s.geom[jnp.maximum(col, 0)], -1)
 
 
-def trace_rays(world, d, origin, directions):
+def trace_rays(world, d, origin, directions, max_distance=float("inf")):
     """`trace_scene` on the world's tunnel: (range, column, hit)."""
-    return trace_scene(scene_of(world), origin, directions)
+    return trace_scene(scene_of(world), origin, directions, max_distance)

@@ -32,8 +32,9 @@ from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER, RUN_LIMITS
 from jaxheading.sim import world as _world
 from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
-from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
-from jaxheading.sim.metrics import locate, tunnel_arrays
+from jaxheading.sim.bank import Tunnel, tunnel_of, with_sensors
+from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan_scene
+from jaxheading.sim.metrics import locate
 from jaxheading.sim.tunnel import MAV_RADIUS
 
 __all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
@@ -131,23 +132,23 @@ def camera_params(config: FlightConfig):
     return config.camera if config.camera is not None else CameraParams()
 
 
-def _heading_command(world, config, params, d, qpos, key):
+def _heading_command(scene, config, params, qpos, key):
     """(yaw rate, lateral velocity) commands from this tick's sensor reading."""
     k_lidar, k_cam = jax.random.split(key)
     estimator = methods.get(config.method)
     vy = jnp.float32(0.0)
     if estimator.sensor == "lidar" or config.avoid_walls:
-        ranges, _ = lidar_scan(world, config.lidar, d, qpos, k_lidar)
+        ranges, _ = lidar_scan_scene(scene, config.lidar, qpos, k_lidar)
         angles = beam_angles(config.lidar.n_beams)
         if config.avoid_walls:
             vy = _potential_field(config, ranges, angles)
     if estimator.sensor == "lidar":
         rate = estimator.run(params, (ranges, angles)).yaw_rate
     else:
-        from jaxheading.sim.camera import expose, render_linear
+        from jaxheading.sim.camera import expose, render_scene_linear
 
         camera = camera_params(config)
-        linear, _ = render_linear(world, camera, d, qpos)
+        linear, _ = render_scene_linear(scene, camera, qpos)
         image = expose(camera, lax.stop_gradient(linear), k_cam)
         rate = estimator.run(params, image, config.cnn).yaw_rate
         if config.surrogate:
@@ -215,19 +216,24 @@ def timing(world, config: FlightConfig):
     return dt, steps_per_tick, n_ticks, steps_per_tick * dt, finish_s
 
 
-def init_state(world, config: FlightConfig, key) -> FlightState:
-    """The MAV at the start with a random lateral offset and yaw error drawn from `key`."""
-    tunnel = tunnel_arrays(world.meta)
+def _own(world, tunnel: Tunnel | None) -> Tunnel:
+    return tunnel_of(world) if tunnel is None else tunnel
+
+
+def init_state(world, config: FlightConfig, key, tunnel: Tunnel | None = None) -> FlightState:
+    """The MAV at the start with a random lateral offset and yaw error drawn from `key`, in
+    `tunnel` (None: the world's own)."""
+    t = _own(world, tunnel).arrays
     k_off, k_yaw, k_start, k_run = jax.random.split(key, 4)
     offset = config.max_offset * jax.random.uniform(k_off, (), minval=-1.0, maxval=1.0)
     yaw_err = config.max_yaw * jax.random.uniform(k_yaw, (), minval=-1.0, maxval=1.0)
     start_s = config.start_s + config.start_spread * jax.random.uniform(k_start, ())
-    spacing = float(world.meta.s[1] - world.meta.s[0])
-    i0 = jnp.clip(jnp.round(start_s / spacing).astype(jnp.int32), 0, len(world.meta.s) - 1)
-    start = tunnel.centre[i0] + offset * tunnel.normal[i0] + jnp.array([0, 0, config.altitude])
-    heading0 = jnp.arctan2(tunnel.tangent[i0, 1], tunnel.tangent[i0, 0])
+    spacing = float(world.meta.s[1] - world.meta.s[0])  # the same in every tunnel
+    i0 = jnp.clip(jnp.round(start_s / spacing).astype(jnp.int32), 0, t.s.shape[0] - 1)
+    start = t.centre[i0] + offset * t.normal[i0] + jnp.array([0, 0, config.altitude])
+    heading0 = jnp.arctan2(t.tangent[i0, 1], t.tangent[i0, 0])
     d = mjx.forward(world.mx, _world.initial_data(world, start, heading0 + yaw_err))
-    _, s0, *_ = locate(tunnel, start, i0)
+    _, s0, *_ = locate(t, start, i0)
     zero = jnp.float32(0.0)
     acc = dict(
         alive=jnp.bool_(True), crashed=jnp.bool_(False), reached=jnp.bool_(False),
@@ -238,16 +244,21 @@ def init_state(world, config: FlightConfig, key) -> FlightState:
     return FlightState(d=d, tick=jnp.int32(0), key=k_run, s0=s0, acc=acc)
 
 
-def advance(world, config: FlightConfig, params, state: FlightState, n_ticks: int):
-    """Fly `n_ticks` sensor ticks: (state, Trace of n_ticks rows or None)."""
-    tunnel = tunnel_arrays(world.meta)
-    dt, steps_per_tick, _, _, finish_s = timing(world, config)
+def advance(world, config: FlightConfig, params, state: FlightState, n_ticks: int,
+            tunnel: Tunnel | None = None):
+    """Fly `n_ticks` sensor ticks in `tunnel` (None: the world's own): (state, Trace of
+    n_ticks rows or None)."""
+    tunnel = _own(world, tunnel)
+    config = with_sensors(config, tunnel.sensors)
+    scene, arrays = tunnel.scene, tunnel.arrays
+    dt, steps_per_tick, _, _, _ = timing(world, config)
+    finish_s = tunnel.length - FINISH_MARGIN
 
     def physics_step(carry, _):
         d, acc, cmd = carry
         qpos, qvel = d.qpos, d.qvel
-        index, s, lateral, clear, tangent = locate(tunnel, qpos[:3], acc["index"])
-        floor = tunnel.floor_z[index]
+        index, s, lateral, clear, tangent = locate(arrays, qpos[:3], acc["index"])
+        floor = arrays.floor_z[index]
         ctrl = control(config.controller, qpos[:7], qvel[:6], floor, cmd)
         d = mjx.step(world.mx, d.replace(ctrl=ctrl))
         alive = acc["alive"]
@@ -274,7 +285,7 @@ def advance(world, config: FlightConfig, params, state: FlightState, n_ticks: in
     def tick(state: FlightState, _):
         d, acc = state.d, state.acc
         tick_key = jax.random.fold_in(state.key, state.tick)
-        rate, vy = _heading_command(world, config, params, d, d.qpos[:7], tick_key)
+        rate, vy = _heading_command(scene, config, params, d.qpos[:7], tick_key)
         cmd = Command(vx=config.vx, vy=vy, altitude=config.altitude, yaw_rate=rate)
         live = acc["alive"].astype(jnp.float32)
         flip = (rate * acc["last_rate"] < 0).astype(jnp.float32)
@@ -284,7 +295,7 @@ def advance(world, config: FlightConfig, params, state: FlightState, n_ticks: in
                    drate2=acc["drate2"] + (rate - acc["prev_cmd"]) ** 2, prev_cmd=rate)
         row = None
         if config.trace:
-            _, s, lateral, clear, _ = locate(tunnel, d.qpos[:3], acc["index"])
+            _, s, lateral, clear, _ = locate(arrays, d.qpos[:3], acc["index"])
             row = Trace(pos=d.qpos[:3], quat=d.qpos[3:7], yaw=euler_zyx(d.qpos[3:7])[2],
                         yaw_rate=rate, s=s, lateral=lateral, clearance=clear,
                         alive=acc["alive"])
@@ -296,9 +307,11 @@ def advance(world, config: FlightConfig, params, state: FlightState, n_ticks: in
     return lax.scan(tick, state, None, length=n_ticks)
 
 
-def finish(world, config: FlightConfig, state: FlightState) -> Metrics:
-    """The episode's metrics from the running sums."""
-    _, steps, _, tick_dt, finish_s = timing(world, config)
+def finish(world, config: FlightConfig, state: FlightState,
+           tunnel: Tunnel | None = None) -> Metrics:
+    """The episode's metrics from the running sums (`tunnel` as in `advance`)."""
+    _, steps, _, tick_dt, _ = timing(world, config)
+    finish_s = _own(world, tunnel).length - FINISH_MARGIN
     acc, s0 = state.acc, state.s0
     n = jnp.maximum(acc["n"], 1.0)
     ticks = jnp.maximum(acc["ticks"], 1.0)
@@ -325,12 +338,15 @@ def _check_params(config: FlightConfig, params) -> None:
                         f"{type(params).__name__}")
 
 
-def rollout(world, config: FlightConfig, params, key):
-    """One drone's episode: (Metrics, Trace or None). Pure; jit and vmap it."""
+def rollout(world, config: FlightConfig, params, key, tunnel: Tunnel | None = None):
+    """One drone's episode in `tunnel` (a `sim.bank.Tunnel`; None: the world's own):
+    (Metrics, Trace or None). Pure; jit and vmap it (over tunnels too)."""
     _check_params(config, params)
+    tunnel = _own(world, tunnel)
     n_ticks = timing(world, config)[2]
-    state, trace = advance(world, config, params, init_state(world, config, key), n_ticks)
-    return finish(world, config, state), trace
+    state = init_state(world, config, key, tunnel)
+    state, trace = advance(world, config, params, state, n_ticks, tunnel)
+    return finish(world, config, state, tunnel), trace
 
 
 def broadcast_params(params, n: int):
@@ -338,17 +354,19 @@ def broadcast_params(params, n: int):
     return jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), params)
 
 
-def fly(world, config: FlightConfig, params, keys):
-    """`rollout` vmapped over drones: params leaves and keys carry a leading (N,) axis.
-
-    Scalar settings are broadcast to every drone.
+def fly(world, config: FlightConfig, params, keys, tunnels: Tunnel | None = None):
+    """`rollout` vmapped over drones: params leaves, keys and `tunnels` (a stacked
+    `sim.bank.Tunnel`, one per drone; None: all in the world's own) carry a leading (N,)
+    axis. Scalar settings are broadcast to every drone.
     """
     params = broadcast_params(params, keys.shape[0])
-    return jax.vmap(lambda p, k: rollout(world, config, p, k))(params, keys)
+    axis = 0 if tunnels is not None else None
+    return jax.vmap(lambda p, k, t: rollout(world, config, p, k, t),
+                    in_axes=(0, 0, axis))(params, keys, _own(world, tunnels))
 
 
 def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
-                progress=None, check_memory: bool = True):
+                progress=None, check_memory: bool = True, tunnels: Tunnel | None = None):
     """`fly` run as jitted chunks of `chunk_s` seconds, calling `progress(ticks)` after each.
 
     Same numbers as `fly` (per-tick keys are folded from the tick count); this is what the
@@ -363,30 +381,34 @@ def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
     params = broadcast_params(params, n)
     n_ticks = timing(world, config)[2]
     chunk = max(1, min(n_ticks, int(round(chunk_s * _sensor_hz(config)))))
-    init = jax.jit(jax.vmap(lambda k: init_state(world, config, k)))
-    shapes = jax.eval_shape(init, keys)
+    axis = 0 if tunnels is not None else None  # None: one tunnel shared by every drone
+    tunnels = _own(world, tunnels)
+    init = jax.jit(jax.vmap(lambda k, t: init_state(world, config, k, t), in_axes=(0, axis)))
+    shapes = jax.eval_shape(init, keys, tunnels)
     runners = {}  # ticks per call -> compiled vmapped advance (at most two sizes)
 
     def runner(size):
         if size not in runners:
             runners[size] = jax.jit(jax.vmap(
-                lambda g, st: advance(world, config, g, st, size))).lower(params, shapes).compile()
+                lambda g, st, t: advance(world, config, g, st, size, t),
+                in_axes=(0, 0, axis))).lower(params, shapes, tunnels).compile()
         return runners[size]
 
     if check_memory:  # the trace of every tick stays on the host, and is copied once
         trace = runner(chunk).out_info[1]
         row = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(trace)) / chunk
         check_fits(runner(chunk), n, "drones", host_extra=int(2 * row * n_ticks))
-    state = init(keys)
+    state = init(keys, tunnels)
     rows, done = [], 0
     while done < n_ticks:
         size = min(chunk, n_ticks - done)
-        state, row = runner(size)(params, state)
+        state, row = runner(size)(params, state, tunnels)
         rows.append(row)
         done += size
         if progress is not None:
             progress(size)
-    metrics = jax.jit(jax.vmap(lambda st: finish(world, config, st)))(state)
+    metrics = jax.jit(jax.vmap(lambda st, t: finish(world, config, st, t),
+                               in_axes=(0, axis)))(state, tunnels)
     trace = None
     if config.trace:
         trace = jax.tree.map(lambda *parts: np.concatenate(parts, axis=1), *rows)

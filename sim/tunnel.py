@@ -40,13 +40,13 @@ WALL_GROUP = 1  # geom group of the tunnel's geoms (sensors cast against this gr
 _THICKNESS = 0.2  # m, wall box thickness
 _SAMPLE_STEP = 0.1  # m, centreline sample spacing in TunnelMeta
 _MIN_HEIGHT = 1.0 + MAV_RADIUS + 0.2  # altitude 1 m plus the MAV must fit under the ceiling
-# Upper bounds (README, "Failure behaviour"): every lidar ray and camera pixel is cast against
-# every geom, and the metrics sample the centreline every 0.1 m, so size is time and memory.
+# Upper bounds (README, "Failure behaviour"): rays are culled to the geoms near the MAV
+# (`sim.rays`), but the scene arrays and the 0.1 m centreline samples grow with the tunnel.
 LIMITS = {
-    "length": 1000.0,  # m: 6.7x mine790's 150 m; 43 min of flight at 0.5 m/s
+    "length": 5000.0,  # m: a mine level; 2.9 h of flight at 0.5 m/s
     "width": 20.0,  # m, also the height: past 2x the lidar's 12 m range no wall is seen
     "height": 20.0,
-    "segments": 2000,  # wall segments (4 boxes each); mine790 has 75
+    "segments": 5000,  # wall segments (4 boxes each); mine790 has 75
     "clutter": 200,  # pipes and crates; mine790 has 12
     "seed": RUN_LIMITS["seed"],  # one seed range for tunnels, flights and tuners
 }

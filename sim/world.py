@@ -10,6 +10,7 @@ collides (contype = conaffinity = 0 everywhere): crashes are judged from the geo
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
@@ -64,9 +65,10 @@ def _add_mav(mj: mujoco.MjSpec, start_pos=(1.0, 0.0, 1.0)):
                         ctrlrange=list(limits[name]))
 
 
-def build_world_spec(spec: TunnelSpec) -> mujoco.MjSpec:
-    """MjSpec of the tunnel with the MAV hovering 1 m above the floor, 1 m in."""
-    mj = build_tunnel(spec)
+def build_world_spec(spec: TunnelSpec | None) -> mujoco.MjSpec:
+    """MjSpec of the tunnel with the MAV hovering 1 m above the floor, 1 m in; with
+    `spec=None`, the MAV alone (the physics model: sensors cast against `sim.rays`)."""
+    mj = build_tunnel(spec) if spec is not None else mujoco.MjSpec()
     mj.add_material(name="mav").rgba = [0.1, 0.1, 0.1, 1.0]
     mj.option.timestep = TIMESTEP
     mj.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
@@ -80,8 +82,11 @@ def build_world_spec(spec: TunnelSpec) -> mujoco.MjSpec:
 class World:
     """Everything static about one simulated tunnel: models, geometry, ids.
 
-    `mx` (the MJX model) is what the jitted rollout reads; `model` (MuJoCo C) is for
-    reference checks, export and viewing. Hashed by identity: a World is a jit constant.
+    `mx` (the MJX model of the MAV alone) is what the jitted rollout steps: the tunnel
+    reaches the sensors as a `sim.rays.Scene`, so the physics state does not grow with
+    the tunnel. `model` (MuJoCo C, tunnel and MAV) is for the scene's arrays, reference
+    checks, export and viewing; the MAV's ids are the same in both. Hashed by identity:
+    a World is a jit constant.
     """
 
     spec: TunnelSpec
@@ -104,16 +109,22 @@ def check_materials(model: mujoco.MjModel) -> None:
         raise ValueError("every tunnel geom needs a material: mjx.ray fails without one")
 
 
+@functools.lru_cache(maxsize=1)
+def _mav_model() -> mujoco.MjModel:
+    return build_world_spec(None).compile()
+
+
 def make_world(spec: TunnelSpec) -> World:
     """Compile the tunnel + MAV and put it on the JAX device."""
     model = build_world_spec(spec).compile()
     check_materials(model)
+    mav = _mav_model()
     name = lambda kind, n: mujoco.mj_name2id(model, kind, n)
     site = mujoco.mjtObj.mjOBJ_SITE
     return World(
         spec=spec, model=model, meta=tunnel_meta(spec),
         # this process's own device: in a multi-process run jax.devices()[0] may not be
-        mx=mjx.put_model(model, device=jax.local_devices()[0]),
+        mx=mjx.put_model(mav, device=jax.local_devices()[0]),
         mav_body=name(mujoco.mjtObj.mjOBJ_BODY, "mav"), lidar_site=name(site, "lidar"),
         camera_site=name(site, "camera"),
         led_sites=tuple(name(site, f"led{i}") for i in range(len(LED_OFFSETS))),

@@ -170,7 +170,7 @@ LIMITS = {
 RUN_LIMITS = {
     "seed": 2**31 - 1,  # JAX keys wrap at 2**32 (2**32 flies as 0); tune uses seed + 1
     "batch": 2**20,  # drones / episodes flown at once: ~0.2 MB each for lidar, 11 MB camera
-    "duration": 3600.0,  # s per episode: the longest tunnel (1000 m) at 0.5 m/s + 30% is 2600
+    "duration": 14400.0,  # s per episode: the longest tunnel (5000 m) at 0.5 m/s + 30% is 13000
     "image_side": 8192,  # px of an input image (decoded RGB: 200 MB at 8192 x 8192)
     "scan_beams": 65536,  # beams of an input scan: the RPLidar A2 gives 360, dense 2D lidars ~3000
 }

@@ -163,6 +163,9 @@ def test_lidar_equals_mj_ray(mjolkudd, pose):
     reported, truth = scan(d, jax.random.key(0))
     want = _mj_ray_scan(mjolkudd, d.qpos)
     truth = np.asarray(truth)
+    # the cast stops at 1.5 x range_max (18 m): farther echoes are no return
+    assert np.any(want > 18.0) or pose[0] < 20  # from 27.5 m, beams back down reach past 18
+    want = np.where(want <= 1.5 * exact.range_max, want, np.inf)
     assert np.array_equal(np.isfinite(truth), np.isfinite(want))
     hit = np.isfinite(want)
     # float32 ray-box intersections at up to ~15 m: 1e-4 m is ~7 float32 ulps of range

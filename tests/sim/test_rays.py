@@ -1,0 +1,179 @@
+"""The culled ray caster (sim.rays) against MuJoCo's C mj_ray, in tunnels long enough that
+culling is used, and the properties culling must keep: sizes that do not grow with the
+tunnel, batches of different tunnels, gradients, and flights equal to the unculled ones."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jaxheading.sim import rays
+from jaxheading.sim import tunnel as tn
+from jaxheading.sim.world import make_world
+
+LONG = dataclasses.replace(tn.PRESETS["mjolkudd"], length=600.0)  # see-through S: |y| < 0.25
+CLUTTERED = tn.TunnelSpec(length=120.0, width=3.0, height=2.8, s_amplitude=2.0,
+                          s_wavelength=40.0, clutter=40, segment_length=1.0, seed=11)
+
+
+@pytest.fixture(scope="module", params=["long", "cluttered", "mine790"])
+def world(request):
+    spec = {"long": LONG, "cluttered": CLUTTERED, "mine790": tn.PRESETS["mine790"]}
+    return make_world(spec[request.param])
+
+
+def _mj_ray(world, origins, dirs):
+    """mj_ray (float64) per ray from per-ray origins: distance (inf: none), geom id."""
+    model, data = world.model, mujoco.MjData(world.model)
+    mujoco.mj_forward(model, data)
+    groups = np.array([i == tn.WALL_GROUP for i in range(6)], np.uint8)
+    gid, dist, geom = np.zeros(1, np.int32), [], []
+    for o, v in zip(origins, dirs):
+        d = mujoco.mj_ray(model, data, o, v, groups, 1, world.mav_body, gid)
+        dist.append(np.inf if d < 0 else d)
+        geom.append(gid[0] if d >= 0 else -1)
+    return np.array(dist), np.array(geom)
+
+
+def _rays(world, rng, n_origins=6, per=200):
+    """Origins along the tunnel (start, middle, end, near a wall) and rays: a third aimed
+    down or back along the tunnel (the long ones), the rest uniform."""
+    meta = world.meta
+    n = len(meta.s)
+    origins, dirs = [], []
+    for i in np.linspace(10, n - 10, n_origins).astype(int):
+        side = rng.uniform(-1, 1) * (meta.half_width[i] - 0.35)  # up to 0.35 m from a wall
+        o = meta.centre[i] + side * meta.normal[i] + [0.0, 0.0, rng.uniform(0.4, 2.0)]
+        along = meta.tangent[i] * rng.choice([-1.0, 1.0], (per // 3, 1))
+        v = np.concatenate([along + rng.normal(0, 0.03, (per // 3, 3)),
+                            rng.normal(size=(per - per // 3, 3))])
+        origins.append(np.repeat(o[None], per, 0))
+        dirs.append(v / np.linalg.norm(v, axis=1, keepdims=True))
+    return np.concatenate(origins), np.concatenate(dirs)
+
+
+def test_culled_casts_equal_mj_ray_far_and_near(world):
+    scene = rays.scene_of(world)
+    assert not rays._small(scene)  # the culled path is the one under test
+    rng = np.random.default_rng(0)
+    origins, dirs = _rays(world, rng)
+    per = 200
+    if world.spec is LONG:  # and down the strip |y| < 0.25 that sees through the long S
+        for x in (40.0, 320.0):
+            v = np.array([1.0, 0.0, 0.0]) * rng.choice([-1.0, 1.0], (per, 1))
+            v = v + rng.normal(0, 0.004, (per, 3))
+            origins = np.concatenate([origins, np.repeat([[x, 0.0, 1.2]], per, 0)])
+            dirs = np.concatenate([dirs, v / np.linalg.norm(v, axis=1, keepdims=True)])
+    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v)))
+    got, col = cast(jnp.asarray(origins[::per], jnp.float32),
+                    jnp.asarray(dirs.reshape(-1, per, 3), jnp.float32))
+    got, col = np.asarray(got).ravel(), np.asarray(col).ravel()
+    want, geom = _mj_ray(world, origins, dirs)
+    assert np.array_equal(np.isinf(got), np.isinf(want))
+    hit = np.isfinite(want)
+    # float32 against float64: 1e-4 m near, a few float32 ulps of the range far away
+    np.testing.assert_allclose(got[hit], want[hit], atol=1e-4, rtol=1e-6)
+    # only near-ties (coplanar boxes overlapping at seams) may name another geom
+    assert np.mean(np.asarray(scene.geom)[col[hit]] == geom[hit]) > 0.97
+    assert np.sum(want > 2 * rays.REACH + 10) > 5  # rays that needed the sweep
+    if world.spec is LONG:
+        assert want[hit].max() > 100  # down the see-through strip of the long S
+        assert np.sum(~hit) > 0  # and out of the open end
+
+
+def test_max_distance_reports_farther_hits_as_none():
+    world = make_world(LONG)
+    scene = rays.scene_of(world)
+    rng = np.random.default_rng(1)
+    o = jnp.asarray([40.0, 0.0, 1.2], jnp.float32)  # on the long S's see-through strip
+    v = np.concatenate([rng.normal(size=(100, 3)),
+                        [1.0, 0.0, 0.0] * rng.choice([-1.0, 1.0], (100, 1))
+                        + rng.normal(0, 0.004, (100, 3))])
+    v = jnp.asarray(v / np.linalg.norm(v, axis=1, keepdims=True), jnp.float32)
+    full, _ = rays.cast_scene(scene, o, v)
+    cut, col = rays.cast_scene(scene, o, v, 18.0)
+    full, cut, col = (np.asarray(a) for a in (full, cut, col))
+    near = full <= 18.0
+    assert near.any() and (~near).any()
+    np.testing.assert_array_equal(cut[near], full[near])
+    assert np.all(np.isinf(cut[~near])) and np.all(col[~near] == -1)
+
+
+def test_lists_do_not_grow_with_the_tunnel():
+    short, long = (rays.scene_size(make_world(dataclasses.replace(LONG, length=length)))
+                   for length in (300.0, 2000.0))
+    assert long[0] > 6 * short[0]  # boxes: the scene grows
+    assert long[3:] == short[3:]  # every list's width does not
+
+
+def test_a_batch_of_different_tunnels_is_one_vmap():
+    worlds = [make_world(LONG), make_world(CLUTTERED)]
+    stacked = rays.stack_scenes(worlds)
+    rng = np.random.default_rng(2)
+    origins, dirs = [], []
+    for w in worlds:
+        o, v = _rays(w, rng, n_origins=1, per=150)
+        origins.append(o[0])
+        dirs.append(v)
+    got, _ = jax.vmap(rays.cast_scene)(stacked, jnp.asarray(np.stack(origins), jnp.float32),
+                                       jnp.asarray(np.stack(dirs), jnp.float32))
+    for i, w in enumerate(worlds):
+        alone, _ = rays.cast_scene(rays.scene_of(w), jnp.asarray(origins[i], jnp.float32),
+                                   jnp.asarray(dirs[i], jnp.float32))
+        np.testing.assert_array_equal(np.asarray(got[i]), np.asarray(alone))
+
+
+def test_range_gradient_is_finite_and_matches_finite_differences():
+    world = make_world(LONG)
+    scene = rays.scene_of(world)
+    rng = np.random.default_rng(3)
+    origins, dirs = _rays(world, rng, n_origins=1, per=60)
+    v = jnp.asarray(dirs, jnp.float32)
+
+    def total(o):
+        t, _, hit = rays.trace_scene(scene, o, v, 18.0)
+        return jnp.sum(jnp.where(hit, t, 0.0))
+
+    o = jnp.asarray(origins[0], jnp.float32)
+    g = np.asarray(jax.grad(total)(o))
+    assert np.all(np.isfinite(g))
+    eps = 1e-3
+    for axis in range(3):
+        step = jnp.zeros(3).at[axis].set(eps)
+        fd = (total(o + step) - total(o - step)) / (2 * eps)
+        # hits that switch geoms within +-1 mm move the sum by a little: 2% + 0.05 m
+        assert abs(float(fd) - g[axis]) <= 0.02 * abs(g[axis]) + 0.05
+
+
+def test_flight_in_a_long_tunnel_equals_the_unculled_one(monkeypatch):
+    from jaxheading.params import default_params
+    from jaxheading.sim.rollout import FlightConfig, fly
+
+    world = make_world(LONG)
+    config = FlightConfig(method="lidar", duration=6.0)
+    keys = jax.random.split(jax.random.key(4), 3)
+    culled, _ = fly(world, config, default_params("lidar"), keys)
+    monkeypatch.setattr(rays, "_small", lambda s: True)  # every ray against every geom
+    every, _ = fly(world, config, default_params("lidar"), keys)
+    for name in ("progress", "rms_lateral", "min_clearance", "rms_yaw_rate"):
+        np.testing.assert_allclose(np.asarray(getattr(culled, name)),
+                                   np.asarray(getattr(every, name)), rtol=1e-5, atol=1e-6)
+    assert float(np.min(culled.progress)) > 2.0  # they flew
+
+
+def test_a_2_km_tunnel_flies():
+    from jaxheading.params import default_params
+    from jaxheading.sim.rollout import FlightConfig, fly
+
+    world = make_world(dataclasses.replace(LONG, length=2000.0))
+    config = FlightConfig(method="lidar", duration=4.0)
+    metrics, _ = fly(world, config, default_params("lidar"),
+                     jax.random.split(jax.random.key(5), 2))
+    assert np.all(np.isfinite(np.asarray(metrics.rms_lateral)))
+    assert not np.any(np.asarray(metrics.crashed))
+    assert np.all(np.asarray(metrics.progress) > 1.0)
