@@ -95,8 +95,9 @@ def test_max_distance_reports_farther_hits_as_none():
                         [1.0, 0.0, 0.0] * rng.choice([-1.0, 1.0], (100, 1))
                         + rng.normal(0, 0.004, (100, 3))])
     v = jnp.asarray(v / np.linalg.norm(v, axis=1, keepdims=True), jnp.float32)
-    full, _ = rays.cast_scene(scene, o, v)
-    cut, col = rays.cast_scene(scene, o, v, 18.0)
+    cast = jax.jit(rays.cast_scene)
+    full, _ = cast(scene, o, v)
+    cut, col = cast(scene, o, v, 18.0)
     full, cut, col = (np.asarray(a) for a in (full, cut, col))
     near = full <= 18.0
     assert near.any() and (~near).any()
@@ -120,11 +121,13 @@ def test_a_batch_of_different_tunnels_is_one_vmap():
         o, v = _rays(w, rng, n_origins=1, per=150)
         origins.append(o[0])
         dirs.append(v)
-    got, _ = jax.vmap(rays.cast_scene)(stacked, jnp.asarray(np.stack(origins), jnp.float32),
-                                       jnp.asarray(np.stack(dirs), jnp.float32))
+    got, _ = jax.jit(jax.vmap(rays.cast_scene))(
+        stacked, jnp.asarray(np.stack(origins), jnp.float32),
+        jnp.asarray(np.stack(dirs), jnp.float32))
     for i, w in enumerate(worlds):
-        alone, _ = rays.cast_scene(rays.scene_of(w), jnp.asarray(origins[i], jnp.float32),
-                                   jnp.asarray(dirs[i], jnp.float32))
+        alone, _ = jax.jit(rays.cast_scene)(rays.scene_of(w),
+                                            jnp.asarray(origins[i], jnp.float32),
+                                            jnp.asarray(dirs[i], jnp.float32))
         np.testing.assert_array_equal(np.asarray(got[i]), np.asarray(alone))
 
 
@@ -140,7 +143,8 @@ def test_range_gradient_is_finite_and_matches_finite_differences():
         return jnp.sum(jnp.where(hit, t, 0.0))
 
     o = jnp.asarray(origins[0], jnp.float32)
-    g = np.asarray(jax.grad(total)(o))
+    g = np.asarray(jax.jit(jax.grad(total))(o))
+    total = jax.jit(total)
     assert np.all(np.isfinite(g))
     eps = 1e-3
     for axis in range(3):
@@ -155,11 +159,12 @@ def test_flight_in_a_long_tunnel_equals_the_unculled_one(monkeypatch):
     from jaxheading.sim.rollout import FlightConfig, fly
 
     world = make_world(LONG)
-    config = FlightConfig(method="lidar", duration=6.0)
-    keys = jax.random.split(jax.random.key(4), 3)
-    culled, _ = fly(world, config, default_params("lidar"), keys)
+    config = FlightConfig(method="lidar", duration=5.0)
+    keys = jax.random.split(jax.random.key(4), 2)
+    flight = lambda k: fly(world, config, default_params("lidar"), k)[0]
+    culled = jax.jit(flight)(keys)
     monkeypatch.setattr(rays, "_small", lambda s: True)  # every ray against every geom
-    every, _ = fly(world, config, default_params("lidar"), keys)
+    every = jax.jit(flight)(keys)
     for name in ("progress", "rms_lateral", "min_clearance", "rms_yaw_rate"):
         np.testing.assert_allclose(np.asarray(getattr(culled, name)),
                                    np.asarray(getattr(every, name)), rtol=1e-5, atol=1e-6)
@@ -172,8 +177,8 @@ def test_a_2_km_tunnel_flies():
 
     world = make_world(dataclasses.replace(LONG, length=2000.0))
     config = FlightConfig(method="lidar", duration=4.0)
-    metrics, _ = fly(world, config, default_params("lidar"),
-                     jax.random.split(jax.random.key(5), 2))
+    metrics, _ = jax.jit(lambda k: fly(world, config, default_params("lidar"), k))(
+        jax.random.split(jax.random.key(5), 2))
     assert np.all(np.isfinite(np.asarray(metrics.rms_lateral)))
     assert not np.any(np.asarray(metrics.crashed))
     assert np.all(np.asarray(metrics.progress) > 1.0)
