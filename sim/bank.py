@@ -21,7 +21,8 @@ from jaxheading.sim import families as _families
 from jaxheading.sim.metrics import TunnelArrays
 from jaxheading.sim.rays import Scene, scene_of, scene_size
 
-__all__ = ["Tunnel", "Bank", "tunnel_of", "stack_tunnels", "make_bank", "pick", "with_sensors"]
+__all__ = ["Tunnel", "Bank", "tunnel_of", "stack_tunnels", "make_bank", "single_bank", "pick",
+           "with_sensors"]
 
 _FAR = 1e6  # m: where padding clutter sits, never the nearest surface
 
@@ -133,6 +134,15 @@ def make_bank(family, seeds) -> Bank:
     worlds = tuple(make_world(d.spec) for d in draws)
     return Bank(family=family, seeds=seeds, draws=draws, worlds=worlds,
                 tunnels=stack_tunnels(worlds, [d.sensors for d in draws]))
+
+
+def single_bank(spec) -> Bank:
+    """A bank of one tunnel (`spec`, a `TunnelSpec`), with the flight's own sensors."""
+    from jaxheading.sim.world import make_world
+
+    world = make_world(spec)
+    return Bank(family=None, seeds=(spec.seed,), draws=(_families.Draw(spec, {}),),
+                worlds=(world,), tunnels=stack_tunnels([world]))
 
 
 def with_sensors(config, sensors: dict):

@@ -37,6 +37,7 @@ import numpy as np
 from jaxheading.sim.tunnel import LIMITS, TunnelSpec
 
 __all__ = ["Family", "Draw", "draw", "seeds", "FAMILIES", "fixed_family", "load_family",
+           "is_family", "parse_member",
            "family_to_dict", "curvature_of", "TUNNEL_KEYS", "SENSOR_FIELDS", "BEND_MARGIN"]
 
 TUNNEL_KEYS = ("width", "height", "s_amplitude", "s_wavelength", "inclination", "clutter",
@@ -320,3 +321,34 @@ def load_family(text: str) -> Family:
         raise ValueError(f"bad tunnel family file {text}: it has no \"ranges\"")
     return Family(data.get("name", path.stem), data["ranges"],
                   data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT))
+
+
+def is_family(text: str) -> bool:
+    """Whether `text` names a family (a preset of `FAMILIES`, or a .json file with
+    "ranges"), not one tunnel (`sim.tunnel.parse_tunnel`'s presets, random:SEED, files)."""
+    if not isinstance(text, str):
+        return False
+    if text in FAMILIES:
+        return True
+    path = Path(text)
+    if path.suffix.lower() != ".json" or not path.is_file():
+        return False
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False  # parse_tunnel gives the error
+    return isinstance(data, dict) and "ranges" in data
+
+
+def parse_member(text: str) -> Draw | None:
+    """`FAMILY:SEED` (a preset family and one of its seeds, as reports name the worst
+    tunnels) as its Draw; None for any other text."""
+    if not isinstance(text, str) or text.count(":") != 1:
+        return None
+    name, seed = text.split(":")
+    if name not in FAMILIES:
+        return None
+    if not (seed.isdigit() and int(seed) <= LIMITS["seed"]):
+        raise ValueError(f"bad tunnel {text!r}: use {name}:SEED with an integer seed in "
+                         f"[0, 2**31 - 1]")
+    return draw(FAMILIES[name], int(seed))

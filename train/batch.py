@@ -1,7 +1,8 @@
 """Run many episodes at once, sharded over every visible JAX device.
 
 A batch is a flat list of (params, key) work items: the method's params pytree with a
-leading axis, one candidate per episode. It is padded to a multiple of the
+leading axis, one candidate per episode, and with a tunnel bank (`sim.bank.Tunnel`
+stacked) the index of each episode's tunnel. It is padded to a multiple of the
 device count, placed with a `NamedSharding` over a 1-D mesh of all devices, and flown by
 one jitted, vmapped rollout, so the same code runs on one CPU, on 8 forced host devices
 (`XLA_FLAGS=--xla_force_host_platform_device_count=8`) and on several GPUs.
@@ -14,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxheading.sim.bank import pick
 from jaxheading.sim.rollout import FlightConfig, Metrics, rollout
 
 __all__ = ["BatchRunner"]
@@ -22,13 +24,15 @@ __all__ = ["BatchRunner"]
 class BatchRunner:
     """Flies fixed-size batches of episodes; compiles once per (world, config, size).
 
-    `runner(params, keys)` takes params leaves of shape (N,) and keys (N,), N <= size, and
-    returns host-side Metrics of shape (N,). The first call compiles and raises
-    `jaxheading.memory.MemoryLimitError` (naming the batch by `what`) if it cannot fit.
+    `runner(params, keys, index)` takes params leaves of shape (N,), keys (N,) and, with
+    `tunnels` (a stacked `sim.bank.Tunnel`, copied to every device), each episode's
+    tunnel index (N,); N <= size. It returns host-side Metrics of shape (N,). The first
+    call compiles and raises `jaxheading.memory.MemoryLimitError` (naming the batch by
+    `what`) if it cannot fit.
     """
 
     def __init__(self, world, config: FlightConfig, size: int, devices=None,
-                 what: str = "episodes per batch"):
+                 what: str = "episodes per batch", tunnels=None):
         self.devices = list(devices or jax.local_devices())  # this process's own
         self.what = what  # names the batch in a MemoryLimitError
         self._compiled = None
@@ -37,15 +41,24 @@ class BatchRunner:
         mesh = Mesh(np.array(self.devices), ("episodes",))
         self.sharding = NamedSharding(mesh, PartitionSpec("episodes"))
         self.traces = 0  # compilations, for the no-recompile test
+        self.tunnels = None if tunnels is None else jax.device_put(
+            tunnels, NamedSharding(mesh, PartitionSpec()))
 
-        def run(params, keys):
+        def run(params, keys, index, tunnels):
             self.traces += 1
-            return jax.vmap(lambda p, k: rollout(world, config, p, k)[0])(params, keys)
+            if tunnels is None:
+                return jax.vmap(lambda p, k: rollout(world, config, p, k)[0])(params, keys)
+            return jax.vmap(lambda p, k, i: rollout(world, config, p, k, pick(tunnels, i))[0])(
+                params, keys, index)
 
         self._run = jax.jit(run, out_shardings=self.sharding)
 
-    def __call__(self, params, keys) -> Metrics:
+    def __call__(self, params, keys, index=None) -> Metrics:
         n = keys.shape[0]
+        if (index is None) != (self.tunnels is None):
+            raise ValueError("pass each episode's tunnel index exactly when the runner has "
+                             "a tunnel bank")
+        index = np.zeros(n, np.int32) if index is None else np.asarray(index, np.int32)
         if n > self.size:
             raise ValueError(f"batch of {n} episodes exceeds the runner's {self.size}")
         pad = self.size - n
@@ -56,11 +69,11 @@ class BatchRunner:
                 x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
             return jax.device_put(x, self.sharding)
 
-        params, keys = jax.tree.map(padded, params), padded(keys)
+        params, keys, index = jax.tree.map(padded, params), padded(keys), padded(index)
         if self._compiled is None:  # compile once; refuse a batch that cannot fit
             from jaxheading.memory import check_fits
 
-            self._compiled = self._run.lower(params, keys).compile()
+            self._compiled = self._run.lower(params, keys, index, self.tunnels).compile()
             check_fits(self._compiled, self.size, self.what, self.devices)
-        out = self._compiled(params, keys)
+        out = self._compiled(params, keys, index, self.tunnels)
         return jax.tree.map(lambda a: np.asarray(a)[:n], out)

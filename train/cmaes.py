@@ -20,7 +20,7 @@ from evosax.algorithms import CMA_ES
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner
-from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective
 
 __all__ = ["CmaesSettings", "run_cmaes"]
 
@@ -42,10 +42,14 @@ class CmaesSettings:
 
 
 def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start,
-              weights=DEFAULT_WEIGHTS, progress=None, devices=None):
-    """Minimise the mean hard cost from the params `start` (its gains are the first mean;
-    its other settings are flown throughout); returns (best point, final mean, history),
-    in unit coordinates of `train.space`.
+              weights=DEFAULT_WEIGHTS, progress=None, devices=None, bank=None,
+              objective_name: str = "mean"):
+    """Minimise the objective (`train.cost.objective` of the hard costs) from the params
+    `start` (its gains are the first mean; its other settings are flown throughout);
+    returns (best point, final mean, history), in unit coordinates of `train.space`.
+
+    With `bank` (a `sim.bank.Bank`), each generation's episodes draw their tunnels from it
+    at random, the same for every candidate.
 
     The best point is the lowest-cost candidate seen (optimistic: its episodes may have
     been kind), the mean is where the distribution ended; re-evaluate both on common
@@ -63,7 +67,8 @@ def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start,
     mean0 = jnp.clip(space.encode(start), 0.0, 1.0)
     state = es.init(k_init, mean0, params)
     runner = BatchRunner(world, config, pop * reps, devices,
-                         what="episodes per generation (population x episodes)")
+                         what="episodes per generation (population x episodes)",
+                         tunnels=None if bank is None else bank.tunnels)
     history = []
     for gen in range(settings.generations):
         k_ask, k_tell, k_eval = jax.random.split(jax.random.fold_in(k_run, gen), 3)
@@ -71,9 +76,15 @@ def run_cmaes(world, config: FlightConfig, settings: CmaesSettings, start,
         inside = jnp.clip(u, 0.0, 1.0)
         penalty = _PENALTY * ((u - inside) ** 2).sum(-1)
         keys = jax.random.split(k_eval, reps)
+        index = None
+        if bank is not None:  # the generation's tunnels, shared by every candidate
+            k_tunnels = jax.random.fold_in(k_eval, 0x7A11)
+            index = np.tile(np.asarray(jax.random.randint(k_tunnels, (reps,), 0, bank.size)),
+                            pop)
         candidates = space.decode(start, jnp.repeat(inside, reps, axis=0))
-        metrics = runner(candidates, jnp.tile(keys, pop))
-        cost = np.asarray(hard_cost(metrics, weights)).reshape(pop, reps).mean(-1)
+        metrics = runner(candidates, jnp.tile(keys, pop), index)
+        episode_costs = np.asarray(hard_cost(metrics, weights)).reshape(pop, reps)
+        cost = np.asarray(objective(episode_costs, objective_name))
         fitness = jnp.asarray(cost) + penalty
         state, _ = es.tell(k_tell, u, fitness, state, params)
         best = int(np.argmin(np.asarray(fitness)))

@@ -27,7 +27,8 @@ import optax
 
 from jaxheading.sim.rollout import FlightConfig, rollout, timing
 from jaxheading.train import space
-from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, smooth_cost
+from jaxheading.sim.bank import pick
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective, smooth_cost
 
 __all__ = ["GradSettings", "run_grad", "grad_config", "smooth_loss", "best_iterate"]
 
@@ -56,30 +57,40 @@ def grad_config(config: FlightConfig, settings: GradSettings, tunnel_length: flo
 
 
 def smooth_loss(world, config: FlightConfig, base, u, keys, weights=DEFAULT_WEIGHTS,
-                with_hard: bool = False):
-    """Mean smooth cost of the params `base` with gains at `u` (unit coords, (n,)) over the
-    episodes `keys`; with `with_hard`, (that, the mean hard cost of the same flights) for
-    `has_aux`."""
+                with_hard: bool = False, tunnels=None, index=None,
+                objective_name: str = "mean"):
+    """The objective of the smooth costs of the params `base` with gains at `u` (unit
+    coords, (n,)) over the episodes `keys` (in tunnels `index` of the bank `tunnels`, if
+    given); with `with_hard`, (that, the same objective of the hard costs) for `has_aux`."""
     params = space.decode(base, u)
     tick_dt = timing(world, config)[3]
 
-    def one(key):
-        m, _ = rollout(world, config, params, key)
+    def one(key, i):
+        tunnel = None if tunnels is None else pick(tunnels, i)
+        m, _ = rollout(world, config, params, key, tunnel)
         return smooth_cost(m, config.duration, tick_dt, weights), hard_cost(m, weights)
 
-    smooth, hard = jax.vmap(one)(keys)
+    index = jnp.zeros(keys.shape[0], jnp.int32) if index is None else index
+    smooth, hard = jax.vmap(one)(keys, index)
+    loss = objective(smooth, objective_name)
     if with_hard:
-        return smooth.mean(), jax.lax.stop_gradient(hard.mean())
-    return smooth.mean()
+        return loss, jax.lax.stop_gradient(objective(hard, objective_name))
+    return loss
 
 
 def run_grad(world, config: FlightConfig, settings: GradSettings, start,
-             weights=DEFAULT_WEIGHTS, progress=None):
-    """Adam on the smooth cost from the params `start` (its gains are the first point, its
-    other settings are flown throughout); returns (final unit point, history)."""
-    config = grad_config(config, settings, float(world.meta.length))
+             weights=DEFAULT_WEIGHTS, progress=None, bank=None,
+             objective_name: str = "mean"):
+    """Adam on the smooth objective from the params `start` (its gains are the first point,
+    its other settings are flown throughout); returns (final unit point, history). With
+    `bank` (a `sim.bank.Bank`), each step's episodes draw their tunnels from it."""
+    shortest = float(world.meta.length) if bank is None else \
+        min(float(w.meta.length) for w in bank.worlds)
+    config = grad_config(config, settings, shortest)
+    tunnels = None if bank is None else bank.tunnels
     value_and_grad = jax.jit(jax.value_and_grad(
-        lambda u, keys: smooth_loss(world, config, start, u, keys, weights, True),
+        lambda u, keys, index, tunnels: smooth_loss(world, config, start, u, keys, weights,
+                                                    True, tunnels, index, objective_name),
         has_aux=True))
     optimiser = optax.chain(optax.clip_by_global_norm(settings.clip),
                             optax.adam(settings.learning_rate))
@@ -89,7 +100,14 @@ def run_grad(world, config: FlightConfig, settings: GradSettings, start,
     from jaxheading.memory import check_fits
 
     keys0 = jax.random.split(key, settings.episodes)  # compile once, refuse what cannot fit
-    value_and_grad = value_and_grad.lower(u, keys0).compile()
+
+    def tunnel_index(keys):
+        if bank is None:
+            return jnp.zeros(settings.episodes, jnp.int32)
+        return jax.random.randint(jax.random.fold_in(keys[0], 0x7A11), (settings.episodes,),
+                                  0, bank.size)
+
+    value_and_grad = value_and_grad.lower(u, keys0, tunnel_index(keys0), tunnels).compile()
     check_fits(value_and_grad, settings.episodes, "episodes per step (over the horizon)",
                devices=[jax.devices()[0]])
     history = []
@@ -97,7 +115,7 @@ def run_grad(world, config: FlightConfig, settings: GradSettings, start,
         draw = step if settings.fresh_episodes else 0
         keys = jax.random.split(jax.random.fold_in(key, draw), settings.episodes)
         point = np.asarray(u)
-        (loss, hard), grad = value_and_grad(u, keys)
+        (loss, hard), grad = value_and_grad(u, keys, tunnel_index(keys), tunnels)
         if not bool(jnp.all(jnp.isfinite(grad))):
             raise FloatingPointError(f"non-finite gradient at step {step}: {grad}")
         updates, opt_state = optimiser.update(grad, opt_state, u)

@@ -24,7 +24,9 @@ __all__ = ["provenance", "write_json", "write_csv", "write_bundle", "plot_heatma
 _PACKAGES = ("jaxheading", "jax", "jaxlib", "mujoco", "mujoco-mjx", "evosax", "optax", "numpy")
 
 
-def provenance(tunnel_text: str, tunnel_spec, seed: int) -> dict:
+def provenance(tunnels: dict, seed: int) -> dict:
+    """Date, versions and devices, with `tunnels` (what was flown: a tunnel and its spec, or
+    a family and its ranges) and the run's seed."""
     import jax
 
     versions = {}
@@ -35,7 +37,7 @@ def provenance(tunnel_text: str, tunnel_spec, seed: int) -> dict:
             versions[name] = None
     return {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "tunnel": tunnel_text, "tunnel_spec": tunnel_spec.to_dict(), "seed": seed,
+        **tunnels, "seed": seed,
         "versions": versions, "python": platform.python_version(),
         "devices": [str(d) for d in jax.devices()], "platform": jax.devices()[0].platform,
     }

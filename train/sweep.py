@@ -33,7 +33,7 @@ from jaxheading.params import params_from_settings
 from jaxheading.sim.rollout import FlightConfig, Metrics
 from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner
-from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
+from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective
 from jaxheading.train.files import identity, sealed, unseal, write_atomic
 from jaxheading.train.space import grid_points
 
@@ -60,6 +60,7 @@ class SweepSettings:
     estimator: dict = dataclasses.field(default_factory=dict)  # settings off the defaults
     tunnel_spec: dict | None = None  # the tunnel's content (a file's text can change)
     weights_sha256: str | None = None  # method cnn: a digest of the network's weights
+    family: dict | None = None  # a tunnel family's ranges and seeds (episode e: tunnel e)
 
     @property
     def identity(self) -> str:
@@ -162,8 +163,10 @@ def check_sweep(out: Path, settings: SweepSettings):
 
 def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights=DEFAULT_WEIGHTS,
               progress=None, max_chunks: int | None = None, devices=None,
-              process_index: int = 0, process_count: int = 1):
+              process_index: int = 0, process_count: int = 1, bank=None):
     """Fly every missing chunk of the sweep that this process owns; return the number flown.
+
+    With `bank` (a `sim.bank.Bank`), episode e flies tunnel e % bank.size in every cell.
 
     With `process_count` P > 1 this process flies only the chunks c with c % P ==
     `process_index`, on `devices` (default: its local devices; never another process's, so
@@ -198,13 +201,17 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
         if max_chunks is not None and flown >= max_chunks:
             break
         runner = runner or BatchRunner(world, config, settings.chunk, devices,
-                                       what="episodes per chunk")
+                                       what="episodes per chunk",
+                                       tunnels=None if bank is None else bank.tunnels)
         candidates = space.decode(base, u[cell[items]])
-        metrics = runner(candidates, keys[episode[items]])
+        index = None if bank is None else episode[items] % bank.size
+        metrics = runner(candidates, keys[episode[items]], index)
         cost = np.asarray(hard_cost(metrics, weights))
         rows = []
         for j, (ci, ei) in enumerate(zip(cell[items], episode[items], strict=True)):
             row = {"cell": int(ci), "episode": int(ei)}
+            if bank is not None:
+                row["tunnel_seed"] = int(bank.seeds[ei % bank.size])
             row.update({a.name: float(getattr(candidates, a.name)[j]) for a in axes})
             row.update({f: float(getattr(metrics, f)[j]) for f in METRIC_FIELDS})
             row["cost"] = float(cost[j])
@@ -253,9 +260,11 @@ def sweep_table(out, settings: SweepSettings) -> list[dict]:
     for cell in sorted(by_cell):
         group = by_cell[cell]
         mean = lambda key: float(np.mean([float(r[key]) for r in group]))  # noqa: B023
+        costs = [float(r["cost"]) for r in group]
         entry = {"cell": cell, **{a: float(group[0][a]) for a in axes},
                  "episodes": len(group), "success_rate": mean("success"),
-                 "crash_rate": mean("crashed"), "cost": mean("cost")}
+                 "crash_rate": mean("crashed"), "cost": mean("cost"),
+                 "cvar10": float(objective(np.asarray(costs), "cvar10"))}
         for key in ("progress_frac", "rms_lateral", "rms_yaw_rate", "sign_flips_per_s",
                     "min_clearance"):
             entry[key] = mean(key)

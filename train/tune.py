@@ -15,25 +15,30 @@ import numpy as np
 from jaxheading import methods
 from jaxheading.params import params_from_settings, settings_of
 from jaxheading.runtime.schema import RUN_LIMITS
+from jaxheading.sim import families
+from jaxheading.sim.bank import make_bank, single_bank
 from jaxheading.sim.rollout import FlightConfig, tunnel_duration
 from jaxheading.sim.tunnel import parse_tunnel
-from jaxheading.sim.world import make_world
 from jaxheading.train import report, space
 from jaxheading.train.batch import BatchRunner
-from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost
+from jaxheading.train.cost import DEFAULT_WEIGHTS, OBJECTIVES, hard_cost
 
 __all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "NUMBERS", "CELLS_MAX", "check_settings", "run_tune",
            "run_sweep_report"]
 
+# `tunnels`: a family (sim.families: a preset or a .json of ranges), tuned on its train
+# seeds and judged on its held-out ones, or one tunnel (sim.tunnel.parse_tunnel), judged on
+# new episodes in it. `tunnel` is accepted for it (older reports' config.json).
 TUNE_DEFAULTS = {
-    "tunnel": "mjolkudd", "method": "lidar", "search": "cmaes", "budget": 192, "seed": 0,
-    "out": "reports/tune", "population": 8, "episodes": 4, "eval_episodes": 16,
+    "tunnels": "mixed", "method": "lidar", "search": "cmaes", "budget": 192, "seed": 0,
+    "out": "reports/tune", "population": 8, "episodes": 4, "eval_episodes": 32,
+    "train_tunnels": 32, "eval_tunnels": 16, "objective": "mean",
     "duration": 0.0, "horizon": 12.0, "learning_rate": 0.08, "weights": None, "estimator": {},
 }
 SWEEP_DEFAULTS = {
-    "tunnel": "mjolkudd", "method": "lidar", "cells": "8x8", "episodes": 8, "seed": 0,
+    "tunnels": "mjolkudd", "method": "lidar", "cells": "8x8", "episodes": 8, "seed": 0,
     "out": "reports/sweep", "chunk": 64, "duration": 0.0, "eval_episodes": 32,
-    "weights": None, "estimator": {},
+    "objective": "mean", "weights": None, "estimator": {},
 }
 
 
@@ -45,6 +50,8 @@ NUMBERS = {
     "population": (int, 4, 4096, False),  # CMA-ES needs 4
     "episodes": (int, 1, 4096, False),  # per candidate or cell
     "eval_episodes": (int, 1, _BATCH, False),
+    "train_tunnels": (int, 1, 4096, False),  # each is built and kept on the device
+    "eval_tunnels": (int, 1, 4096, False),
     "chunk": (int, 1, _BATCH, False),
     "seed": (int, 0, RUN_LIMITS["seed"], False),
     "duration": ((int, float), 0, RUN_LIMITS["duration"], False),  # 0: fly the tunnel
@@ -52,13 +59,18 @@ NUMBERS = {
     "learning_rate": ((int, float), 0, 10.0, True),
 }
 CELLS_MAX = 256  # per axis: 65536 cells; finer steps across a gain's range are below the noise
-_TEXTS = ("tunnel", "method", "search", "out", "cells")
+_TEXTS = ("tunnels", "method", "search", "out", "cells", "objective")
 
 
 def check_settings(settings: dict, defaults: dict) -> dict:
     """Defaults filled in, types and ranges checked: one ValueError naming the problem."""
     if not isinstance(settings, dict):
         raise ValueError(f"settings must be an object, got {type(settings).__name__}")
+    if "tunnel" in settings:  # the older name
+        settings = dict(settings)
+        if settings.get("tunnels") is not None:
+            raise ValueError("give tunnels or tunnel, not both")
+        settings["tunnels"] = settings.pop("tunnel")
     unknown = sorted(set(settings) - set(defaults))
     if unknown:
         raise ValueError(f"unknown settings {unknown}; known: {sorted(defaults)}")
@@ -82,7 +94,13 @@ def check_settings(settings: dict, defaults: dict) -> dict:
         raise ValueError(f"population x episodes = {s['population'] * s['episodes']} episodes "
                          f"per generation; at most {_BATCH}")
     spec = methods.get(s["method"]).spec  # ValueError naming the methods
-    parse_tunnel(s["tunnel"])  # raises with its own message
+    if families.is_family(s["tunnels"]):
+        families.load_family(s["tunnels"])  # raises with its own message
+    else:
+        parse_tunnel(s["tunnels"])
+    if s["objective"] not in OBJECTIVES:
+        raise ValueError(f"unknown objective {s['objective']!r}; choose one of "
+                         f"{list(OBJECTIVES)}")
     s["estimator"] = _fixed_settings(spec, s["estimator"])
     if bool(spec.weights) != bool(s.get("weights")):
         raise ValueError("method cnn needs --weights (a bundle, a train-cnn folder or a .npz)"
@@ -119,16 +137,33 @@ def _cells(text) -> tuple[int, int]:
     return a, b
 
 
-def _world_and_config(s: dict):
-    spec = parse_tunnel(s["tunnel"])
-    world = make_world(spec)
-    duration = float(s["duration"]) or tunnel_duration(world)
+def _banks(s: dict, train_tunnels: int):
+    """(train bank, held-out bank, family) of `s["tunnels"]`: for one tunnel, the same bank
+    of that tunnel twice and no family (held out means new episodes in it)."""
+    text = s["tunnels"]
+    if not families.is_family(text):
+        bank = single_bank(parse_tunnel(text))
+        return bank, bank, None
+    family = families.load_family(text)
+    train = make_bank(family, families.seeds(family, "train", train_tunnels))
+    held = make_bank(family, families.seeds(family, "heldout", s.get("eval_tunnels", 1)))
+    return train, held, family
+
+
+def _config(s: dict, duration: float):
     cnn = None
     if s["method"] == "cnn":
         from jaxheading.cnn import load_model
 
         cnn = load_model(s["weights"])
-    return spec, world, FlightConfig(method=s["method"], duration=duration, cnn=cnn)
+    return FlightConfig(method=s["method"], duration=float(s["duration"]) or duration, cnn=cnn)
+
+
+def _tunnels_record(s: dict, bank, family) -> dict:
+    """What a report and a bundle's provenance say about the tunnels flown."""
+    if family is None:
+        return {"tunnel": s["tunnels"], "tunnel_spec": bank.draws[0].spec.to_dict()}
+    return {"tunnels": s["tunnels"], "family": families.family_to_dict(family)}
 
 
 def _weights_digest(model) -> str | None:
@@ -146,38 +181,41 @@ def _weights_digest(model) -> str | None:
     return digest.hexdigest()
 
 
-def _summary(metrics, weights=DEFAULT_WEIGHTS) -> dict:
-    from jaxheading.sim.metrics import aggregate
-
-    out = aggregate(metrics)
-    out["cost"] = float(np.mean(np.asarray(hard_cost(metrics, weights))))
-    return out
-
-
-def _evaluate(runner: BatchRunner, params, keys) -> dict:
-    n = keys.shape[0]
-    batch = jax.tree.map(lambda v: np.full((n,), float(v), np.float32), params)
-    return _summary(runner(batch, keys))
-
-
 def run_tune(s: dict, say=print) -> dict:
-    """CMA-ES or Adam from the paper's gains; before/after on common evaluation episodes."""
+    """CMA-ES or Adam from the paper's gains on the train tunnels; the candidates compared on
+    validation episodes in those tunnels; the paper's gains and the chosen ones judged on
+    the held-out tunnels (or, for one tunnel, on new episodes in it)."""
     from tqdm import tqdm
 
-    from jaxheading.train.sweep import episode_keys
+    from jaxheading.train.cost import worst_count
+    from jaxheading.train.evaluation import (
+        comparison_table,
+        evaluate_bank,
+        plot_robustness,
+        runner_for,
+    )
 
     out = Path(s["out"])
-    spec, world, config = _world_and_config(s)
     method = s["method"]
-    prov = report.provenance(s["tunnel"], spec, s["seed"])
+    train, held, family = _banks(s, s["train_tunnels"])
+    world = train.world
+    config = _config(s, max(train.duration, held.duration))
+    prov = report.provenance(_tunnels_record(s, train, family), s["seed"])
     report.write_json(out / "config.json", {"command": "tune", **{k: v for k, v in s.items()
                                                                  if k != "cells_shape"}})
     start = time.perf_counter()
-    eval_keys = episode_keys(s["seed"] + 1, s["eval_episodes"])  # never searched on
-    evaluator = BatchRunner(world, config, s["eval_episodes"], what="evaluation episodes")
+    episodes = s["eval_episodes"]
+    check = runner_for(world, config, train, episodes)  # validation: train tunnels, new keys
+    final = check if held is train else runner_for(world, config, held, episodes)
+    rank = "cost" if s["objective"] == "mean" else "cvar10"
+
+    def validate(params):  # seed + 2: never searched on, never reported as held out
+        return evaluate_bank(check, params, train, episodes, s["seed"] + 2).overall
+
     paper = params_from_settings(method, s["estimator"])  # the paper's gains
-    before = _evaluate(evaluator, paper, eval_keys)
-    say(f"paper gains: cost {before['cost']:.3f}, success {before['success_rate']:.0%}")
+    paper_check = validate(paper)
+    say(f"paper gains on {'validation episodes' if family else s['tunnels']}: cost "
+        f"{paper_check['cost']:.3f}, success {paper_check['success_rate']:.0%}")
     if s["search"] == "cmaes":
         from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 
@@ -191,7 +229,8 @@ def run_tune(s: dict, say=print) -> dict:
                 bar.write(f"gen {h['generation']:>3}  best {h['best']:.3f}  mean "
                           f"{h['mean']:.3f}  std {h['std']:.3f}  success "
                           f"{h['success_rate']:.0%}")
-            best_u, mean_u, history = run_cmaes(world, config, cs, paper, progress=log)
+            best_u, mean_u, history = run_cmaes(world, config, cs, paper, progress=log,
+                                                bank=train, objective_name=s["objective"])
         candidates = {"best": best_u, "mean": mean_u}
         rollouts = cs.rollouts
     else:
@@ -206,38 +245,64 @@ def run_tune(s: dict, say=print) -> dict:
                 bar.update(1)
                 bar.write(f"step {h['step']:>3}  smooth loss {h['loss']:.3f}  hard cost "
                           f"{h['hard_cost']:.3f}  |grad| {h['grad_norm']:.3g}")
-            final_u, history = run_grad(world, config, gs, paper, progress=log)
+            final_u, history = run_grad(world, config, gs, paper, progress=log, bank=train,
+                                        objective_name=s["objective"])
         candidates = {"final": final_u, "best": best_iterate(history)}
         rollouts = gs.rollouts
-    scored = {name: _evaluate(evaluator, space.decode(paper, u), eval_keys)
-              for name, u in candidates.items()}
-    chosen = min(scored, key=lambda n: scored[n]["cost"])
+    scored = {name: validate(space.decode(paper, u)) for name, u in candidates.items()}
+    chosen = min(scored, key=lambda n: scored[n][rank])
     tuned = space.decode(paper, candidates[chosen])
-    after = scored[chosen]
-    if after["cost"] > before["cost"]:  # never export something worse than the paper
-        chosen, tuned, after = "paper", paper, before
+    if scored[chosen][rank] > paper_check[rank]:  # never export something worse than the paper
+        chosen, tuned = "paper", paper
+    judged = {"paper": evaluate_bank(final, paper, held, episodes, s["seed"] + 1),
+              "tuned": evaluate_bank(final, tuned, held, episodes, s["seed"] + 1)}
+    before, after = judged["paper"].overall, judged["tuned"].overall
     elapsed = time.perf_counter() - start
+    where = (f"held-out tunnels of {s['tunnels']} ({held.size} tunnels, {episodes} episodes)"
+             if family else f"{s['tunnels']} ({episodes} held-out episodes)")
     table = report.before_after_table(before, after)
     tuned_dict = space.gains_of(tuned)
+    worst = [dict(r, name=_member_name(s, family, r["seed"])) for r in judged["tuned"].worst()]
     summary = {"command": "tune", "search": s["search"], "method": method,
-               "search_rollouts": rollouts, "eval_episodes": s["eval_episodes"],
+               "objective": s["objective"], "search_rollouts": rollouts,
+               "eval_episodes": episodes, "judged_on": where,
                "paper_gains": space.gains_of(paper), "tuned_gains": tuned_dict,
                "flown": settings_of(tuned), "chosen": chosen, "before": before,
-               "after": after, "candidates": scored, "seconds": elapsed,
+               "after": after, "validation": {"paper": paper_check, **scored},
+               "bins": {k: v.bins for k, v in judged.items()}, "worst_tunnels": worst,
+               "cvar_episodes": worst_count(episodes), "seconds": elapsed,
                "provenance": prov}
     report.write_json(out / "summary.json", summary)
     report.write_csv(out / "history.csv", history)
+    for name, ev in judged.items():
+        report.write_csv(out / f"heldout_{name}.csv", ev.tunnels)
     key = "best" if s["search"] == "cmaes" else "loss"
-    title = (f"{s['search']} on {s['tunnel']} ({method})" +
+    title = (f"{s['search']} on {s['tunnels']} ({method})" +
              ("" if key == "best" else ": smooth loss"))
     report.plot_convergence(out, history, key, title,
-                            reference=before["cost"] if key == "best" else None)
+                            reference=paper_check["cost"] if key == "best" else None)
+    if family is not None:
+        plot_robustness(out / "robustness.png", judged, f"{method} on held-out tunnels of "
+                        f"{s['tunnels']}: paper vs tuned gains")
     report.write_bundle(out, tuned, after, prov, model=config.cnn)
+    say(f"judged on {where}:")
     say(table)
+    if family is not None:
+        say(comparison_table(judged))
+        say("worst held-out tunnels (tuned gains): " + ", ".join(
+            f"{r['name']} (cost {r['cost']:.2f})" for r in worst))
     axes = space.axes(method)
     say("tuned: " + ", ".join(f"{a.name} {tuned_dict[a.name]:.3f}" for a in axes) +
         f"  ({rollouts} search rollouts, {elapsed:.0f} s); report in {out}/")
     return summary
+
+
+def _member_name(s: dict, family, seed: int) -> str:
+    """How to fly a family's tunnel again: `FAMILY:SEED` for a preset family."""
+    if family is None:
+        return s["tunnels"]
+    return f"{family.name}:{seed}" if s["tunnels"] in families.FAMILIES else \
+        f"seed {seed} of {s['tunnels']}"
 
 
 def run_sweep_report(s: dict, say=print, process_index: int = 0,
@@ -261,12 +326,18 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     )
 
     out = Path(s["out"])
-    spec, world, config = _world_and_config(s)
-    settings = SweepSettings(method=s["method"], tunnel=s["tunnel"], cells=s["cells_shape"],
+    # a family: episode e of every cell flies train tunnel e (as many tunnels as episodes)
+    bank, _, family = _banks({**s, "eval_tunnels": 1}, s["episodes"])
+    world = bank.world
+    config = _config(s, bank.duration)
+    record = _tunnels_record(s, bank, family)
+    settings = SweepSettings(method=s["method"], tunnel=s["tunnels"], cells=s["cells_shape"],
                              episodes=s["episodes"], seed=s["seed"], chunk=s["chunk"],
                              duration=config.duration, weights=s.get("weights"),
-                             estimator=s["estimator"], tunnel_spec=spec.to_dict(),
-                             weights_sha256=_weights_digest(config.cnn))
+                             estimator=s["estimator"], tunnel_spec=record.get("tunnel_spec"),
+                             weights_sha256=_weights_digest(config.cnn),
+                             family=None if family is None else
+                             {**record["family"], "seeds": list(bank.seeds)})
     lead = process_index == 0
     check_sweep(out, settings)  # a different sweep in OUT is refused before anything is written
     if lead:
@@ -279,7 +350,8 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     with tqdm(total=owned_items(settings, process_index, process_count), desc=desc,
               unit="episode", leave=False, disable=None) as bar:
         mine = run_sweep(world, config, settings, out, progress=bar.update,
-                         process_index=process_index, process_count=process_count)
+                         process_index=process_index, process_count=process_count,
+                         bank=None if family is None else bank)
     flown_by = gather_from_processes("jaxheading/sweep/flown", mine, process_index,
                                      process_count)
     flown = sum(flown_by)
@@ -297,9 +369,9 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     axes = space.axes(s["method"])
     report.write_csv(out / "sweep.csv", table)
     report.plot_heatmaps(out, table, axes, settings.cells)
-    best = min(table, key=lambda r: r["cost"])
+    best = min(table, key=lambda r: r["cost" if s["objective"] == "mean" else "cvar10"])
     best_params = settings.base_params().replace(**{a.name: best[a.name] for a in axes})
-    prov = report.provenance(s["tunnel"], spec, s["seed"])
+    prov = report.provenance(record, s["seed"])
     summary = {"command": "sweep", "method": s["method"], "cells": list(settings.cells),
                "episodes_per_cell": settings.episodes, "rollouts": total,
                "chunks_flown_now": flown, "processes": process_count,

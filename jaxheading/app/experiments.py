@@ -227,8 +227,14 @@ def _add_experiment_args(parser):
     """Flags shared by sweep and tune; None means 'from --config, else the default'."""
     parser.add_argument("--config", metavar="FILE",
                         help="a report's config.json: re-run that experiment")
-    parser.add_argument("--tunnel", metavar="T",
-                        help="preset, random:SEED or JSON file (default mjolkudd)")
+    parser.add_argument("--tunnels", "--tunnel", metavar="T", dest="tunnels",
+                        help="a tunnel family (mjolkudd, mine790, mixed, or a .json of ranges): "
+                             "tuned on its train seeds, judged on held-out ones; or one tunnel "
+                             "(a preset, random:SEED or a .json of TunnelSpec fields). Default: "
+                             "tune mixed, sweep mjolkudd")
+    parser.add_argument("--objective", choices=("mean", "cvar10"),
+                        help="mean episode cost (default), or cvar10: the mean of the worst "
+                             "10%% of episodes (robust)")
     parser.add_argument("--method", help=f"{', '.join(schema.method_names())} "
                         f"(default lidar)")
     add_weights(parser)
@@ -289,5 +295,9 @@ def add_parsers(sub) -> None:
     tune.add_argument("--population", type=int, help="CMA-ES population (default 8)")
     tune.add_argument("--horizon", type=float, help="gradient horizon, s (default 12)")
     tune.add_argument("--learning-rate", type=float, dest="learning_rate")
+    tune.add_argument("--train-tunnels", type=int, dest="train_tunnels",
+                      help="family tunnels searched on (default 32)")
+    tune.add_argument("--eval-tunnels", type=int, dest="eval_tunnels",
+                      help="held-out family tunnels judged on (default 16)")
     add_setting_flags(tune, gains=False, title="estimator settings held fixed")
     tune.set_defaults(func=cmd_tune)
