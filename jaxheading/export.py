@@ -2,6 +2,7 @@
 
     estimator_from_params(params, model=None) -> dict     every setting, JSON-ready
     export_bundle(path, params, model=None, provenance=None) -> Path
+    load_flight(path) -> (params, model or None, Bundle)   back: what the bundle flies
 
 The params pytree is what was flown or tuned (`jaxheading.methods`); the bundle holds
 exactly its settings, plus, for the CNN, the network's shape and weights. The bundle
@@ -12,11 +13,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from jaxheading.params import settings_of
+from jaxheading.params import params_from_settings, settings_of
 from jaxheading.runtime import schema
 from jaxheading.runtime.bundle import BundleError, check_estimator, write_bundle
 
-__all__ = ["estimator_from_params", "export_bundle"]
+__all__ = ["estimator_from_params", "export_bundle", "load_flight"]
 
 
 def _method_of(params) -> schema.Method:
@@ -59,3 +60,19 @@ def export_bundle(path, params, model=None, provenance=None) -> Path:
     elif model is not None:
         raise ValueError(f"model= applies to method cnn only, not {spec.name}")
     return write_bundle(path, spec.name, estimator, weights, provenance)
+
+
+def load_flight(path):
+    """(params, model, bundle): a bundle's params pytree with exactly its settings and, for
+    a learned method, its network. Errors (`BundleError`) name the file and the problem."""
+    from jaxheading.runtime.bundle import read_bundle
+
+    bundle = read_bundle(path)
+    params = params_from_settings(bundle.method, bundle.estimator)
+    model = None
+    if schema.METHODS[bundle.method].weights:
+        from jaxheading.cnn import Architecture, model_from_weights
+
+        model = model_from_weights(bundle.weights["cnn"],
+                                   Architecture.from_dict(bundle.estimator["arch"]))
+    return params, model, bundle

@@ -21,7 +21,8 @@ from jaxheading.sim import families as _families
 from jaxheading.sim.metrics import TunnelArrays
 from jaxheading.sim.rays import Scene, scene_of, scene_size
 
-__all__ = ["Tunnel", "Bank", "tunnel_of", "stack_tunnels", "make_bank", "single_bank", "pick",
+__all__ = ["Tunnel", "Bank", "tunnel_of", "stack_tunnels", "bank_of", "make_bank", "single_bank",
+           "pick",
            "with_sensors"]
 
 _FAR = 1e6  # m: where padding clutter sits, never the nearest surface
@@ -123,26 +124,29 @@ class Bank:
         return max(tunnel_duration(w) for w in self.worlds)
 
 
-def make_bank(family, seeds) -> Bank:
-    """The family's tunnels for `seeds` (`sim.families.draw`), built and stacked."""
+def bank_of(draws, family=None, seeds=None) -> Bank:
+    """A bank of the given `sim.families.Draw`s (tunnel specs with sensor values), built and
+    stacked; `seeds` name them (default: their specs' seeds)."""
     from jaxheading.sim.world import make_world
 
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds:
-        raise ValueError("a tunnel bank needs at least one seed")
-    draws = tuple(_families.draw(family, s) for s in seeds)
+    draws = tuple(draws)
+    if not draws:
+        raise ValueError("a tunnel bank needs at least one tunnel")
     worlds = tuple(make_world(d.spec) for d in draws)
+    seeds = tuple(int(s) for s in (seeds or [d.spec.seed for d in draws]))
     return Bank(family=family, seeds=seeds, draws=draws, worlds=worlds,
                 tunnels=stack_tunnels(worlds, [d.sensors for d in draws]))
 
 
+def make_bank(family, seeds) -> Bank:
+    """The family's tunnels for `seeds` (`sim.families.draw`)."""
+    seeds = tuple(int(s) for s in seeds)
+    return bank_of([_families.draw(family, s) for s in seeds], family, seeds)
+
+
 def single_bank(spec) -> Bank:
     """A bank of one tunnel (`spec`, a `TunnelSpec`), with the flight's own sensors."""
-    from jaxheading.sim.world import make_world
-
-    world = make_world(spec)
-    return Bank(family=None, seeds=(spec.seed,), draws=(_families.Draw(spec, {}),),
-                worlds=(world,), tunnels=stack_tunnels([world]))
+    return bank_of([_families.Draw(spec, {})])
 
 
 def with_sensors(config, sensors: dict):

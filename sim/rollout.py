@@ -366,8 +366,10 @@ def fly(world, config: FlightConfig, params, keys, tunnels: Tunnel | None = None
 
 
 def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
-                progress=None, check_memory: bool = True, tunnels: Tunnel | None = None):
+                progress=None, check_memory: bool = True, tunnels: Tunnel | None = None,
+                tunnel: Tunnel | None = None):
     """`fly` run as jitted chunks of `chunk_s` seconds, calling `progress(ticks)` after each.
+    `tunnels` (stacked, one per drone) or `tunnel` (one for all) replace the world's own.
 
     Same numbers as `fly` (per-tick keys are folded from the tick count); this is what the
     CLI uses to show a progress bar. Returns (Metrics, Trace or None) on the host.
@@ -381,8 +383,10 @@ def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
     params = broadcast_params(params, n)
     n_ticks = timing(world, config)[2]
     chunk = max(1, min(n_ticks, int(round(chunk_s * _sensor_hz(config)))))
+    if tunnels is not None and tunnel is not None:
+        raise ValueError("give tunnels (one per drone) or tunnel (one for all), not both")
     axis = 0 if tunnels is not None else None  # None: one tunnel shared by every drone
-    tunnels = _own(world, tunnels)
+    tunnels = _own(world, tunnels if tunnels is not None else tunnel)
     init = jax.jit(jax.vmap(lambda k, t: init_state(world, config, k, t), in_axes=(0, axis)))
     shapes = jax.eval_shape(init, keys, tunnels)
     runners = {}  # ticks per call -> compiled vmapped advance (at most two sizes)

@@ -147,7 +147,7 @@ def frame_size(text: str) -> tuple[int, int]:
 
 def add_weights(parser) -> None:
     learned = [m for m, spec in schema.METHODS.items() if spec.weights]
-    parser.add_argument("--weights", "--bundle", dest="weights", metavar="W",
+    parser.add_argument("--weights", dest="weights", metavar="W",
                         help=f"method {', '.join(learned)}: a bundle, a train-cnn folder or "
                              f"a weights .npz")
 
@@ -164,16 +164,23 @@ def add_tunnel(parser, positional=False):
     names = ["tunnel"] if positional else ["--tunnel"]
     kwargs = {} if positional else {"default": "mjolkudd"}
     parser.add_argument(*names, metavar="T", **kwargs,
-                        help="preset (mjolkudd, mine790, straight), random:SEED, or a "
-                             "JSON file of generator parameters (see README)")
+                        help="preset (mjolkudd, mine790, straight), random:SEED, a family "
+                             "member FAMILY:SEED (e.g. mixed:1000003), or a JSON file of "
+                             "generator parameters (see README)")
 
 
 def parse_tunnel(args):
-    """Turn args.tunnel into a TunnelSpec (keeping the text); a bad one is a usage error."""
+    """Turn args.tunnel into a TunnelSpec (keeping the text) and args.tunnel_sensors (the
+    sensor nuisances of a family member FAMILY:SEED, else {}); a bad one is a usage error."""
+    from jaxheading.sim.families import parse_member
     from jaxheading.sim.tunnel import parse_tunnel
 
-    args.tunnel_text = args.tunnel
+    args.tunnel_text, args.tunnel_sensors = args.tunnel, {}
     try:
-        args.tunnel = parse_tunnel(args.tunnel)
+        member = parse_member(args.tunnel)
+        if member is not None:
+            args.tunnel, args.tunnel_sensors = member.spec, member.sensors
+        else:
+            args.tunnel = parse_tunnel(args.tunnel)
     except ValueError as err:
         raise CliError("--tunnel", err) from None

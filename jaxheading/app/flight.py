@@ -21,24 +21,52 @@ from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import schema
 
 
+def _bundle_flight(args):
+    """(params, cnn) of `--bundle`: exactly its settings; flags that would change them are
+    refused, so the flight is the bundle's."""
+    from jaxheading.export import load_flight
+
+    if args.weights:
+        raise ValueError("--bundle holds its own network: give --bundle or --weights")
+    try:
+        params, cnn, bundle = load_flight(args.bundle)
+    except ValueError as err:  # BundleError: the file is at fault, not the flags
+        raise CliError(None, err, DATA) from None  # names the file
+    if args.method not in (None, bundle.method):
+        raise ValueError(f"--method {args.method}, but --bundle {args.bundle} is a "
+                         f"{bundle.method} bundle")
+    args.method = bundle.method
+    flags = settings_from_flags(args, bundle.method)
+    if flags:
+        raise ValueError(f"--bundle flies the bundle's own settings; drop "
+                         f"{', '.join(sorted(flags))} (or `jaxheading export --bundle` a "
+                         f"changed copy first)")
+    return params, cnn
+
+
 def _flight_setup(args):
-    """(world, config, params) for `fly`: the paper's settings, then the setting flags."""
+    """(world, config, params) for `fly`: a bundle's settings (`--bundle`), or the paper's
+    settings and then the setting flags."""
     from jaxheading.params import params_from_settings
     from jaxheading.sim.rollout import FlightConfig, tunnel_duration
     from jaxheading.sim.world import make_world
 
-    check_weights_flag(args.method, args.weights)
-    settings = settings_from_flags(args, args.method)
-    cnn = None
-    if args.weights:
-        from jaxheading.cnn import load_model
+    if args.bundle:
+        params, cnn = _bundle_flight(args)
+    else:
+        args.method = args.method or "lidar"
+        check_weights_flag(args.method, args.weights)
+        settings = settings_from_flags(args, args.method)
+        cnn = None
+        if args.weights:
+            from jaxheading.cnn import load_model
 
-        try:
-            cnn = load_model(args.weights)
-        except ValueError as err:  # BundleError too: the file is at fault, not the flags
-            raise CliError(None, err, DATA) from None  # names the file
-        settings["size"] = cnn.arch.size
-    params = params_from_settings(args.method, settings)
+            try:
+                cnn = load_model(args.weights)
+            except ValueError as err:  # BundleError too: the file is at fault, not the flags
+                raise CliError(None, err, DATA) from None  # names the file
+            settings["size"] = cnn.arch.size
+        params = params_from_settings(args.method, settings)
     world = make_world(args.tunnel)
     duration = args.duration or tunnel_duration(world)
     config = FlightConfig(method=args.method, duration=float(duration),
@@ -49,23 +77,26 @@ def _flight_setup(args):
 
 def cmd_fly(args) -> int:
     """Fly N MAVs down a tunnel in closed loop and report the metrics."""
-    import jax
     from tqdm import tqdm
 
     from jaxheading.sim import plots, video
+    from jaxheading.sim.bank import tunnel_of
     from jaxheading.sim.metrics import aggregate, per_drone
     from jaxheading.sim.rollout import fly_chunked, timing
     from jaxheading.train.space import gains_of
+    from jaxheading.train.sweep import episode_keys
 
     try:
         world, config, params = _flight_setup(args)
     except ValueError as err:
         raise CliError("fly", err) from None
     n_ticks = timing(world, config)[2]
-    keys = jax.random.split(jax.random.key(args.seed), args.drones)
+    keys = episode_keys(args.seed, args.drones)  # drone j flies episode j, as in tune/evaluate
+    tunnel = tunnel_of(world, args.tunnel_sensors) if args.tunnel_sensors else None
     with tqdm(total=n_ticks, desc=f"fly {args.method} x{args.drones}", unit="tick",
               disable=True if args.json else None, leave=False) as bar:
-        metrics, trace = fly_chunked(world, config, params, keys, progress=bar.update)
+        metrics, trace = fly_chunked(world, config, params, keys, progress=bar.update,
+                                     tunnel=tunnel)
     summary = aggregate(metrics)
     drones = per_drone(metrics)
     gains = gains_of(params)
@@ -103,6 +134,87 @@ def cmd_fly(args) -> int:
     return 0
 
 
+def _evaluation_plan(args, bundle):
+    """(tunnels text, seed) for `evaluate`: the flags, else what the bundle's provenance
+    says it was tuned on and the seed its tune judged with (tune's seed + 1)."""
+    from jaxheading.train.tune import TUNE_DEFAULTS
+
+    prov = bundle.provenance or {}
+    tunnels = args.tunnels or prov.get("tunnels") or prov.get("tunnel") or \
+        TUNE_DEFAULTS["tunnels"]
+    tuned_seed = prov.get("seed")
+    seed = args.seed if args.seed is not None else (
+        int(tuned_seed) + 1 if isinstance(tuned_seed, int) else 0)
+    return tunnels, seed
+
+
+def cmd_evaluate(args) -> int:
+    """Fly a bundle (and the paper's gains) on held-out tunnels; per tunnel, per curvature
+    bin and overall, with a robustness plot."""
+    from jaxheading.export import load_flight
+    from jaxheading.params import default_params
+    from jaxheading.sim import families
+    from jaxheading.sim.bank import make_bank, single_bank
+    from jaxheading.sim.rollout import FlightConfig
+    from jaxheading.sim.tunnel import parse_tunnel
+    from jaxheading.train import report
+    from jaxheading.train.evaluation import (
+        comparison_table,
+        evaluate_bank,
+        plot_robustness,
+        runner_for,
+    )
+
+    try:
+        params, cnn, bundle = load_flight(args.bundle)
+    except ValueError as err:
+        raise CliError(None, err, DATA) from None
+    tunnels, seed = _evaluation_plan(args, bundle)
+    try:
+        if families.is_family(tunnels):
+            family = families.load_family(tunnels)
+            bank = make_bank(family, families.seeds(family, args.split, args.eval_tunnels))
+        else:
+            family, bank = None, single_bank(parse_tunnel(tunnels))
+    except ValueError as err:
+        raise CliError("--tunnels", err) from None
+    config = FlightConfig(method=bundle.method, duration=args.duration or bank.duration,
+                          cnn=cnn)
+    runner = runner_for(bank.world, config, bank, args.episodes)
+    named = {}
+    if not args.no_paper:
+        paper = default_params(bundle.method)
+        if cnn is not None:
+            paper = paper.replace(size=params.size)
+        named["paper"] = evaluate_bank(runner, paper, bank, args.episodes, seed)
+    named["bundle"] = evaluate_bank(runner, params, bank, args.episodes, seed)
+    where = (f"{args.split} tunnels of {tunnels} ({bank.size} tunnels, {args.episodes} "
+             f"episodes, seed {seed})")
+    record = {"bundle": str(args.bundle), "method": bundle.method, "tunnels": tunnels,
+              "split": args.split, "seed": seed, "episodes": args.episodes,
+              **{k: {"overall": v.overall, "bins": v.bins, "worst": v.worst()}
+                 for k, v in named.items()}}
+    if args.json:
+        print(json.dumps(record, default=float))
+    else:
+        print(f"{bundle.method} bundle {args.bundle} on {where}:")
+        print(comparison_table(named))
+        ev = named["bundle"]
+        print("worst tunnels: " + ", ".join(
+            f"{tunnels}:{r['seed']} (cost {r['cost']:.2f})" for r in ev.worst()))
+    if args.out:
+        out = Path(args.out)
+        report.write_json(out / "evaluation.json", record)
+        for name, ev in named.items():
+            report.write_csv(out / f"tunnels_{name}.csv", ev.tunnels)
+        plot_robustness(out / "robustness.png", named,
+                        f"{bundle.method}: {'paper vs bundle' if len(named) > 1 else 'bundle'}"
+                        f" on {args.split} tunnels of {tunnels}")
+        if not args.json:
+            print(f"evaluation written to {out}/")
+    return 0
+
+
 def cmd_tunnel(args) -> int:
     """Describe a tunnel and optionally write it as MJCF for MuJoCo's viewer."""
     from jaxheading.sim.tunnel import tunnel_meta
@@ -124,8 +236,11 @@ def cmd_tunnel(args) -> int:
 def add_parsers(sub) -> None:
     fly = sub.add_parser("fly", help="fly MAVs down a simulated tunnel in closed loop")
     add_tunnel(fly)
-    fly.add_argument("--method", choices=schema.method_names(), default="lidar")
+    fly.add_argument("--method", choices=schema.method_names(),
+                     help="default lidar, or the bundle's")
     add_weights(fly)
+    fly.add_argument("--bundle", metavar="B",
+                     help="fly this exported bundle (any method) with exactly its settings")
     fly.add_argument("--drones", type=at_most(schema.RUN_LIMITS["batch"]), default=16,
                      help=f"at most {schema.RUN_LIMITS['batch']}, and what fits in memory")
     fly.add_argument("--seed", type=seed, default=0)
@@ -140,6 +255,27 @@ def add_parsers(sub) -> None:
                      help="drone 0's camera and top-down view")
     add_setting_flags(fly)
     fly.set_defaults(func=cmd_fly, tunnel_arg=True)
+
+    ev = sub.add_parser("evaluate", help="fly a bundle on held-out tunnels of a family: "
+                        "per tunnel, per curvature bin, a robustness plot")
+    ev.add_argument("bundle", metavar="BUNDLE", help="an exported bundle folder")
+    ev.add_argument("--tunnels", metavar="T", help="a family (mixed, mjolkudd, mine790, a "
+                    ".json of ranges) or one tunnel; default: what the bundle was tuned on")
+    ev.add_argument("--split", choices=("heldout", "train"), default="heldout",
+                    help="the family's seeds to fly (default heldout)")
+    ev.add_argument("--eval-tunnels", type=at_most(4096), default=16, dest="eval_tunnels",
+                    help="tunnels of the family (default 16)")
+    ev.add_argument("--episodes", type=at_most(schema.RUN_LIMITS["batch"]), default=32,
+                    help="episodes in all, round robin over the tunnels (default 32)")
+    ev.add_argument("--seed", type=seed, help="episode seed (default: the bundle's tune "
+                    "seed + 1, the one its tune judged with)")
+    ev.add_argument("--duration", type=duration, help="s (default: the longest tunnel)")
+    ev.add_argument("--no-paper", action="store_true", dest="no_paper",
+                    help="skip the paper's gains (flown on the same episodes by default)")
+    ev.add_argument("--json", action="store_true", help="one JSON object")
+    ev.add_argument("--out", metavar="DIR", type=output_dir,
+                    help="write evaluation.json, per-tunnel CSVs and robustness.png")
+    ev.set_defaults(func=cmd_evaluate)
 
     tunnel = sub.add_parser("tunnel", help="describe a tunnel; export it as MJCF")
     add_tunnel(tunnel, positional=True)
