@@ -38,6 +38,33 @@ def cast_every_geom(scene, origin, dirs):
     return t
 
 
+def _casters(world, scene, body_dirs, with_mjx: bool) -> dict:
+    """name -> function of a pose (qpos) that casts `body_dirs` from its camera."""
+    from jaxheading.sim.lidar import sensor_pose
+    from jaxheading.sim.rays import cast_scene
+    from jaxheading.sim.tunnel import WALL_GROUP
+    from jaxheading.sim.world import CAMERA_OFFSET
+
+    def rays(q):
+        origin, rot = sensor_pose(q, CAMERA_OFFSET)
+        return origin, body_dirs @ rot.T
+
+    fns = {"every geom": lambda q: cast_every_geom(scene, *rays(q)),
+           "culled": lambda q: cast_scene(scene, *rays(q))[0]}
+    if with_mjx:
+        full = mjx.put_model(world.model)
+        d = mjx.make_data(full)
+        groups = tuple(i == WALL_GROUP for i in range(6))
+
+        def by_mjx(q):
+            o, v = rays(q)
+            t, _ = jax.vmap(lambda u: mjx.ray(full, d, o, u, geomgroup=groups))(v)
+            return jnp.where(t < 0, jnp.inf, t)
+
+        fns["mjx.ray"] = by_mjx
+    return fns
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--smoke", action="store_true")
@@ -50,11 +77,11 @@ def main(argv=None):
     parser.add_argument("--min-time", type=float, default=1.0, help="s of repeats per case")
     args = parser.parse_args(argv)
     from jaxheading.sim.camera import CameraParams, pixel_rays
-    from jaxheading.sim.lidar import beam_angles, sensor_pose
-    from jaxheading.sim.rays import cast_scene, scene_of, scene_size
+    from jaxheading.sim.lidar import beam_angles
+    from jaxheading.sim.rays import scene_of, scene_size
     from jaxheading.sim.truth import random_pose
-    from jaxheading.sim.tunnel import PRESETS, WALL_GROUP
-    from jaxheading.sim.world import CAMERA_OFFSET, make_world
+    from jaxheading.sim.tunnel import PRESETS
+    from jaxheading.sim.world import make_world
 
     width, height = (int(v) for v in args.camera.split("x"))
     angles = beam_angles(360)
@@ -71,26 +98,9 @@ def main(argv=None):
         scene = scene_of(world)
         size = scene_size(world)
         for name, body_dirs, batch in cases:
-            qpos = jax.vmap(lambda k: random_pose(world, k))(
+            qpos = jax.vmap(lambda k, w=world: random_pose(w, k))(
                 jax.random.split(jax.random.key(0), batch))
-
-            def rays(q, dirs=body_dirs):
-                origin, rot = sensor_pose(q, CAMERA_OFFSET)
-                return origin, dirs @ rot.T
-
-            fns = {"every geom": lambda q: cast_every_geom(scene, *rays(q)),
-                   "culled": lambda q: cast_scene(scene, *rays(q))[0]}
-            if args.mjx:
-                full = mjx.put_model(world.model)
-                d = mjx.make_data(full)
-                groups = tuple(i == WALL_GROUP for i in range(6))
-
-                def with_mjx(q):
-                    o, v = rays(q)
-                    t, _ = jax.vmap(lambda u: mjx.ray(full, d, o, u, geomgroup=groups))(v)
-                    return jnp.where(t < 0, jnp.inf, t)
-
-                fns["mjx.ray"] = with_mjx
+            fns = _casters(world, scene, body_dirs, args.mjx)
             out = {}
             for label, fn in fns.items():
                 f = jax.jit(jax.vmap(fn))

@@ -88,7 +88,7 @@ def stack_tunnels(worlds, sensors: list[dict] | None = None) -> Tunnel:
     sensors = sensors or [{}] * len(worlds)
     if len({tuple(sorted(s)) for s in sensors}) > 1:
         raise ValueError("every stacked tunnel must set the same sensor keys")
-    parts = [tunnel_of(w, s, sizes) for w, s in zip(worlds, sensors)]
+    parts = [tunnel_of(w, s, sizes) for w, s in zip(worlds, sensors, strict=True)]
     return jax.tree.map(lambda *x: jnp.stack(x), *parts)
 
 

@@ -263,7 +263,7 @@ _MIXED_SENSORS = dict(dust=(0.02, 0.12), led_power=(6.0, 14.0), exposure=(0.35, 
                       lidar_dropout=(0.0, 0.05))
 FAMILIES = {
     # around PRESETS["mjolkudd"] (3.5 x 3 x 30 m, wavelength 30 m, amplitude 1.5 m)
-    "mjolkudd": Family("mjolkudd", dict(
+    "mjolkudd-like": Family("mjolkudd-like", dict(
         width=(3.0, 4.0), height=(2.8, 3.2), length=30.0, s_amplitude=(1.0, 2.0),
         s_wavelength=(25.0, 35.0), inclination=0.0, clutter=(0, 2),
         albedo_variation=(0.15, 0.25), segment_length=2.0, dust=(0.03, 0.08),
@@ -271,7 +271,7 @@ FAMILIES = {
         shot_noise=(0.008, 0.015), lidar_noise=(0.008, 0.015), lidar_dropout=(0.01, 0.03))),
     # around PRESETS["mine790"] (6 x 4 x 150 m, wavelength 150 m, amplitude 6 m), cut to
     # 60-100 m for short flights; amplitude / wavelength kept near the preset's 0.04
-    "mine790": Family("mine790", dict(
+    "mine790-like": Family("mine790-like", dict(
         width=(5.0, 7.0), height=(3.5, 4.5), length=(60.0, 100.0), s_amplitude=(4.0, 8.0),
         s_wavelength=(100.0, 200.0), inclination=(-0.03, 0.03), clutter=(4, 12),
         albedo_variation=(0.2, 0.4), segment_length=2.0, dust=(0.05, 0.15),

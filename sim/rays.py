@@ -190,7 +190,7 @@ def scene_of(world, size: tuple | None = None) -> Scene:
     a = _scene_arrays(world)
     own = scene_size(world)
     size = own if size is None else tuple(size)
-    if any(want < have for want, have in zip(size, own)):
+    if any(want < have for want, have in zip(size, own, strict=True)):
         raise ValueError(f"tunnel of size {own} does not fit the {size} asked for")
     n_box, n_cap, n_cells, *widths = size
     boxes, capsules = n_box + 1, n_cap + (1 if n_cap else 0)

@@ -31,8 +31,8 @@ from jaxheading import rate as _rate
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER, RUN_LIMITS
 from jaxheading.sim import world as _world
-from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
 from jaxheading.sim.bank import Tunnel, tunnel_of, with_sensors
+from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan_scene
 from jaxheading.sim.metrics import locate
 from jaxheading.sim.tunnel import MAV_RADIUS

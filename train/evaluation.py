@@ -76,7 +76,7 @@ def evaluate_bank(runner: BatchRunner, params, bank, episodes: int, seed: int,
     m = {k: np.asarray(getattr(metrics, k), np.float64) for k in _METRICS}
     cost = np.asarray(hard_cost(metrics, weights), np.float64)
     tunnels = []
-    for t, (tunnel_seed, d) in enumerate(zip(bank.seeds, bank.draws)):
+    for t, (tunnel_seed, d) in enumerate(zip(bank.seeds, bank.draws, strict=True)):
         sel = index == t
         if not sel.any():
             continue
@@ -87,7 +87,7 @@ def evaluate_bank(runner: BatchRunner, params, bank, episodes: int, seed: int,
                             clutter=spec.clutter, **d.sensors, **_summary(m, cost, sel)))
     curvature = np.array([curvature_of(bank.draws[i].spec) for i in index])
     bins = []
-    for lo, hi in zip(CURVATURE_BINS[:-1], CURVATURE_BINS[1:]):
+    for lo, hi in zip(CURVATURE_BINS[:-1], CURVATURE_BINS[1:], strict=True):
         sel = (curvature >= lo) & (curvature < hi)
         if sel.any():
             bins.append(dict(curvature_min=lo, curvature_max=hi, **_summary(m, cost, sel)))
@@ -127,7 +127,7 @@ def plot_robustness(path, named: dict, title: str):
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
     colours = ["0.55", "tab:blue", "tab:orange", "tab:green"]
-    for (name, ev), colour in zip(named.items(), colours):
+    for (name, ev), colour in zip(named.items(), colours, strict=False):
         rows = ev.tunnels
         for col, key in enumerate(("curvature", "width")):
             x = [r[key] for r in rows]

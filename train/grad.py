@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxheading.sim.bank import pick
 from jaxheading.sim.rollout import FlightConfig, rollout, timing
 from jaxheading.train import space
-from jaxheading.sim.bank import pick
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective, smooth_cost
 
 __all__ = ["GradSettings", "run_grad", "grad_config", "smooth_loss", "best_iterate"]

@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from jaxheading import methods
@@ -17,11 +16,10 @@ from jaxheading.params import params_from_settings, settings_of
 from jaxheading.runtime.schema import RUN_LIMITS
 from jaxheading.sim import families
 from jaxheading.sim.bank import make_bank, single_bank
-from jaxheading.sim.rollout import FlightConfig, tunnel_duration
+from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.train import report, space
-from jaxheading.train.batch import BatchRunner
-from jaxheading.train.cost import DEFAULT_WEIGHTS, OBJECTIVES, hard_cost
+from jaxheading.train.cost import OBJECTIVES
 
 __all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "NUMBERS", "CELLS_MAX", "check_settings", "run_tune",
            "run_sweep_report"]

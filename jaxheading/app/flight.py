@@ -259,8 +259,9 @@ def add_parsers(sub) -> None:
     ev = sub.add_parser("evaluate", help="fly a bundle on held-out tunnels of a family: "
                         "per tunnel, per curvature bin, a robustness plot")
     ev.add_argument("bundle", metavar="BUNDLE", help="an exported bundle folder")
-    ev.add_argument("--tunnels", metavar="T", help="a family (mixed, mjolkudd, mine790, a "
-                    ".json of ranges) or one tunnel; default: what the bundle was tuned on")
+    ev.add_argument("--tunnels", metavar="T",
+                    help="a family (mixed, mjolkudd-like, mine790-like, a .json of ranges) or "
+                         "one tunnel; default: what the bundle was tuned on")
     ev.add_argument("--split", choices=("heldout", "train"), default="heldout",
                     help="the family's seeds to fly (default heldout)")
     ev.add_argument("--eval-tunnels", type=at_most(4096), default=16, dest="eval_tunnels",

@@ -142,7 +142,7 @@ CASES = [
     (["tune", "--config", "@config_seed.json"], USAGE, "seed must be an integer in [0, "),
     (["tune", "--config", "@config_episodes.json"], USAGE, "episodes must be an integer"),
     (["tune", "--config", "@config_estimator.json"], USAGE, "estimator must be an object"),
-    (["tune", "--config", "@config_tunnel.json"], USAGE, "tunnel must be a string"),
+    (["tune", "--config", "@config_tunnel.json"], USAGE, "tunnels must be a string"),
     (["tune", "--config", "@config_method.json"], USAGE, "method must be a string"),
     (["tune", "--config", "@config_duration.json"], USAGE, "duration must be a number"),
     (["tune", "--config", "@config_out.json"], USAGE, "out must be a string"),

@@ -90,7 +90,7 @@ def test_a_draw_builds():
 
 
 def test_presets_match_the_brief():
-    mj, mine, mixed = (fam.FAMILIES[k].ranges for k in ("mjolkudd", "mine790", "mixed"))
+    mj, mine, mixed = (fam.FAMILIES[k].ranges for k in ("mjolkudd-like", "mine790-like", "mixed"))
     assert mj["width"] == (3.0, 4.0) and mj["s_amplitude"] == (1.0, 2.0)
     assert mj["s_wavelength"] == (25.0, 35.0) and mj["length"] == (30.0, 30.0)
     assert mj["segment_length"] == (2.0, 2.0) and mj["clutter"] == (0.0, 2.0)

@@ -33,7 +33,7 @@ def _mj_ray(world, origins, dirs):
     mujoco.mj_forward(model, data)
     groups = np.array([i == tn.WALL_GROUP for i in range(6)], np.uint8)
     gid, dist, geom = np.zeros(1, np.int32), [], []
-    for o, v in zip(origins, dirs):
+    for o, v in zip(origins, dirs, strict=True):
         d = mujoco.mj_ray(model, data, o, v, groups, 1, world.mav_body, gid)
         dist.append(np.inf if d < 0 else d)
         geom.append(gid[0] if d >= 0 else -1)

@@ -35,7 +35,7 @@ def tiny(tmp_path_factory):
 def test_same_family_and_seed_give_the_same_tunnel(tiny):
     family = families.load_family(tiny)
     a, b = (make_bank(family, [100, 101]) for _ in range(2))
-    for x, y in zip(jax.tree.leaves(a.tunnels), jax.tree.leaves(b.tunnels)):
+    for x, y in zip(jax.tree.leaves(a.tunnels), jax.tree.leaves(b.tunnels), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert a.draws[0].spec != a.draws[1].spec  # and two seeds are two tunnels
 

@@ -81,10 +81,12 @@ class SharedRunners:
     def key(world, config, size, devices=None):
         return id(world), config, size, tuple(devices or jax.devices())
 
-    def __call__(self, world, config, size, devices=None, what="episodes per batch"):
+    def __call__(self, world, config, size, devices=None, what="episodes per batch",
+                 tunnels=None):
         self.requests += 1
         key = self.key(world, config, size, devices)
         if key not in self.cache:
+            assert tunnels is None  # these tests fly one tunnel
             self.cache[key] = BatchRunner(world, config, size, devices, what)
         return self.cache[key]
 
@@ -251,6 +253,7 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(world, runners,
 _SHARDED = """
 import json, sys
 import jax
+import numpy as np
 import jaxheading.train.sweep
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import TunnelSpec
@@ -277,7 +280,8 @@ assert run_sweep(world, config, settings, sys.argv[1]) == 2
 sharding = runner.sharding
 gains = decode(jh.LidarParams(median_window=1), grid_points(4, 8))
 keys = episode_keys(0, 32)
-out = runner._run(jax.device_put(gains, sharding), jax.device_put(keys, sharding))
+index = jax.device_put(np.zeros(32, np.int32), sharding)
+out = runner._run(jax.device_put(gains, sharding), jax.device_put(keys, sharding), index, None)
 for leaf in jax.tree.leaves(out):
     assert len(leaf.sharding.device_set) == 8, leaf.sharding
     assert sorted(s.data.shape[0] for s in leaf.addressable_shards) == [4] * 8
