@@ -199,7 +199,7 @@ _BAD_FILES = [
     ("min > max", {"ranges": {"width": [4.0, 3.0]}}, r"width min 4 > max 3"),
     ("narrow", {"ranges": {"width": [0.5, 3.0]}}, r"width range \[0.5, 3\] is outside the "
                                                   r"generator's limits: .*needs > 0.8 m"),
-    ("too long", {"ranges": {"length": [30, 2000]}}, r"length range .* outside the gen"),
+    ("too long", {"ranges": {"length": [30, 6000]}}, r"length range .* outside the gen"),
     ("low ceiling", {"ranges": {"height": [1.0, 3.0]}}, r"height range .* fly at 1 m"),
     ("steep", {"ranges": {"inclination": [-0.5, 0.0]}}, r"inclination range .* within"),
     ("fractional clutter", {"ranges": {"clutter": [0, 2.5]}}, r"clutter is a count"),
@@ -266,7 +266,7 @@ def test_bad_family_file_contents(tmp_path, content, pattern):
 
 
 def test_unknown_name():
-    with pytest.raises(ValueError, match=r"bad tunnel family 'nope': use one of \['mine790'"):
+    with pytest.raises(ValueError, match=r"bad tunnel family 'nope': use one of \['mine790-like'"):
         fam.load_family("nope")
     with pytest.raises(ValueError, match="bad tunnel family"):
         fam.load_family(None)
