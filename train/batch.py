@@ -53,6 +53,23 @@ class BatchRunner:
 
         self._run = jax.jit(run, out_shardings=self.sharding)
 
+    def compile(self, params):
+        """Compile for the runner's size and the structure of `params` (a params pytree,
+        its values unused), once; return the executable. Raises MemoryLimitError as a call
+        would."""
+        if self._compiled is None:
+            from jaxheading.memory import check_fits
+
+            shape = lambda dtype: jax.ShapeDtypeStruct((self.size,), dtype,
+                                                       sharding=self.sharding)
+            params = jax.tree.map(lambda _: shape(jnp.float32), params)
+            keys = jax.ShapeDtypeStruct((self.size,), jax.random.key(0).dtype,
+                                        sharding=self.sharding)
+            self._compiled = self._run.lower(params, keys, shape(jnp.int32),
+                                             self.tunnels).compile()
+            check_fits(self._compiled, self.size, self.what, self.devices)
+        return self._compiled
+
     def __call__(self, params, keys, index=None) -> Metrics:
         n = keys.shape[0]
         if (index is None) != (self.tunnels is None):

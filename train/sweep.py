@@ -38,6 +38,7 @@ from jaxheading.train.files import identity, sealed, unseal, write_atomic
 from jaxheading.train.space import grid_points
 
 __all__ = ["SweepSettings", "run_sweep", "sweep_table", "episode_keys", "chunk_slices",
+           "auto_chunk",
            "chunk_owner", "owned_items", "missing_chunks", "gather_from_processes", "check_sweep",
            "chunk_path"]
 
@@ -83,6 +84,42 @@ def _work_items(settings: SweepSettings):
     cell = np.repeat(np.arange(n_cells), settings.episodes)
     episode = np.tile(np.arange(settings.episodes), n_cells)
     return cell, episode
+
+
+AUTO_CHUNK_SHARE = 0.6  # of the free memory an automatic chunk may take
+AUTO_CHUNKS = 8  # past 64 episodes, an automatic chunk leaves this many: progress, resume
+
+
+def auto_chunk(world, config: FlightConfig, params, items: int, devices=None,
+               probe: int = 64, bank=None) -> tuple[int, str]:
+    """(episodes per chunk, why) for a sweep of `items` episodes of `params` (a params
+    pytree: its structure is compiled): what fits in
+    AUTO_CHUNK_SHARE of the free memory of each device (from a `probe`-sized batch's
+    compiled need), at most max(64, items / AUTO_CHUNKS) (rounded up to the devices), at
+    least one per device."""
+    from jaxheading.memory import free_bytes, needed_bytes
+    from jaxheading.runtime.schema import RUN_LIMITS
+
+    devices = list(devices or jax.local_devices())
+    runner = BatchRunner(world, config, probe, devices, what="episodes per chunk",
+                         tunnels=None if bank is None else bank.tunnels)
+    compiled = runner.compile(params)
+    need = needed_bytes(compiled)
+    free = free_bytes(devices[0])
+    n_dev = len(devices)
+    per_chunk = max(min(items, 64), -(-items // AUTO_CHUNKS))  # small sweeps: one batch
+    spread = -(-per_chunk // n_dev) * n_dev
+    if need is None or free is None:
+        return min(spread, probe), "memory unknown: the probe size"
+    per_episode = need / (runner.size / n_dev)  # one device's share
+    if devices[0].platform == "cpu":  # the CPU devices share the host's RAM
+        per_episode *= n_dev
+    fits = int(AUTO_CHUNK_SHARE * free / per_episode) * (1 if devices[0].platform == "cpu"
+                                                          else n_dev)
+    chunk = max(n_dev, min(fits, spread, RUN_LIMITS["batch"]))
+    return chunk, (f"{per_episode / 1e6:.2f} MB per episode, {free / 1e9:.1f} GB free on "
+                   f"{devices[0].device_kind}: {fits} fit; {items} episodes in at least "
+                   f"{AUTO_CHUNKS} chunks")
 
 
 def chunk_slices(settings: SweepSettings) -> list[slice]:

@@ -35,7 +35,7 @@ TUNE_DEFAULTS = {
 }
 SWEEP_DEFAULTS = {
     "tunnels": "mjolkudd", "method": "lidar", "cells": "8x8", "episodes": 8, "seed": 0,
-    "out": "reports/sweep", "chunk": 64, "duration": 0.0, "eval_episodes": 32,
+    "out": "reports/sweep", "chunk": "auto", "duration": 0.0, "eval_episodes": 32,
     "objective": "mean", "weights": None, "estimator": {},
 }
 
@@ -79,7 +79,7 @@ def check_settings(settings: dict, defaults: dict) -> dict:
     if not isinstance(s.get("weights") or "", str):
         raise ValueError(f"weights must be a path, got {s['weights']!r}")
     for key, (kind, least, most, open_) in NUMBERS.items():
-        if key not in s:
+        if key not in s or (key == "chunk" and s[key] == "auto"):
             continue
         value, whole = s[key], kind is int
         low = "(" if open_ else "["
@@ -155,6 +155,30 @@ def _config(s: dict, duration: float):
 
         cnn = load_model(s["weights"])
     return FlightConfig(method=s["method"], duration=float(s["duration"]) or duration, cnn=cnn)
+
+
+def _auto_chunk(s: dict, out: Path, world, config, bank, say, process_index: int,
+                process_count: int) -> int:
+    """`--chunk auto`: a resumed sweep keeps its chunk; a new one takes what fits in memory
+    (`train.sweep.auto_chunk`), the smallest over the processes, and says so."""
+    import json
+
+    from jaxheading.train.sweep import auto_chunk, gather_from_processes
+
+    try:
+        previous = json.loads((out / "sweep.json").read_text()).get("chunk")
+    except (OSError, ValueError, AttributeError):
+        previous = None
+    if isinstance(previous, int) and previous > 0:
+        say(f"chunk auto: {previous} episodes per batch (the sweep being resumed)")
+        return previous
+    items = s["cells_shape"][0] * s["cells_shape"][1] * s["episodes"]
+    base = params_from_settings(s["method"], s["estimator"])
+    chunk, why = auto_chunk(world, config, base, items, bank=bank)
+    chunk = min(gather_from_processes("jaxheading/sweep/chunk", chunk, process_index,
+                                      process_count))
+    say(f"chunk auto: {chunk} episodes per batch ({why})")
+    return chunk
 
 
 def _tunnels_record(s: dict, bank, family) -> dict:
@@ -329,8 +353,12 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
     world = bank.world
     config = _config(s, bank.duration)
     record = _tunnels_record(s, bank, family)
+    chunk = s["chunk"]
+    if chunk == "auto":
+        chunk = _auto_chunk(s, out, world, config, None if family is None else bank, say,
+                            process_index, process_count)
     settings = SweepSettings(method=s["method"], tunnel=s["tunnels"], cells=s["cells_shape"],
-                             episodes=s["episodes"], seed=s["seed"], chunk=s["chunk"],
+                             episodes=s["episodes"], seed=s["seed"], chunk=chunk,
                              duration=config.duration, weights=s.get("weights"),
                              estimator=s["estimator"], tunnel_spec=record.get("tunnel_spec"),
                              weights_sha256=_weights_digest(config.cnn),

@@ -127,6 +127,16 @@ def _add_distributed_args(parser):
                             "Open MPI, JAX_COORDINATOR_ADDRESS)")
 
 
+def _chunk(text: str):
+    """`--chunk`: auto, or an integer (its range is checked with the other settings)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer, got {text!r}") from None
+
+
 def _widths(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(w) for w in text.split(","))
@@ -284,7 +294,9 @@ def add_parsers(sub) -> None:
     sweep = sub.add_parser("sweep", help="grid sweep over a method's gains (resumable)")
     _add_experiment_args(sweep)
     sweep.add_argument("--cells", help="grid size, e.g. 8x8 (default)")
-    sweep.add_argument("--chunk", type=int, help="episodes per batch (default 64)")
+    sweep.add_argument("--chunk", type=_chunk,
+                       help="episodes per batch, or auto (the default): what fits in 60%% of "
+                            "the free memory, leaving at least 8 chunks; printed")
     _add_distributed_args(sweep)
     add_setting_flags(sweep, gains=False, title="estimator settings held fixed")
     sweep.set_defaults(func=cmd_sweep)

@@ -100,3 +100,37 @@ def test_fly_prints_metrics_and_writes_plots_and_video(tunnel, tmp_path, capsys)
         assert (out / name).stat().st_size > 1000, name
     frames = iio.imread(video, plugin="pyav") if False else iio.imread(video)
     assert frames.shape[0] == 30  # 3 s of 10 Hz lidar ticks, one frame each
+
+
+def test_sweep_chunk_auto_is_printed_bounded_by_memory_and_kept_on_resume(tunnel, tmp_path,
+                                                                          capsys,
+                                                                          monkeypatch):
+    out = tmp_path / "auto"
+    argv = ["sweep", "--tunnel", tunnel, "--cells", "2x2", "--episodes", "2", "--duration",
+            "3", "--out", str(out)]
+    import jaxheading.memory
+
+    free = {"bytes": 10**12}
+    monkeypatch.setattr(jaxheading.memory, "free_bytes", lambda device: free["bytes"])
+    assert cli.main(argv) == 0  # 8 episodes: one batch of all of them
+    assert "chunk auto: 8 episodes per batch" in capsys.readouterr().out
+    assert json.loads((out / "sweep.json").read_text())["chunk"] == 8
+    free["bytes"] = 0  # a resume keeps the sweep's chunk, whatever is free now
+    assert cli.main(argv) == 0
+    assert "chunk auto: 8 episodes per batch (the sweep being resumed)" in \
+        capsys.readouterr().out
+    from jaxheading.params import default_params
+    from jaxheading.sim.rollout import FlightConfig
+    from jaxheading.sim.tunnel import parse_tunnel
+    from jaxheading.sim.world import make_world
+    from jaxheading.train.sweep import AUTO_CHUNK_SHARE, auto_chunk
+
+    world = make_world(parse_tunnel(tunnel))
+    free["bytes"] = 10**12
+    per, _ = auto_chunk(world, FlightConfig(duration=3.0), default_params("lidar"), 10**6)
+    assert per == 10**6 // 8  # plenty free: a million episodes in 8 chunks
+    need = {"bytes": 64 * 1e6}  # 1 MB per episode in the 64-episode probe
+    monkeypatch.setattr(jaxheading.memory, "needed_bytes", lambda compiled: need["bytes"])
+    free["bytes"] = 100e6
+    per, why = auto_chunk(world, FlightConfig(duration=3.0), default_params("lidar"), 10**6)
+    assert per == int(AUTO_CHUNK_SHARE * 100) and "1.00 MB per episode" in why
