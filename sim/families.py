@@ -29,15 +29,16 @@ import dataclasses
 import json
 import math
 import numbers
+import re
 import zlib
 from pathlib import Path
 
 import numpy as np
 
-from jaxheading.sim.tunnel import LIMITS, TunnelSpec
+from jaxheading.sim.tunnel import LIMITS, TunnelSpec, random_tunnel, read_json_object
 
 __all__ = ["Family", "Draw", "draw", "seeds", "FAMILIES", "fixed_family", "load_family",
-           "is_family", "parse_member",
+           "is_family", "parse_member", "random_family",
            "family_to_dict", "curvature_of", "TUNNEL_KEYS", "SENSOR_FIELDS", "BEND_MARGIN"]
 
 TUNNEL_KEYS = ("width", "height", "s_amplitude", "s_wavelength", "inclination", "clutter",
@@ -83,6 +84,8 @@ class Family:
 
     ranges: key -> (lo, hi), closed, SI units; a single number v means (v, v).
     train_seeds, heldout_seeds: half-open [a, b) seed ranges, disjoint.
+    generator: "ranges" (draw every key from `ranges`), or "random": member SEED is
+    `sim.tunnel.random_tunnel(SEED)` (`random:A-B`; `ranges` unused).
     Invalid families raise a one-line ValueError starting `bad tunnel family`.
     """
 
@@ -90,8 +93,12 @@ class Family:
     ranges: dict[str, tuple[float, float]]
     train_seeds: tuple[int, int] = _TRAIN
     heldout_seeds: tuple[int, int] = _HELDOUT
+    generator: str = "ranges"
 
     def __post_init__(self):
+        if self.generator not in ("ranges", "random"):
+            raise ValueError(f"bad tunnel family: generator must be 'ranges' or 'random', "
+                             f"got {self.generator!r}")
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"bad tunnel family: name must be a non-empty string, "
                              f"got {self.name!r}")
@@ -225,6 +232,8 @@ def draw(family: Family, seed: int) -> Draw:
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or \
             not 0 <= seed <= LIMITS["seed"]:
         raise ValueError(f"seed must be an integer in [0, {LIMITS['seed']}], got {seed!r}")
+    if family.generator == "random":
+        return Draw(random_tunnel(int(seed)), {})
     rng = np.random.default_rng([zlib.crc32(family.name.encode()), int(seed)])
     values = {}
     for key, (lo, hi) in sorted(family.ranges.items()):
@@ -289,7 +298,20 @@ def family_to_dict(family: Family) -> dict:
     """A JSON-ready dict that `load_family` reads back as an equal Family."""
     return {"name": family.name, "ranges": {k: list(v) for k, v in family.ranges.items()},
             "train_seeds": list(family.train_seeds),
-            "heldout_seeds": list(family.heldout_seeds)}
+            "heldout_seeds": list(family.heldout_seeds), "generator": family.generator}
+
+
+def random_family(text: str) -> Family | None:
+    """`random:A-B`: the seeded random tunnels A..B to train on, and the next B - A + 1
+    seeds held out; None for any other text."""
+    match = re.fullmatch(r"random:(\d+)-(\d+)", text) if isinstance(text, str) else None
+    if match is None:
+        return None
+    a, b = int(match[1]), int(match[2])
+    if not a <= b or 2 * b - a + 1 > LIMITS["seed"]:
+        raise ValueError(f"bad tunnel family {text!r}: use random:A-B with A <= B and "
+                         f"2B - A + 1 <= {LIMITS['seed']} (the held-out seeds follow B)")
+    return Family(text, {}, (a, b + 1), (b + 1, 2 * b - a + 2), generator="random")
 
 
 def load_family(text: str) -> Family:
@@ -297,22 +319,15 @@ def load_family(text: str) -> Family:
     `family_to_dict` ("name" defaults to the file stem, the seeds to the presets')."""
     if isinstance(text, str) and text in FAMILIES:
         return FAMILIES[text]
+    randoms = random_family(text)
+    if randoms is not None:
+        return randoms
     if not isinstance(text, str) or Path(text).suffix.lower() != ".json":
         raise ValueError(f"bad tunnel family {text!r}: use one of {sorted(FAMILIES)} or a "
                          f".json file")
     path = Path(text)
-    if not path.exists():
-        raise ValueError(f"bad tunnel family file {text}: it does not exist")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"bad tunnel family file {text}: cannot read it ({err})") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"bad tunnel family file {text}: invalid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"bad tunnel family file {text}: expected a JSON object, got a "
-                         f"{type(data).__name__}")
-    known = ["heldout_seeds", "name", "ranges", "train_seeds"]
+    data = read_json_object(path, "bad tunnel family file")
+    known = ["generator", "heldout_seeds", "name", "ranges", "train_seeds"]
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ValueError(f"bad tunnel family file {text}: unknown keys {unknown}; known: "
@@ -320,7 +335,8 @@ def load_family(text: str) -> Family:
     if "ranges" not in data:
         raise ValueError(f"bad tunnel family file {text}: it has no \"ranges\"")
     return Family(data.get("name", path.stem), data["ranges"],
-                  data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT))
+                  data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT),
+                  data.get("generator", "ranges"))
 
 
 def is_family(text: str) -> bool:
@@ -328,7 +344,7 @@ def is_family(text: str) -> bool:
     "ranges"), not one tunnel (`sim.tunnel.parse_tunnel`'s presets, random:SEED, files)."""
     if not isinstance(text, str):
         return False
-    if text in FAMILIES:
+    if text in FAMILIES or re.fullmatch(r"random:\d+-\d+", text):
         return True
     path = Path(text)
     if path.suffix.lower() != ".json" or not path.is_file():

@@ -8,28 +8,30 @@ Culling. The centreline is cut into cells of `CELL` m. A cell's centre sits at m
 `radius` bounds the distance from a cell's centre to any point of its stretch of tunnel
 (walls included, plus `COVER_MARGIN` outside them), and is the same for every cell, so
 whichever cell centre is nearest to a point inside the tunnel is within `radius` of it.
-Each cell lists every geom whose bounding sphere comes within `radius + REACH` of its
-centre: all geometry within `REACH` of any point the cell covers. So a ray is cast in
-hops of `REACH` metres:
+Each cell lists every geom whose bounding sphere meets the ball of `radius + REACH` around
+its centre (and, in a wide list, `radius + 2 REACH`). Once a ray has been tested against a
+list, its hits inside that ball are known; a ray's `cleared` distance is how far its path
+runs inside the balls it was tested in, and a hit within it is the first hit. So:
 
-  1. from the origin, against the list of the origin's cell (one list for all rays of the
-     sensor); a hit within `REACH` is the exact first hit;
-  2. the rays still open (no hit within what is cleared: rays down the tunnel) move a
-     march point `REACH` further along themselves, take the list of the cell nearest it
-     (searched in a window of cells around their last one) and test it; a hit within
-     the cleared distance plus `REACH` is exact. Open rays are compacted to a fixed
-     number of slots per round (`lax.while_loop` until none is open), so the few long
-     rays of a camera frame do not make every pixel pay for them;
-  3. a ray whose march point is past `exit` (a plane beyond all geometry, at the open
-     end) heading out reports no hit; so does one past `max_distance` (the lidar's
-     cut-off).
+  1. every ray of a cast is tested against the list of the cell nearest its origin (one
+     list for the whole sensor): a lidar beam or pixel that hits a wall within ~12 m is
+     done;
+  2. the rays still open (a few long lidar beams, a camera's view down the tunnel) are
+     compacted into a quarter of the slots and tested against the origin cell's wide list;
+  3. the rest sweep the cells outwards from the origin, forward and back in turn, every
+     2 REACH of centreline, each round one shared wide list against the open rays (many
+     slots while many are open, few for the long tail), until every ray is done;
+  4. a ray is also done once cleared past the exit plane (no geometry beyond it, at the
+     open end) or past `max_distance` (the lidar's cut-off): no hit; and when both sweeps
+     have left the tunnel, every geom has been tested, so what is still open hit nothing.
 
 Cost per ray is about one list (~4 wall boxes per metre of 2 (radius + REACH) + CELL,
-plus clutter) however long the tunnel is; only the nearest-cell search of each cast's
-origin is linear in the number of cells, and it is per sensor, not per ray.
-Exactness holds for origins within `COVER_MARGIN` of the tunnel (every sensor of a MAV
-that has not crashed: a crash is 0.3 m from a wall); from farther outside, a ray sees
-only the geometry its nearest cell lists. Tests compare with MuJoCo's C `mj_ray`.
+plus clutter) however long the tunnel is, plus the sweep for the rays that see far; only
+the nearest-cell search of each cast's origin is linear in the number of cells, and it is
+per sensor, not per ray. A scene no bigger than 1.25 lists (a short tunnel) is cast
+against every geom in one pass instead, which is as cheap and needs no sweep. The result
+is exact from any origin (a far one just sweeps more); tests compare with MuJoCo's C
+`mj_ray`.
 
 The hit tests are elementwise (rays x listed geoms) expressions followed by a min: slab
 tests for boxes, quadratics for capsules, each direction's local components written as
@@ -63,7 +65,7 @@ _EPS = 1e-12
 _BOX, _CAPSULE = int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE)
 CELL = 2.0  # m of centreline per cell
 REACH = 12.0  # m cleared per hop: the lidar's range, so a scan is usually one hop
-COVER_MARGIN = 1.0  # m outside the walls still covered by the cells (exact casts from there)
+COVER_MARGIN = 1.0  # m outside the walls still inside a cell's radius (a sensor by a wall)
 _FAR = 1e6  # m: the centre of a padding cell, never the nearest
 
 
@@ -79,7 +81,7 @@ class Scene:
     Cells (module doc): centres (K, 3), box and capsule lists (K, Lb), (K, Lc) of
     indices into the box and capsule arrays for REACH, and wide ones for 2 x REACH, the
     common radius (m), the exit plane
-    (point, unit normal; no geometry beyond it) and a bound on hops (a safety stop).
+    (point, unit normal; no geometry beyond it).
     """
 
     box_pos: jax.Array
@@ -99,7 +101,6 @@ class Scene:
     radius: jax.Array  # ()
     exit_point: jax.Array  # (3,)
     exit_normal: jax.Array  # (3,)
-    hops: jax.Array  # () int32
 
 
 def _pad(x, n, fill=0.0):
@@ -108,8 +109,8 @@ def _pad(x, n, fill=0.0):
 
 
 def _cells(meta, centres, radii):
-    """Cell centres, the common cover radius, per-cell geom lists (index arrays into
-    `centres`, whose bounding radii are `radii`), the exit plane and the hop bound."""
+    """Cell centres, the common cover radius, per-cell geom lists for REACH and 2 x REACH
+    (index arrays into `centres`, whose bounding radii are `radii`) and the exit plane."""
     s, centre, tangent, normal = meta.s, meta.centre, meta.tangent, meta.normal
     up = np.cross(tangent, normal)
     n_cells = max(1, int(np.ceil(float(s[-1]) / CELL)))
@@ -136,9 +137,7 @@ def _cells(meta, centres, radii):
     gap = np.linalg.norm(centres[None] - cell_centre[:, None], axis=-1) - radii[None]
     lists = [[np.nonzero(row <= radius + reach)[0] for row in gap]
              for reach in (REACH, 2 * REACH)]
-    diameter = float(np.linalg.norm(np.ptp(np.concatenate([centres, cell_centre]), 0)))
-    hops = int(np.ceil(diameter / REACH)) + 3
-    return cell_centre, radius, lists, exit_point, end_normal, hops
+    return cell_centre, radius, lists, exit_point, end_normal
 
 
 @functools.lru_cache(maxsize=64)  # a World hashes by identity
@@ -163,13 +162,13 @@ def _scene_arrays(world):
     # bounding spheres: a box's half diagonal; a capsule's half length plus radius
     bound = np.where(box, np.linalg.norm(size, axis=-1), size[:, 1] + size[:, 0])
     order = np.concatenate([np.nonzero(box)[0], np.nonzero(cap)[0]])
-    cell_centre, radius, lists, exit_point, exit_normal, hops = _cells(
+    cell_centre, radius, lists, exit_point, exit_normal = _cells(
         world.meta, pos[order].astype(np.float64), bound[order])
     n_box = int(box.sum())
     split = lambda level: ([c[c < n_box] for c in level], [c[c >= n_box] - n_box for c in level])
     return dict(box=(ids[box], pos[box], rot[box], size[box], albedo[box]),
                 cap=(ids[cap], pos[cap], rot[cap], size[cap][:, :2], albedo[cap]),
-                cells=cell_centre, radius=radius, exit=(exit_point, exit_normal), hops=hops,
+                cells=cell_centre, radius=radius, exit=(exit_point, exit_normal),
                 lists=[split(level) for level in lists])
 
 
@@ -227,7 +226,6 @@ def scene_of(world, size: tuple | None = None) -> Scene:
         radius=jnp.float32(a["radius"]),
         exit_point=jnp.asarray(exit_point, jnp.float32),
         exit_normal=jnp.asarray(exit_normal, jnp.float32),
-        hops=jnp.int32(a["hops"]),
     )
 
 

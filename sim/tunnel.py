@@ -172,6 +172,22 @@ def random_tunnel(seed: int) -> TunnelSpec:
     )
 
 
+def read_json_object(path: Path, where: str, of: str = "") -> dict:
+    """The JSON object in `path`; a ValueError naming `where` and the file otherwise."""
+    if not path.exists():
+        raise ValueError(f"{where} {path} does not exist")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{where} {path}: cannot read it ({err})") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{where} {path}: invalid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} {path}: expected a JSON object{of}, got a "
+                         f"{type(data).__name__}")
+    return data
+
+
 def parse_tunnel(text: str) -> TunnelSpec:
     """A preset name, `random:SEED`, or the path of a JSON file of `TunnelSpec` fields."""
     if text in PRESETS:
@@ -186,18 +202,8 @@ def parse_tunnel(text: str) -> TunnelSpec:
         return random_tunnel(int(seed))
     path = Path(text)
     if path.suffix.lower() == ".json":
-        if not path.exists():
-            raise ValueError(f"tunnel file {text} does not exist")
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError) as err:
-            raise ValueError(f"tunnel file {text}: cannot read it ({err})") from None
-        except json.JSONDecodeError as err:
-            raise ValueError(f"tunnel file {text}: invalid JSON ({err})") from None
-        if not isinstance(data, dict):
-            raise ValueError(f"tunnel file {text}: expected a JSON object of generator "
-                             f"parameters, got a {type(data).__name__}")
-        return TunnelSpec.from_dict(data)
+        return TunnelSpec.from_dict(read_json_object(path, "tunnel file",
+                                                     " of generator parameters"))
     raise ValueError(f"unknown tunnel {text!r}: use one of {sorted(PRESETS)}, random:SEED, "
                      "or a .json file of generator parameters")
 

@@ -278,3 +278,26 @@ def test_family_validates_without_a_file():
         fam.Family("x", {"width": (4.0, 3.0)})
     with pytest.raises(ValueError, match=r"dust range .*; lidar_dropout range"):
         fam.Family("x", {"dust": -1.0, "lidar_dropout": 1.0})  # every problem, one line
+
+
+def test_random_a_b_is_a_family_of_the_seeded_random_tunnels():
+    from jaxheading.sim.tunnel import random_tunnel
+
+    family = fam.load_family("random:3-5")
+    assert family.generator == "random" and fam.is_family("random:3-5")
+    assert fam.seeds(family, "train", 3) == [3, 4, 5]
+    assert fam.seeds(family, "heldout", 3) == [6, 7, 8]  # the next three, disjoint
+    assert fam.draw(family, 4).spec == random_tunnel(4)
+    assert not fam.is_family("random:4")  # one random tunnel is not a family
+    with pytest.raises(ValueError, match="A <= B"):
+        fam.load_family("random:5-3")
+    assert fam.load_family(str(_written(family))) == family  # round trip through JSON
+
+
+def _written(family):
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp()) / "random.json"
+    path.write_text(json.dumps(fam.family_to_dict(family)))
+    return path

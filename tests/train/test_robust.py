@@ -172,3 +172,23 @@ def test_fly_bundle_refuses_flags_that_change_it(tmp_path, capsys):
     assert cli.main(["fly", "--bundle", str(bundle), "--method", "depth",
                      "--duration", "1"]) == 2
     assert "is a lidar bundle" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["cnn"])  # its network comes from the bundle too
+def test_fly_bundle_flies_camera_and_cnn_bundles_with_their_settings(method, tmp_path,
+                                                                      capsys):
+    from flax import nnx
+
+    from jaxheading.cnn import Architecture, HeadingCNN
+    from jaxheading.export import export_bundle
+
+    model = None
+    params = default_params(method).replace(beta=3.0)
+    if method == "cnn":
+        model = HeadingCNN(Architecture(widths=(4, 8), dense=8, size=32), rngs=nnx.Rngs(0))
+        params = params.replace(size=32)
+    bundle = export_bundle(tmp_path / "b", params, model=model)
+    assert cli.main(["fly", "--bundle", str(bundle), "--tunnel", "straight", "--drones", "1",
+                     "--duration", "0.5", "--json"]) == 0
+    flown = json.loads(capsys.readouterr().out)
+    assert flown["method"] == method and flown["beta"] == pytest.approx(3.0)
