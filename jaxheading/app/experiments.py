@@ -238,8 +238,8 @@ def _add_experiment_args(parser):
     parser.add_argument("--config", metavar="FILE",
                         help="a report's config.json: re-run that experiment")
     parser.add_argument("--tunnels", "--tunnel", metavar="T", dest="tunnels",
-                        help="a tunnel family (mixed, mjolkudd-like, mine790-like, random:A-B, or a "
-                             ".json of ranges): "
+                        help="a tunnel family (mixed, mjolkudd-like, mine790-like, "
+                             "random:A-B, or a .json of ranges): "
                              "tuned on its train seeds, judged on held-out ones; or one tunnel "
                              "(a preset, random:SEED or a .json of TunnelSpec fields). Default: "
                              "tune mixed, sweep mjolkudd")
