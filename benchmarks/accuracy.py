@@ -1,15 +1,19 @@
-"""Estimator accuracy in the sim: every method against the geometric truth.
+"""Camera-method accuracy on held-out tunnels, drawn by two renderers, against the truth.
 
-Frames come from random poses in seeded random tunnels, rendered by the MJX camera
-(sim.camera, 160x120 by default). The truth is the image x of the farthest visible
-centreline point (sim.truth). For each camera method and variant we report the mean
-|sx - truth| (px and as a fraction of the width) and the fraction of frames whose sx is on
-the same side of the image centre as the truth; for lidar, the fraction of yaw rates that
-turn toward the tunnel (sign(rate) == sign(W/2 - truth)). For method b's literal paper
-mode we also count the frames where the largest dark region spans the whole width, which
-pins sx to the image centre.
+Frames come from random poses in the held-out tunnels of a family (default `mixed`: seeds
+its training never sees), each tunnel with its own drawn sensor values. The same poses
+are rendered twice: by the project's ray-cast camera ("sim") and by MuJoCo's OpenGL
+renderer ("gl", `sim.gl_render`; needs EGL or OSMesa, else that column is skipped with
+the reason). The truth is the image x of the farthest visible centreline point
+(`sim.truth`). Per method and renderer (`sim.heldout.score`): mean |sx - truth| as a
+fraction of the width, the fraction on the correct side of the image centre, the
+correlation with the truth, and the fraction in the correct third (left/centre/right).
+Defaults are chosen on the "gl" column: the renderer nothing was tuned on.
 
-    python -m benchmarks.accuracy [--frames 512] [--tunnels 8] [--out FILE.json]
+    python -m benchmarks.accuracy [--frames 512] [--tunnels 16] [--family mixed]
+        [--cnn NAME=PATH ...] [--out FILE.json]
+
+PATH is a bundle, a train-cnn folder or a weights .npz.
 """
 
 from __future__ import annotations
@@ -21,109 +25,106 @@ import platform
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 import jaxheading as jh
+from jaxheading import methods
 from jaxheading.contour import MODES
-from jaxheading.sim.camera import CameraParams, render
-from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
-from jaxheading.sim.truth import farthest_visible_x, random_pose
-from jaxheading.sim.tunnel import parse_tunnel
-from jaxheading.sim.world import initial_data, make_world
-
-TUNNEL_SEED0 = 1000  # held apart from the seeds CNN training draws from
+from jaxheading.sim.camera import CameraParams
+from jaxheading.sim.families import draw, load_family, seeds
+from jaxheading.sim.heldout import RENDERERS, frame_set, score
 
 
-def evaluate_tunnel(world, camera, n_frames: int, seed: int, batch: int):
-    """Per-frame truth and estimates for `n_frames` random poses in one tunnel."""
-    d = jax.jit(mjx.forward)(world.mx, initial_data(world, jnp.array([1.0, 0.0, 1.0]), 0.0))
-    lidar = LidarSensor()
-    angles = beam_angles(lidar.n_beams)
-
-    def one(key):
-        k_pose, k_cam, k_lidar = jax.random.split(key, 3)
-        qpos = random_pose(world, k_pose)
-        truth, valid = farthest_visible_x(world, camera, d, qpos)
-        image, _ = render(world, camera, d, qpos, k_cam)
-        out = {"truth": truth, "valid": valid,
-               "depth": jh.depth_heading(jh.DepthParams(), image).sx}
-        for mode in MODES:
-            res = jh.contour_heading(jh.ContourParams(mode=mode), image)
-            out[f"contour:{mode}"] = res.sx
-            if mode == "paper":
-                out["spans_width"] = (res.box[0] == 0) & (res.box[2] == camera.width - 1)
-        ranges, _ = lidar_scan(world, lidar, d, qpos, k_lidar)
-        out["lidar"] = jh.lidar_heading(jh.LidarParams(median_window=5), ranges, angles).yaw_rate
-        return out
-
-    run = jax.jit(jax.vmap(one))
-    keys = jax.random.split(jax.random.key(seed), n_frames)
-    parts = [jax.device_get(run(keys[i:i + batch])) for i in range(0, n_frames, batch)]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+def estimators(cnns: dict) -> dict:
+    """name -> jitted batch function images (B, H, W, 3) uint8 -> sx (B,) px."""
+    out = {"depth": jax.jit(lambda im: jh.depth_heading(jh.DepthParams(), im).sx)}
+    for mode in MODES:
+        params = jh.ContourParams(mode=mode)
+        out[f"contour:{mode}"] = jax.jit(lambda im, p=params: jh.contour_heading(p, im).sx)
+    cnn = methods.get("cnn")
+    for name, path in cnns.items():
+        model = jh.cnn.load_model(path)
+        run = jax.jit(lambda im, m=model: cnn.run(cnn.params(), im, m).sx * im.shape[2])
+        out[f"cnn:{name}"] = run
+    return out
 
 
-def summarise(rows: dict, width: int) -> list[dict]:
-    ok = rows["valid"]
-    truth = rows["truth"][ok]
-    side = np.sign(truth - width / 2)
-    table = []
-    for name in ["depth"] + [f"contour:{m}" for m in MODES]:
-        sx = rows[name][ok]
-        err = np.abs(sx - truth)
-        entry = {"method": name, "frames": int(ok.sum()), "mean_abs_px": float(err.mean()),
-                 "mean_abs_frac": float(err.mean() / width),
-                 "correct_side": float((np.sign(sx - width / 2) == side).mean())}
-        if name == "contour:paper":
-            entry["spans_width"] = float(rows["spans_width"][ok].mean())
-        table.append(entry)
-    rate = rows["lidar"][ok]
-    table.append({"method": "lidar", "frames": int(ok.sum()), "mean_abs_px": None,
-                  "mean_abs_frac": None, "correct_side": float((np.sign(rate) == -side).mean())})
-    return table
+def run_methods(table: dict, images: np.ndarray, batch: int) -> dict:
+    """Each estimator's sx (n,) on the frames, in fixed batches (the last one padded)."""
+    n = len(images)
+    out = {}
+    for name, fn in table.items():
+        parts = []
+        for i in range(0, n, batch):
+            chunk = images[i:i + batch]
+            pad = batch - len(chunk)
+            if pad:
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, 0)])
+            parts.append(np.asarray(fn(chunk))[:batch - pad])
+        out[name] = np.concatenate(parts)
+    return out
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=512, help="in all, split over tunnels")
-    parser.add_argument("--tunnels", type=int, default=8)
+    parser.add_argument("--frames", type=int, default=512, help="in all, round robin over tunnels")
+    parser.add_argument("--tunnels", type=int, default=16, help="held-out tunnels of the family")
+    parser.add_argument("--skip", type=int, default=100,
+                        help="held-out seeds passed over (train-cnn tests on the first ones)")
+    parser.add_argument("--family", default="mixed")
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)
     parser.add_argument("--batch", type=int, default=32)
-    parser.add_argument("--out", help="write the table as JSON here")
+    parser.add_argument("--seed", type=int, default=0, help="of the poses and the noise")
+    parser.add_argument("--renderers", default=",".join(RENDERERS))
+    parser.add_argument("--cnn", action="append", default=[], metavar="NAME=PATH")
+    parser.add_argument("--out", help="write the figures as JSON here")
     args = parser.parse_args(argv)
+    family = load_family(args.family)
+    draws = [draw(family, s) for s in seeds(family, "heldout", args.skip + args.tunnels)]
+    draws = draws[args.skip:]
     camera = CameraParams(width=args.width, height=args.height)
-    per = -(-args.frames // args.tunnels)
+    cnns = dict(item.split("=", 1) for item in args.cnn)
+    table = estimators(cnns)
     start = time.perf_counter()
-    rows = []
-    for i in range(args.tunnels):
-        world = make_world(parse_tunnel(f"random:{TUNNEL_SEED0 + i}"))
-        rows.append(evaluate_tunnel(world, camera, per, seed=i, batch=args.batch))
-        print(f"[{time.perf_counter() - start:6.1f}s] tunnel random:{TUNNEL_SEED0 + i}: "
-              f"{per} frames", flush=True)
-    merged = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
-    table = summarise(merged, args.width)
-    print(f"\n# estimator accuracy in the sim\n\n- date (UTC): "
+    figures, skipped = {}, {}
+    for renderer in args.renderers.split(","):
+        if renderer == "gl":
+            from jaxheading.sim.gl_render import available
+
+            ok, why = available()
+            if not ok:
+                skipped[renderer] = why
+                print(f"skipping the gl renderer: {why}")
+                continue
+        frames = frame_set(draws, camera, args.frames, args.seed, renderer, args.batch)
+        sx = run_methods(table, frames["image"], args.batch)
+        figures[renderer] = {name: score(v, frames["truth"], frames["truth_ok"], args.width)
+                             for name, v in sx.items()}
+        print(f"[{time.perf_counter() - start:6.1f}s] {renderer}: {args.frames} frames",
+              flush=True)
+    shown = list(figures)
+    print(f"\n# camera methods on held-out tunnels, two renderers\n\n- date (UTC): "
           f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}\n- machine: "
           f"{platform.processor() or platform.machine()}, jax {jax.__version__} on "
-          f"{jax.devices()[0].platform}\n- {len(merged['valid'])} frames "
-          f"({int(merged['valid'].sum())} with a visible centreline) from random poses in "
-          f"{args.tunnels} random tunnels (seeds {TUNNEL_SEED0}..), camera "
-          f"{args.width}x{args.height}\n")
-    print("| method | frames | mean abs sx - truth (px) | (fraction of width) | correct side |"
-          " box spans width |")
-    print("|---|---:|---:|---:|---:|---:|")
-    for e in table:
-        px = "-" if e["mean_abs_px"] is None else f"{e['mean_abs_px']:.1f}"
-        frac = "-" if e["mean_abs_frac"] is None else f"{e['mean_abs_frac']:.3f}"
-        spans = f"{e['spans_width']:.1%}" if "spans_width" in e else ""
-        print(f"| {e['method']} | {e['frames']} | {px} | {frac} | {e['correct_side']:.1%} | "
-              f"{spans} |")
-    print(f"\nMeasured in {time.perf_counter() - start:.0f} s.")
+          f"{jax.devices()[0].platform}\n- {args.frames} frames from random poses in "
+          f"{args.tunnels} held-out `{family.name}` tunnels (seeds "
+          f"{draws[0].spec.seed}..{draws[-1].spec.seed}), camera {args.width}x{args.height}, seed {args.seed}"
+          + "".join(f"\n- {r}: skipped, {why}" for r, why in skipped.items()) + "\n")
+    head = " | ".join(f"{r}: error | {r}: side | {r}: corr | {r}: thirds" for r in shown)
+    print(f"| method | {head} |\n|---|" + "---:|" * (4 * len(shown)))
+    for name in table:
+        cells = " | ".join(f"{figures[r][name]['error']:.3f} | {figures[r][name]['side']:.1%} | "
+                           f"{figures[r][name]['corr']:.2f} | {figures[r][name]['thirds']:.1%}"
+                           for r in shown)
+        print(f"| {name} | {cells} |")
+    frames_ok = {r: next(iter(figures[r].values()))["frames"] for r in shown}
+    print(f"\nFrames with a visible centreline: {frames_ok}. "
+          f"Measured in {time.perf_counter() - start:.0f} s.")
     if args.out:
         with open(args.out, "w") as handle:
-            json.dump({"table": table, "args": vars(args)}, handle, indent=1)
+            json.dump({"figures": figures, "skipped": skipped, "args": vars(args)}, handle,
+                      indent=1)
     return 0
 
 

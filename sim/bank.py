@@ -22,8 +22,7 @@ from jaxheading.sim.metrics import TunnelArrays
 from jaxheading.sim.rays import Scene, scene_of, scene_size
 
 __all__ = ["Tunnel", "Bank", "tunnel_of", "stack_tunnels", "bank_of", "make_bank", "single_bank",
-           "pick",
-           "with_sensors"]
+           "pick", "with_sensors", "camera_with"]
 
 _FAR = 1e6  # m: where padding clutter sits, never the nearest surface
 
@@ -155,9 +154,20 @@ def with_sensors(config, sensors: dict):
         return config
     from jaxheading.sim.rollout import camera_params
 
+    by = _by_sensor(sensors)
+    camera = camera_params(config).replace(**by["camera"]) if by["camera"] else config.camera
+    return config.replace(camera=camera, lidar=config.lidar.replace(**by["lidar"]))
+
+
+def camera_with(camera, sensors: dict):
+    """`camera` (a `CameraParams`) with a tunnel's camera nuisances (lidar keys ignored)."""
+    by = _by_sensor(sensors)["camera"]
+    return camera.replace(**by) if by else camera
+
+
+def _by_sensor(sensors: dict) -> dict:
     by = {"camera": {}, "lidar": {}}
     for key, value in sensors.items():
         sensor, field = _families.SENSOR_FIELDS[key]
         by[sensor][field] = value
-    camera = camera_params(config).replace(**by["camera"]) if by["camera"] else config.camera
-    return config.replace(camera=camera, lidar=config.lidar.replace(**by["lidar"]))
+    return by
