@@ -5,7 +5,8 @@ what `mjx.ray` on the tunnel's geom group would, the MAV excluded) from the came
 body offset `sim.world.CAMERA_OFFSET`, looking along body +x. Pixel rays follow
 `jaxheading.synthetic`: body x forward, y left, z up; image x grows right (= -y), image
 y grows down (= -z); pixel centres at i + 0.5; focal length f = (W / 2) / tan(fov / 2) px,
-fov horizontal.
+fov horizontal: `CameraParams.fov` (static), or a traced `fov` passed to `pixel_rays` and
+`render_scene_linear` (domain randomisation, `sim.randomise`).
 
 The scene is lit only by the MAV's two LED bars (`sim.world.LED_OFFSETS`, each pointing
 along body +x, paper section 3.1). For a ray that hits a wall at range D, point p, unit
@@ -13,9 +14,11 @@ normal n (turned to face the camera):
 
     E(p)  = sum_i P * cone(a_i . (p - L_i) / r_i) * max(n . (L_i - p) / r_i, 0) / r_i^2
             with L_i the LED position, a_i its axis, r_i = |L_i - p|,
-            cone(c) = smoothstep((c - cos(led_cone)) / (1 - cos(led_cone))),
-            1 on the LED axis, falling smoothly to 0 at the cone half-angle;
-    rho   = geom_rgba[g] * mat_rgba[geom_matid[g]] * tex(p)           (RGB albedo)
+            cone(c) = smoothstep((c - cos(led_cone)) / (1 - cos(led_cone))) ** led_falloff,
+            1 on the LED axis, falling smoothly to 0 at the cone half-angle (falloff
+            exponent > 1: a beam more peaked on its axis, < 1: flatter);
+    rho   = geom_rgba[g] * mat_rgba[geom_matid[g]] * tex(p) * strata(p) * wet(p)
+            * albedo_scale                                           (RGB albedo)
     L(p)  = rho / pi * E(p) * tint                                   (Lambertian radiance)
     I     = exposure * L(p) * T + airlight * tint * (1 - T),  T = exp(-dust * D)
                                                                (paper eqs. 1-2)
@@ -24,6 +27,11 @@ P = `led_power` (W per bar; the constant that turns watts into W/sr on the beam 
 folded into `exposure`). tex is a deterministic procedural albedo texture of the world
 point (sums of sines over five octaves, mean 1, relative std `texture`, coarsest
 wavelength `texture_size` m), so the rock pattern is fixed to the wall, not to the frame.
+strata(p) = 1 + strata * sin(2 pi z / strata_period + strata_phase): horizontal bands in
+world z. wet(p) = 1 - wet * smoothstep(b(p + wet_offset) - 0.5), b a fixed low-frequency
+sum of six sines of the world point (zero mean, unit std, wavelength ~`wet_size` m): dark
+blotches on about a fifth of the wall, `wet` the fraction of albedo lost at their cores.
+Both are functions of the world point, like tex, and are 1 by default (strata = wet = 0).
 Rays that hit nothing (down the open end) have T = 0: pure airlight (black but for l and
 the sensor noise). No shadow rays are cast: the LEDs sit 0.15 m beside the camera, so
 their shadows are slivers. The airlight `l` is in image units (a fraction of full scale)
@@ -76,7 +84,12 @@ class CameraParams:
     (linear gain, see the module docstring), gamma, shot_noise (std of a unit signal,
     scaled by sqrt of the signal), read_noise (std, fraction of full scale), texture
     (relative std of the albedo texture, 0 = flat), texture_size (m, coarsest texture
-    wavelength), tint (RGB of the LEDs' white, linear).
+    wavelength), tint (RGB of the LEDs' white, linear); led_falloff (exponent of the cone
+    profile, 1 = smoothstep), albedo_scale (factor on every wall's albedo), strata
+    (relative amplitude of the horizontal bands, 0 = none), strata_period (m, in world z),
+    strata_phase (rad), wet (fraction of albedo lost at a wet patch's core, 0 = dry),
+    wet_size (m, wavelength of the wet blotches), wet_offset (m, world shift (3,) of the
+    blotch pattern). The defaults of the last eight leave the image as it was without them.
     Static: width, height (px; the PS Eye is 640x480 natively), fov (horizontal).
     """
 
@@ -91,18 +104,35 @@ class CameraParams:
     texture: float = 0.15
     texture_size: float = 1.0
     tint: tuple = (1.0, 0.96, 0.88)
+    led_falloff: float = 1.0
+    albedo_scale: float = 1.0
+    strata: float = 0.0
+    strata_period: float = 0.5
+    strata_phase: float = 0.0
+    wet: float = 0.0
+    wet_size: float = 2.0
+    wet_offset: tuple = (0.0, 0.0, 0.0)
     width: int = static_field(160)
     height: int = static_field(120)
     fov: float = static_field(PAPER.camera_fov)
 
 
-def pixel_rays(params: CameraParams):
-    """Unit body-frame ray directions `(H, W, 3)` float32 (x fwd, y left, z up)."""
+def pixel_rays(params: CameraParams, fov=None):
+    """Unit body-frame ray directions `(H, W, 3)` float32 (x fwd, y left, z up).
+
+    fov: horizontal FoV (rad), may be traced; None: the static `params.fov`, computed in
+    float64 NumPy as before (the default image stays bit for bit what it was).
+    """
     w, h = params.width, params.height
-    f = (w / 2) / math.tan(params.fov / 2)
     uu, vv = np.meshgrid(np.arange(w) + 0.5 - w / 2, np.arange(h) + 0.5 - h / 2)
-    rays = np.stack([np.full_like(uu, f), -uu, -vv], axis=-1)
-    return jnp.asarray(rays / np.linalg.norm(rays, axis=-1, keepdims=True), jnp.float32)
+    if fov is None:
+        f = (w / 2) / math.tan(params.fov / 2)
+        rays = np.stack([np.full_like(uu, f), -uu, -vv], axis=-1)
+        return jnp.asarray(rays / np.linalg.norm(rays, axis=-1, keepdims=True), jnp.float32)
+    f = (w / 2) / jnp.tan(jnp.asarray(fov, jnp.float32) / 2)
+    grid = jnp.asarray(np.stack([-uu, -vv], axis=-1), jnp.float32)
+    rays = jnp.concatenate([jnp.broadcast_to(f, (h, w, 1)), grid], axis=-1)
+    return rays / jnp.linalg.norm(rays, axis=-1, keepdims=True)
 
 
 def _texture_waves():
@@ -122,12 +152,41 @@ def _texture_waves():
 _WAVES = _texture_waves()
 
 
+def _wet_waves():
+    """Fixed wave vectors (unit directions x ~1) and phases of the wet blotches."""
+    rng = np.random.default_rng(20240611)
+    n = 6
+    dirs = rng.standard_normal((n, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    freq = rng.uniform(0.7, 1.4, n)  # x 2 pi / wet_size: one scale, not octaves: blotches
+    amp = np.full(n, 1.0 / np.sqrt(0.5 * n))  # unit std for independent phases
+    phase = rng.uniform(0, 2 * np.pi, n)
+    return [np.asarray(a, np.float32) for a in (dirs * freq[:, None], amp, phase)]
+
+
+_WET = _wet_waves()
+
+
 def _albedo_texture(params: CameraParams, points):
     """Relative albedo (N,) at world points (N, 3): mean 1, std `texture`, >= 0.05."""
     vecs, amp, phase = _WAVES
     k = 2 * jnp.pi / jnp.maximum(params.texture_size, 1e-3)
     waves = jnp.sin(k * (points @ vecs.T) + phase) @ amp
     return jnp.maximum(1.0 + params.texture * waves, 0.05)
+
+
+def _wall_albedo(params: CameraParams, points):
+    """Relative albedo (N,) at world points (N, 3): texture x strata x wet x albedo_scale,
+    each factor exactly 1 when its strength is 0."""
+    strata = 1.0 + params.strata * jnp.sin(
+        2 * jnp.pi * points[:, 2] / jnp.maximum(params.strata_period, 1e-3)
+        + params.strata_phase)
+    vecs, amp, phase = _WET
+    k = 2 * jnp.pi / jnp.maximum(params.wet_size, 1e-3)
+    shifted = points + jnp.asarray(params.wet_offset, jnp.float32)
+    blotch = jnp.sin(k * (shifted @ vecs.T) + phase) @ amp
+    wet = 1.0 - params.wet * _smoothstep(blotch - 0.5)
+    return _albedo_texture(params, points) * strata * wet * params.albedo_scale
 
 
 def _smoothstep(x):
@@ -142,25 +201,28 @@ def _irradiance(params: CameraParams, leds, axis, points, normals):
     to_led = w / jnp.sqrt(r2)[..., None]
     cos_inc = jnp.maximum(jnp.sum(normals[:, None, :] * to_led, -1), 0.0)
     cos_edge = jnp.cos(params.led_cone)
-    cone = _smoothstep((-to_led @ axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
+    edge = _smoothstep((-to_led @ axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
+    # edge ** falloff as edge * edge ** (falloff - 1): exp(0) = 1 makes falloff 1 exact, and
+    # the log of a clamped edge keeps d/dfalloff finite where the cone is 0
+    cone = edge * jnp.exp((params.led_falloff - 1.0) * jnp.log(jnp.maximum(edge, _EPS)))
     return jnp.sum(params.led_power * cone * cos_inc / r2, axis=-1)
 
 
-def render_scene_linear(scene, params: CameraParams, qpos):
+def render_scene_linear(scene, params: CameraParams, qpos, fov=None):
     """Noise-free linear image `(H, W, 3)` float32 (eq. 1, before noise, clip and gamma)
     and the true range along each pixel ray, depth `(H, W)` float32 (m, inf: no hit),
-    of a `sim.rays.Scene` seen from the MAV pose `qpos`. Unbatched: vmap over poses and
-    scenes."""
+    of a `sim.rays.Scene` seen from the MAV pose `qpos`, with horizontal FoV `fov` (rad,
+    may be traced; None: `params.fov`). Unbatched: vmap over poses and scenes."""
     shape = (params.height, params.width)
     origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
-    dirs = pixel_rays(params).reshape(-1, 3) @ rot.T
+    dirs = pixel_rays(params, fov).reshape(-1, 3) @ rot.T
     t, col, hit = trace_scene(scene, origin, dirs)
     points = origin + t[:, None] * dirs
     normals = scene_normals(scene, col, points, dirs)
 
     leds = jnp.stack([sensor_pose(qpos, off)[0] for off in LED_OFFSETS])
     irradiance = _irradiance(params, leds, rot[:, 0], points, normals)
-    albedo = scene.albedo[col] * _albedo_texture(params, points)[:, None]
+    albedo = scene.albedo[col] * _wall_albedo(params, points)[:, None]
     tint = jnp.asarray(params.tint, jnp.float32)
     radiance = albedo / jnp.pi * irradiance[:, None] * tint
     transmission = jnp.where(hit, jnp.exp(-params.dust * jnp.where(hit, t, 0.0)), 0.0)
