@@ -13,8 +13,6 @@ wrap them.
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,9 +80,11 @@ def _nearest(line: Centreline, pos):
     return jnp.argmin((offsets * offsets).sum(-1)).astype(jnp.int32)
 
 
-def farthest_visible_x_in(line: Centreline, scene, camera, qpos, spacing: float = 0.1):
+def farthest_visible_x_in(line: Centreline, scene, camera, qpos, spacing: float = 0.1,
+                          fov=None):
     """(x_px, valid): image x (continuous pixels, 0..W) of the farthest visible centreline
-    point, for a camera with `camera.width`, `camera.fov` at the MAV pose `qpos`."""
+    point, for a camera with `camera.width` and horizontal FoV `fov` (rad, may be traced;
+    None: `camera.fov`) at the MAV pose `qpos`."""
     origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
     index = _nearest(line, qpos[:3])
     stride = max(1, int(round(STEP / spacing)))
@@ -95,7 +95,8 @@ def farthest_visible_x_in(line: Centreline, scene, camera, qpos, spacing: float 
     rel = points - origin
     dist = jnp.linalg.norm(rel, axis=-1)
     body = rel @ rot  # camera frame = body frame: x forward, y left, z up
-    f = (camera.width / 2) / math.tan(camera.fov / 2)
+    fov = camera.fov if fov is None else fov
+    f = (camera.width / 2) / jnp.tan(fov / 2)
     ahead = body[:, 0] > 0.05
     x = camera.width / 2 - f * body[:, 1] / jnp.where(ahead, body[:, 0], 1.0)
     y = camera.height / 2 - f * body[:, 2] / jnp.where(ahead, body[:, 0], 1.0)
