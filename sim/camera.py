@@ -30,7 +30,8 @@ wavelength `texture_size` m), so the rock pattern is fixed to the wall, not to t
 strata(p) = 1 + strata * sin(2 pi z / strata_period + strata_phase): horizontal bands in
 world z. wet(p) = 1 - wet * smoothstep(b(p + wet_offset) - 0.5), b a fixed low-frequency
 sum of six sines of the world point (zero mean, unit std, wavelength ~`wet_size` m): dark
-blotches on about a fifth of the wall, `wet` the fraction of albedo lost at their cores.
+blotches over ~30% of the wall (past half depth on ~16%), `wet` the fraction of albedo
+lost at their cores.
 Both are functions of the world point, like tex, and are 1 by default (strata = wet = 0).
 Rays that hit nothing (down the open end) have T = 0: pure airlight (black but for l and
 the sensor noise). No shadow rays are cast: the LEDs sit 0.15 m beside the camera, so
