@@ -24,15 +24,19 @@ import json
 import platform
 import time
 
-import jax
-import numpy as np
+from jaxheading import _opengl
 
-import jaxheading as jh
-from jaxheading import methods
-from jaxheading.contour import MODES
-from jaxheading.sim.camera import CameraParams
-from jaxheading.sim.families import draw, load_family, seeds
-from jaxheading.sim.heldout import RENDERERS, frame_set, score
+_opengl.choose()  # before MuJoCo is imported: it fixes its OpenGL backend then
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxheading as jh  # noqa: E402
+from jaxheading import methods  # noqa: E402
+from jaxheading.contour import MODES  # noqa: E402
+from jaxheading.sim.camera import CameraParams  # noqa: E402
+from jaxheading.sim.families import draw, load_family, seeds  # noqa: E402
+from jaxheading.sim.heldout import RENDERERS, frame_set, score  # noqa: E402
 
 
 def estimators(cnns: dict) -> dict:
@@ -44,7 +48,7 @@ def estimators(cnns: dict) -> dict:
     cnn = methods.get("cnn")
     for name, path in cnns.items():
         model = jh.cnn.load_model(path)
-        run = jax.jit(lambda im, m=model: cnn.run(cnn.params(), im, m).sx * im.shape[2])
+        run = jax.jit(lambda im, m=model: cnn.run(cnn.params(), im, m).sx)  # px of the frame
         out[f"cnn:{name}"] = run
     return out
 

@@ -1,7 +1,10 @@
 """Labelled tunnel images for the heading CNN, rendered on the device.
 
 One sample: a random tunnel of the set, a random pose in it (`sim.truth.random_pose_in`),
-the camera frame (`sim.camera.render_scene`, noise from the key), and
+the camera frame (`sim.camera.render_scene`, noise from the key; with
+`DataSettings.randomise`, `sim.randomise.render_randomised`: lights, walls, dust, sensor,
+blur, resolution, FoV and a pitch/roll of the sensor head drawn per frame from the key,
+the truth computed with the drawn pose and FoV), and
 
     x        the CNN input: grey, area-resized to 128x128, in [0, 1] (jaxheading.cnn)
     label    (i) the paper's label: method a's centroid on the frame area-resized to
@@ -33,6 +36,7 @@ from jaxheading.cnn import INPUT_SIZE, preprocess
 from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.camera import CameraParams, render_scene
+from jaxheading.sim.randomise import Randomisation, render_randomised
 from jaxheading.sim.truth import farthest_visible_x_in, random_pose_in, stack_tunnels
 from jaxheading.sim.tunnel import random_tunnel
 from jaxheading.sim.world import make_world
@@ -54,6 +58,7 @@ class DataSettings:
     max_yaw: float = 0.5  # rad off the tangent
     margin: float = 0.6  # m kept from the walls
     label_size: int = LABEL_SIZE
+    randomise: bool = False  # domain randomisation, `sim.randomise.Randomisation()`'s ranges
 
     def camera(self) -> CameraParams:
         return CameraParams(width=self.width, height=self.height)
@@ -72,12 +77,21 @@ class TunnelSet:
         return len(self.seeds)
 
 
-def tunnel_set(seeds) -> TunnelSet:
-    """Random tunnels `random:SEED` for the given seeds, ready to sample from."""
+def tunnel_set(seeds, family: str = "") -> TunnelSet:
+    """The tunnels of `seeds`, ready to sample from: `random:SEED` (family ""), or the
+    draws of a tunnel family (`sim.families.load_family`; their geometry only: the
+    frames' sensor values come from `DataSettings`)."""
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
         raise ValueError("need at least one tunnel seed")
-    line, scene = stack_tunnels([make_world(random_tunnel(s)) for s in seeds])
+    if family:
+        from jaxheading.sim.families import draw, load_family
+
+        fam = load_family(family)
+        specs = [draw(fam, s).spec for s in seeds]
+    else:
+        specs = [random_tunnel(s) for s in seeds]
+    line, scene = stack_tunnels([make_world(spec) for spec in specs])
     return TunnelSet(seeds=seeds, line=line, scene=scene)
 
 
@@ -104,8 +118,11 @@ def sample(tunnels: TunnelSet, settings: DataSettings, key):
     scene = jax.tree.map(lambda a: a[t], tunnels.scene)
     qpos = random_pose_in(line, k_pose, settings.max_yaw, settings.margin)
     camera = settings.camera()
-    image, _ = render_scene(scene, camera, qpos, k_noise)
-    truth_x, truth_ok = farthest_visible_x_in(line, scene, camera, qpos)
+    if settings.randomise:
+        image, _, qpos, fov = render_randomised(scene, camera, Randomisation(), qpos, k_noise)
+    else:
+        (image, _), fov = render_scene(scene, camera, qpos, k_noise), None
+    truth_x, truth_ok = farthest_visible_x_in(line, scene, camera, qpos, fov=fov)
     return dict(x=preprocess(image, INPUT_SIZE), label=paper_label(image, settings.label_size),
                 truth=truth_x / settings.width, truth_ok=truth_ok)
 

@@ -3,6 +3,15 @@
 Paper 2.2.3: MAPE loss, Adam with lr 1e-3 and Keras-style decay 5e-6 per update
 (lr_t = lr / (1 + decay t)), 200 epochs of 150 steps, 70/30 train/validation split.
 
+Targets (`label`, `LABELS`):
+  - "paper": label (i), method a's centroid on the 512x512 frame, with the paper's MAPE
+    loss. The CNN then learns method a, bias included.
+  - "truth": label (ii), the image x of the farthest visible centreline point
+    (`sim.truth`), with a cross-entropy loss on the logit over the frames that have one
+    (`soft_cross_entropy`; MAPE divides by the target, and the truth reaches 0 at the
+    image's left edge). The CNN then learns where the tunnel goes, which is what the
+    controller needs.
+
 Data (train.cnn_data), one of:
   - stream (`images=0`): every step renders a fresh batch from the training tunnels inside
     the jitted step, on the device; the validation set is a fixed draw from the same
@@ -35,13 +44,16 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
-from jaxheading.runtime.schema import PAPER
+from jaxheading.runtime.schema import CNN_LABELS, PAPER
+from jaxheading.sim import families as _families
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
-__all__ = ["TrainSettings", "mape", "make_optimizer", "make_step", "replicate", "evaluate", "train",
-           "CPU_DEFAULTS"]
+__all__ = ["TrainSettings", "LABELS", "mape", "soft_cross_entropy", "targets",
+           "make_optimizer", "make_step", "replicate", "evaluate", "train", "CPU_DEFAULTS",
+           "GPU_DEFAULTS"]
 
 _EPS = 1e-7  # Keras clips |y| at epsilon in MAPE
+LABELS = CNN_LABELS  # what the CNN regresses: label (ii) or (i), the module docstring
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +71,8 @@ class TrainSettings:
     test_seeds: tuple = tuple(range(900, 908))  # held out: never seen in training
     eval_images: int = 512  # per evaluation set
     seed: int = 0
+    label: str = "paper"
+    family: str = ""  # "": the random tunnels random:SEED; else a family's draws (sim.families)
     arch: Architecture = Architecture()
     data: DataSettings = DataSettings()
 
@@ -74,6 +88,10 @@ class TrainSettings:
         if not (0 < self.lr < math.inf and 0 <= self.decay < math.inf):  # NaN fails too
             raise ValueError(f"lr must be a finite number > 0 and decay one >= 0, got "
                              f"{self.lr}, {self.decay}")
+        if self.label not in LABELS:
+            raise ValueError(f"label must be one of {LABELS}, got {self.label!r}")
+        if self.family:
+            _families.load_family(self.family)  # a bad family fails here, in one line
         if set(self.train_seeds) & set(self.test_seeds):
             raise ValueError("train and test tunnels overlap: "
                              f"{sorted(set(self.train_seeds) & set(self.test_seeds))}")
@@ -94,15 +112,44 @@ class TrainSettings:
         return cls(**data)
 
 
-# Sized for a 2-core CPU (about 10 minutes): the sim camera's 160x120 frames, a pool.
+# Sized for a 2-core CPU (about 11 minutes): the sim camera's 160x120 frames, a pool,
+# the geometric target, 24 tunnels of the `mixed` family (its held-out seeds for the
+# test), domain randomisation (BENCHMARKS.md, "Camera methods on two renderers": on the
+# second renderer it scores as the plain frames do, and hedges against looks not modelled).
 CPU_DEFAULTS = dict(epochs=8, steps=30, batch=32, images=1536, eval_images=128,
-                    train_seeds=tuple(range(100, 106)), test_seeds=tuple(range(900, 903)),
-                    data=DataSettings(width=160, height=120))
+                    label="truth", family="mixed",
+                    train_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "train", 24)),
+                    test_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "heldout", 3)),
+                    data=DataSettings(width=160, height=120, randomise=True))
+# The transfer recipe for one GPU: streamed frames (every step a fresh batch), 64 tunnels
+# of the mixed family, rendered at 320x240 (the net sees 128x128 either way; a quarter of
+# 640x480's rays per frame buys four times the frames).
+GPU_DEFAULTS = dict(epochs=40, steps=150, batch=128, images=0, eval_images=1024,
+                    label="truth", family="mixed",
+                    train_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "train", 64)),
+                    test_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "heldout", 16)),
+                    data=DataSettings(width=320, height=240, randomise=True))
 
 
 def mape(label, pred):
     """Mean absolute percentage error (%), Keras's definition."""
     return 100.0 * jnp.mean(jnp.abs(label - pred) / jnp.maximum(jnp.abs(label), _EPS))
+
+
+def soft_cross_entropy(target, logit, weight):
+    """Mean binary cross-entropy of sigmoid(logit) against targets in [0, 1], over the
+    frames with weight 1. Its gradient, sigmoid(logit) - target, does not vanish where
+    the sigmoid saturates (an MAE's does: a net pinned at 0 or 1 would stay there)."""
+    loss = jnp.maximum(logit, 0) - logit * target + jnp.log1p(jnp.exp(-jnp.abs(logit)))
+    return jnp.sum(weight * loss) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
+def targets(settings: TrainSettings, data: dict):
+    """(target, weight) arrays of a batch or pool for the run's `label`."""
+    if settings.label == "truth":
+        ok = jnp.asarray(data["truth_ok"], jnp.float32)
+        return jnp.where(ok > 0, jnp.asarray(data["truth"]), 0.5), ok
+    return jnp.asarray(data["label"]), jnp.ones_like(jnp.asarray(data["label"]))
 
 
 def make_optimizer(settings: TrainSettings):
@@ -123,7 +170,7 @@ def replicate(tree, mesh=None):
 def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=None):
     """The jitted train step; give it `replicate`d params and optimizer state.
 
-    Pool mode: step(params, opt_state, x, y, key) with x, y a batch;
+    Pool mode: step(params, opt_state, x, y, w, key) with x, y (target), w (weight) a batch;
     stream mode (`tunnels` given): step(params, opt_state, key) renders its own batch.
     Returns (params, opt_state, loss), the first two replicated like the inputs, so every
     step after the first hits the same compiled program.
@@ -133,13 +180,15 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
     replicated = NamedSharding(mesh, PartitionSpec())
     jit = lambda fn: jax.jit(fn, out_shardings=(replicated, replicated, replicated))
 
-    def loss_fn(params, x, y, key):
-        return mape(y, nnx.merge(graphdef, params)(x, key))
+    def loss_fn(params, x, y, w, key):
+        model = nnx.merge(graphdef, params)
+        if settings.label == "truth":
+            return soft_cross_entropy(y, model.logit(x, key), w)
+        return mape(y, model(x, key))
 
-    def update(params, opt_state, x, y, key):
-        x = jax.lax.with_sharding_constraint(x, batch_sharding)
-        y = jax.lax.with_sharding_constraint(y, batch_sharding)
-        loss, grads = jax.value_and_grad(loss_fn)(params, x, y, key)
+    def update(params, opt_state, x, y, w, key):
+        x, y, w = (jax.lax.with_sharding_constraint(a, batch_sharding) for a in (x, y, w))
+        loss, grads = jax.value_and_grad(loss_fn)(params, x, y, w, key)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
@@ -149,7 +198,7 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
     def stream(params, opt_state, key):
         k_data, k_drop = jax.random.split(key)
         data = sample_batch(tunnels, settings.data, k_data, settings.batch, mesh=mesh)
-        return update(params, opt_state, data["x"], data["label"], k_drop)
+        return update(params, opt_state, data["x"], *targets(settings, data), k_drop)
 
     return jit(stream)
 
@@ -187,7 +236,9 @@ def evaluate(pred, data: dict, beta: float = _rate.BETA_CONTOUR) -> dict:
                                                   / np.maximum(np.abs(truth), _EPS))),
                    label_truth_mae=float(np.mean(np.abs(label[ok] - truth))),
                    side_agreement=float(np.mean(np.sign(pred[ok] - 0.5)
-                                                == np.sign(truth - 0.5))))
+                                                == np.sign(truth - 0.5))),
+                   thirds=float(np.mean(np.clip(np.floor(3 * pred[ok]), 0, 2)
+                                        == np.clip(np.floor(3 * truth), 0, 2))))
     return out
 
 
@@ -198,7 +249,7 @@ def _write_history(out: Path, history: list[dict]):
         writer.writerows(history)
 
 
-def plot_history(out: Path, history: list[dict]) -> Path | None:
+def plot_history(out: Path, history: list[dict], label: str = "paper") -> Path | None:
     """MAPE and MAE curves per epoch (train loss, validation, held-out tunnels); None
     where matplotlib is missing (a bare accelerator image: plot history.csv later)."""
     try:
@@ -211,7 +262,11 @@ def plot_history(out: Path, history: list[dict]) -> Path | None:
 
     epochs = [h["epoch"] for h in history]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    axes[0].plot(epochs, [h["train_loss"] for h in history], label="train loss (MAPE)")
+    if label == "truth":  # the loss is a cross-entropy: the right-hand axes, for its trend
+        axes[1].plot(epochs, [h["train_loss"] for h in history],
+                     label="train loss (cross-entropy)")
+    else:
+        axes[0].plot(epochs, [h["train_loss"] for h in history], label="train loss (MAPE)")
     axes[0].plot(epochs, [h["val_mape"] for h in history], label="validation (30%)")
     axes[0].plot(epochs, [h["test_mape"] for h in history], label="held-out tunnels")
     axes[0].axhline(12.9, color="grey", ls=":", label="paper validation 12.9%")
@@ -266,8 +321,8 @@ def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_
     from jaxheading.train.cnn_data import label_folder, load_shards, save_shards
 
     key = jax.random.key(settings.seed)
-    train_tunnels = tunnel_set(settings.train_seeds)
-    test = generate(tunnel_set(settings.test_seeds), settings.data,
+    train_tunnels = tunnel_set(settings.train_seeds, settings.family)
+    test = generate(tunnel_set(settings.test_seeds, settings.family), settings.data,
                     jax.random.fold_in(key, 2), settings.eval_images, progress=progress)
     if settings.images == 0 and data_dir is None and real_dir is None:
         val = generate(train_tunnels, settings.data, jax.random.fold_in(key, 1),
@@ -285,6 +340,9 @@ def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_
         save_shards(cache, pool, meta={"seeds": list(settings.train_seeds),
                                        "data": dataclasses.asdict(settings.data)})
     if real_dir is not None:
+        if settings.label == "truth":
+            raise ValueError("real images have no geometric truth: train on them with "
+                             "--label paper")
         real = label_folder(real_dir, settings.data.label_size, progress=progress)
         pool = real if pool is None else {f: np.concatenate([pool[f], real[f]]) for f in pool}
     order = np.random.default_rng(settings.seed).permutation(len(pool["x"]))
@@ -342,6 +400,8 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
 
     step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh)
     batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    if pool is not None:
+        pool_y, pool_w = (np.asarray(a) for a in targets(settings, pool))
     train_s, epoch_s = 0.0, []
     for epoch in range(start + 1, settings.epochs + 1):
         t_epoch = time.perf_counter()
@@ -355,8 +415,9 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
                 params, opt_state, loss = step(params, opt_state, k_step)
             else:
                 pick = rng.integers(0, len(pool["x"]), settings.batch)
-                x, y = jax.device_put((pool["x"][pick], pool["label"][pick]), batch_sharding)
-                params, opt_state, loss = step(params, opt_state, x, y, k_step)
+                x, y, w = jax.device_put((pool["x"][pick], pool_y[pick], pool_w[pick]),
+                                         batch_sharding)
+                params, opt_state, loss = step(params, opt_state, x, y, w, k_step)
             losses.append(loss)
             if progress:
                 progress("step", 1)
@@ -375,7 +436,8 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
         history.append(row)
         _save(manager, epoch, params, opt_state, key)
         _write_history(out, history)
-        log(f"epoch {epoch}/{settings.epochs}: loss {train_loss:.2f}%  val MAPE "
+        unit = "" if settings.label == "truth" else "%"
+        log(f"epoch {epoch}/{settings.epochs}: loss {train_loss:.4g}{unit}  val MAPE "
             f"{val_m['mape']:.2f}%  held-out MAPE {test_m['mape']:.2f}%  held-out MAE "
             f"{test_m['mae']:.4f}  vs truth {test_m.get('truth_mae', math.nan):.4f}")
         if max_seconds is not None and train_s > max_seconds:
@@ -387,7 +449,7 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     np.savez(out / "weights.npz", **weights_dict(model))
     (out / "arch.json").write_text(json.dumps(settings.arch.to_dict(), indent=1))
     if history:
-        plot_history(out, history)
+        plot_history(out, history, settings.label)
     last = int(history[-1]["epoch"]) if history else start
     timed = epoch_s[1:] or epoch_s  # the first epoch holds the compile
     summary = dict(

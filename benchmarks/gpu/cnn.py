@@ -32,7 +32,7 @@ def _train_stepper(exe, params, opt_state, keys, xy_sets=None):
     """A call that takes one training step from the last step's state: (loss, params).
 
     Stream mode (`xy_sets` None): exe(params, opt_state, key); else exe(params, opt_state,
-    x, y, key) on the next of the rotating fixed batches.
+    x, y, w, key) on the next of the rotating fixed batches.
     """
     state = [params, opt_state]
     key_cycle = itertools.cycle(keys)
@@ -80,20 +80,21 @@ def measure(run: Run) -> None:
         kx, ky = jax.random.split(key)
         x = jax.random.uniform(kx, (batch, s, s, 1), jnp.float32)
         y = jax.random.uniform(ky, (batch,), jnp.float32, 0.05, 0.95)
-        return jax.device_put((x, y), device) if device else (x, y)
+        w = jnp.ones(batch, jnp.float32)  # every frame has its target
+        return jax.device_put((x, y, w), device) if device else (x, y, w)
 
     # The CPU baseline's steps compile beside the device ones (same compile block).
     p_cpu, o_cpu = jax.device_put((params, opt_state), cpu)
     k_cpu = jax.device_put(jax.random.key(4), cpu)
-    x_cpu, y_cpu = x_y(p.cnn_batch, jax.random.key(5), cpu)
+    xyw_cpu = x_y(p.cnn_batch, jax.random.key(5), cpu)
     t_cpu = TunnelSet(seeds=tunnels.seeds, line=jax.device_put(tunnels.line, cpu),
                       scene=jax.device_put(tunnels.scene, cpu))
     cpu_batches = {"fixed": p.cnn_batch, "stream": min(p.cnn_batch, p.cnn_cpu_stream_batch)}
     fixed_cpu = make_step(graphdef, optimizer, settings, None, cpu_mesh)
     stream_cpu = make_step(graphdef, optimizer, dataclasses.replace(
         settings, batch=cpu_batches["stream"]), t_cpu, cpu_mesh)
-    cpu_jobs = {"cpu fixed": lambda: harness.on_cpu(lambda: fixed_cpu.lower(p_cpu, o_cpu, x_cpu,
-                                                                           y_cpu, k_cpu)),
+    cpu_jobs = {"cpu fixed": lambda: harness.on_cpu(lambda: fixed_cpu.lower(p_cpu, o_cpu,
+                                                                           *xyw_cpu, k_cpu)),
                 "cpu stream": lambda: harness.on_cpu(lambda: stream_cpu.lower(p_cpu, o_cpu, k_cpu))}
 
     def device_step(name, batch):
@@ -155,9 +156,10 @@ def measure(run: Run) -> None:
                           2 * param_bytes, run.ceil["bandwidth"],
                           more_ops=((batch * train_flops, run.ceil["default"]),))
         else:
-            x, y = xy_sets[name][0]
+            x, y, w = xy_sets[name][0]
             row.set_floor(batch * train_flops, run.ceil["default"],
-                          x.nbytes + y.nbytes + 2 * param_bytes, run.ceil["bandwidth"])
+                          x.nbytes + y.nbytes + w.nbytes + 2 * param_bytes,
+                          run.ceil["bandwidth"])
         run.add(row)
         if not math.isfinite(float(loss)):
             run.note("cnn", f"{name} step: non-finite loss")
@@ -173,7 +175,7 @@ def measure(run: Run) -> None:
             run.note("cnn", f"CPU {name} step: compile failed: {result!r}"[:400])
             continue
         exe = result[0]
-        args = (p_cpu, o_cpu, x_cpu, y_cpu, k_cpu) if name == "fixed" else (p_cpu, o_cpu, k_cpu)
+        args = (p_cpu, o_cpu, *xyw_cpu, k_cpu) if name == "fixed" else (p_cpu, o_cpu, k_cpu)
         timing, _ = harness.time_device(run, lambda exe=exe, args=args: exe(*args)[2], [()],
                                         min_reps=2)
         rate = cpu_batches[name] / timing["median_s"]

@@ -151,19 +151,31 @@ def _train_cnn_settings(args):
 
     from jaxheading.cnn import Architecture
     from jaxheading.train.cnn_data import DataSettings
-    from jaxheading.train.cnn_train import CPU_DEFAULTS, TrainSettings
+    from jaxheading.train.cnn_train import CPU_DEFAULTS, GPU_DEFAULTS, TrainSettings
 
-    base = {} if args.paper else dict(CPU_DEFAULTS)
+    base = {} if args.paper else dict(GPU_DEFAULTS if args.gpu else CPU_DEFAULTS)
     flags = {k: getattr(args, k) for k in ("epochs", "steps", "batch", "images", "seed", "lr",
-                                           "decay", "eval_images")}
+                                           "decay", "eval_images", "label", "family")}
     base.update({k: v for k, v in flags.items() if v is not None})
-    if args.tunnels is not None:
-        base["train_seeds"] = tuple(range(100, 100 + args.tunnels))
-    if args.test_tunnels is not None:
-        base["test_seeds"] = tuple(range(900, 900 + args.test_tunnels))
+    family = base.get("family", "")
+    if family:  # seeds from the family's own train and held-out ranges
+        from jaxheading.sim.families import load_family, seeds
+
+        fam = load_family(family)
+        n_train = args.tunnels or len(base.get("train_seeds", TrainSettings.train_seeds))
+        n_test = args.test_tunnels or len(base.get("test_seeds", TrainSettings.test_seeds))
+        base["train_seeds"] = tuple(seeds(fam, "train", n_train))
+        base["test_seeds"] = tuple(seeds(fam, "heldout", n_test))
+    else:
+        if args.tunnels is not None:
+            base["train_seeds"] = tuple(range(100, 100 + args.tunnels))
+        if args.test_tunnels is not None:
+            base["test_seeds"] = tuple(range(900, 900 + args.test_tunnels))
     data = base.get("data", DataSettings())
     if args.render:
         data = dataclasses.replace(data, width=args.render[0], height=args.render[1])
+    if args.randomise is not None:
+        data = dataclasses.replace(data, randomise=args.randomise)
     base["data"] = data
     arch = Architecture()
     if args.widths:
@@ -197,8 +209,10 @@ def cmd_train_cnn(args) -> int:
                          disable=None)}
     failure = None
     try:
+        budget = None if args.minutes is None else 60.0 * args.minutes
         result = cnn_train.train(settings, out, lambda kind, n: bars[kind].update(n),
-                                 log=tqdm.write, data_dir=args.data, real_dir=args.real)
+                                 log=tqdm.write, data_dir=args.data, real_dir=args.real,
+                                 max_seconds=budget)
     except ValueError as err:
         failure = CliError("train-cnn", err)
     except cnn_train.TrainingDiverged as err:
@@ -264,22 +278,39 @@ CNN_LIMITS = {"batch": 1024, "images": 65536, "eval_images": 8192, "tunnels": 25
 
 def add_parsers(sub) -> None:
     tc = sub.add_parser("train-cnn", help="train the heading CNN on rendered tunnel frames")
-    tc.add_argument("--paper", action="store_true",
-                    help="the paper's recipe (200 epochs x 150 steps, streamed 640x480 frames, "
-                         "16 tunnels): GPU-sized; the default is CPU-sized (~10 min)")
+    recipe = tc.add_mutually_exclusive_group()
+    recipe.add_argument("--paper", action="store_true",
+                        help="the paper's recipe (label (i), 200 epochs x 150 steps, streamed "
+                             "640x480 frames, 16 tunnels): GPU-sized; the default is CPU-sized "
+                             "(~10 min)")
+    recipe.add_argument("--gpu", action="store_true",
+                        help="the transfer recipe for a GPU: the truth label, streamed "
+                             "domain-randomised frames of the mixed family, 64 tunnels")
+    tc.add_argument("--minutes", type=positive,
+                    help="stop after the epoch that passes this much training time; "
+                         "the checkpoint lets a later run go on")
     tc.add_argument("--epochs", type=count)
     tc.add_argument("--steps", type=count, help="steps per epoch")
     tc.add_argument("--batch", type=at_most(CNN_LIMITS["batch"]),
                     help=f"at most {CNN_LIMITS['batch']}")
     tc.add_argument("--images", type=at_most(CNN_LIMITS["images"], least=0),
                     help="pool of N rendered frames; 0 streams fresh frames every step")
+    tc.add_argument("--label", choices=schema.CNN_LABELS,
+                    help="truth: the geometric target, where the tunnel goes (the default); "
+                         "paper: label (i), method a's centroid, with the paper's MAPE loss")
+    tc.add_argument("--family", metavar="F",
+                    help="tunnel family of the frames (mixed, mjolkudd-like, ..., or a .json); "
+                         "'' for the random tunnels random:SEED")
     tc.add_argument("--tunnels", type=at_most(CNN_LIMITS["tunnels"]),
-                    help="training tunnels (random:100 on)")
+                    help="training tunnels (the family's train seeds, or random:100 on)")
     tc.add_argument("--test-tunnels", type=at_most(CNN_LIMITS["tunnels"]), dest="test_tunnels",
-                    help="held-out tunnels (random:900 on)")
+                    help="held-out tunnels (the family's held-out seeds, or random:900 on)")
     tc.add_argument("--eval-images", type=at_most(CNN_LIMITS["eval_images"]),
                     dest="eval_images")
     tc.add_argument("--render", type=frame_size, metavar="WxH", help="frame size before resizing")
+    tc.add_argument("--randomise", action=argparse.BooleanOptionalAction,
+                    help="domain randomisation of every frame (sim.randomise's ranges: lights, "
+                         "walls, dust, sensor, blur, FoV, pitch and roll)")
     tc.add_argument("--widths", type=_widths,
                     help="conv filters per block, e.g. 32,64 (the default)")
     tc.add_argument("--dense", type=count, help="dense units (default 128)")

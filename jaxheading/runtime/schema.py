@@ -21,7 +21,7 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "LIMITS", "RUN_LIMITS", "Search",
+__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "LIMITS", "RUN_LIMITS", "Search",
            "Setting", "Method", "METHODS", "SettingError", "cnn_parameters", "method",
            "method_names", "camera_methods"]
 
@@ -82,6 +82,7 @@ PAPER = _Paper(trials=(
 ))
 SENSORS = ("camera", "lidar")
 CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour's docstring
+CNN_LABELS = ("truth", "paper")  # what the CNN regresses (train.cnn_train's docstring)
 
 
 class SettingError(ValueError):

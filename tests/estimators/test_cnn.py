@@ -87,10 +87,52 @@ def test_tiny_training_lowers_the_loss_on_a_toy_set():
     step = cnn_train.make_step(graphdef, optimizer, settings)
     first = float(cnn_train.mape(xs, nnx.merge(graphdef, params)(x)))
     for i in range(80):
-        params, opt_state, _ = step(params, opt_state, x, jnp.asarray(xs), jax.random.key(i))
+        params, opt_state, _ = step(params, opt_state, x, jnp.asarray(xs), jnp.ones(len(xs)),
+                                    jax.random.key(i))
     last = float(cnn_train.mape(xs, nnx.merge(graphdef, params)(x)))
     assert last < 0.5 * first, (first, last)
     assert step._cache_size() == 1  # one compile for every step
+
+
+@pytest.mark.parametrize("label", cnn_train.LABELS)
+def test_the_label_setting_picks_what_the_net_learns(label):
+    lr = {"truth": 2e-2, "paper": 1e-3}[label]  # MAPE saturates the sigmoid at higher rates
+    """Label (i) says 0.2 everywhere, the truth 0.8 where there is one (and 0.0, flagged
+    missing, elsewhere): the net learns the label it is told, and a missing truth is not
+    learned."""
+    x = jax.random.uniform(jax.random.key(0), (32, 128, 128, 1))
+    ok = np.arange(32) % 4 != 0
+    data = dict(x=x, label=np.full(32, 0.2, np.float32), truth_ok=ok,
+                truth=np.where(ok, 0.8, 0.0).astype(np.float32))
+    arch = Architecture(widths=(4, 8), dense=16)
+    settings = cnn_train.TrainSettings(arch=arch, label=label, lr=lr)
+    graphdef, params = nnx.split(HeadingCNN(arch, rngs=nnx.Rngs(0)))
+    optimizer = cnn_train.make_optimizer(settings)
+    params, opt_state = cnn_train.replicate((params, optimizer.init(params)))
+    step = cnn_train.make_step(graphdef, optimizer, settings)
+    y, w = cnn_train.targets(settings, data)
+    for i in range(100):
+        params, opt_state, _ = step(params, opt_state, x, y, w, jax.random.key(i))
+    pred = float(jnp.mean(nnx.merge(graphdef, params)(x)))
+    if label == "truth":  # the missing truths (0.0) would pull it to 0.6 if they counted
+        assert pred == pytest.approx(0.8, abs=0.05)
+    else:  # MAPE with Adam overshoots towards 0 (the reason the truth has another loss)
+        assert pred < 0.3
+
+
+def test_soft_cross_entropy_is_the_textbook_one_and_masks():
+    z = jnp.array([-30.0, -1.0, 0.0, 2.0, 30.0])
+    t = jnp.array([0.0, 0.3, 0.5, 0.9, 1.0])
+    p = jax.nn.sigmoid(z.astype(jnp.float64) if jax.config.x64_enabled else z)
+    textbook = -(t * jnp.log(jnp.clip(p, 1e-30)) + (1 - t) * jnp.log(jnp.clip(1 - p, 1e-30)))
+    np.testing.assert_allclose(cnn_train.soft_cross_entropy(t, z, jnp.ones(5)),
+                               jnp.mean(textbook), rtol=1e-5)
+    w = jnp.array([1.0, 0.0, 1.0, 0.0, 1.0])
+    np.testing.assert_allclose(cnn_train.soft_cross_entropy(t, z, w),
+                               (textbook[0] + textbook[2] + textbook[4]) / 3, rtol=1e-5)
+    # the gradient where the sigmoid saturates on the wrong side is not zero
+    g = jax.grad(lambda z: cnn_train.soft_cross_entropy(jnp.ones(1), z, jnp.ones(1)))
+    assert float(g(jnp.array([-30.0]))[0]) == pytest.approx(-1.0, abs=1e-6)
 
 
 def test_keras_decay_schedule():
@@ -139,7 +181,7 @@ _SHARDED = textwrap.dedent("""
     y = jax.random.uniform(jax.random.key(2), (16,), minval=0.2, maxval=0.8)
     params, state = cnn_train.replicate((params, opt.init(params)))
     for i in range(3):
-        params, state, loss = step(params, state, x, y, jax.random.key(10 + i))
+        params, state, loss = step(params, state, x, y, jnp.ones(16), jax.random.key(10 + i))
     assert len(jax.devices()) == int(sys.argv[1])
     np.savez(sys.argv[2], loss=np.asarray(loss),
              **{str(i): np.asarray(v) for i, v in enumerate(jax.tree.leaves(params))})
@@ -175,6 +217,35 @@ def test_sample_batch_shapes_ranges_and_keys(tunnels):
         np.testing.assert_array_equal(a[f], b[f])  # same key, same samples
     c = draw(jax.random.key(1))
     assert not np.allclose(a["x"], c["x"])
+
+
+def test_randomised_samples_keep_the_pose_and_get_their_truth_from_the_drawn_camera(tunnels):
+    """With randomisation a frame differs from the plain one of the same key and pose,
+    and its truth is `farthest_visible_x_in` at the drawn (tilted) pose and FoV."""
+    import dataclasses
+
+    from jaxheading.sim.randomise import Randomisation, render_randomised
+    from jaxheading.sim.truth import farthest_visible_x_in, random_pose_in
+    from jaxheading.train.cnn_data import sample
+
+    randomised = dataclasses.replace(SMALL_DATA, randomise=True)
+    key = jax.random.key(5)
+    a = jax.jit(lambda k: sample(tunnels, SMALL_DATA, k))(key)
+    b = jax.jit(lambda k: sample(tunnels, randomised, k))(key)
+    assert not np.allclose(a["x"], b["x"])
+    # the same draw by hand: tunnel, pose, then the randomised render's pose and FoV
+    k_tunnel, k_pose, k_noise = jax.random.split(key, 3)
+    t = int(jax.random.randint(k_tunnel, (), 0, tunnels.size))
+    line = jax.tree.map(lambda x: x[t], tunnels.line)
+    scene = jax.tree.map(lambda x: x[t], tunnels.scene)
+    qpos = random_pose_in(line, k_pose, randomised.max_yaw, randomised.margin)
+    cam = randomised.camera()
+    _, _, q_used, fov = render_randomised(scene, cam, Randomisation(), qpos, k_noise)
+    assert float(jnp.abs(fov - cam.fov)) > 0 and not np.allclose(q_used, qpos)
+    x, ok = farthest_visible_x_in(line, scene, cam, q_used, fov=fov)
+    assert bool(b["truth_ok"]) == bool(ok)
+    if bool(ok):
+        assert float(b["truth"]) == pytest.approx(float(x) / randomised.width, abs=1e-5)
 
 
 @pytest.mark.parametrize("s,side", [(9.0, "right"), (21.0, "left")])
