@@ -30,7 +30,7 @@ from jaxheading.runtime import schema
 from jaxheading.runtime.schema import PAPER
 
 FULL_DRONES = 8
-TRAIN_HINT = ("train one with `jaxheading train-cnn --out reports/cnn` (CPU-sized, ~10 min on "
+TRAIN_HINT = ("train one with `jaxheading train-cnn --out reports/cnn` (CPU-sized, ~11 min on "
               "2 free cores) and pass `--weights reports/cnn/bundle`")
 
 
@@ -201,8 +201,11 @@ def _cnn_summary(weights, model) -> dict:
     data = settings.get("data") or {}
     images = settings.get("images")
     streamed = images == 0 and all(k in settings for k in ("epochs", "steps", "batch"))
+    label = settings.get("label", "paper")  # runs before --label existed trained on (i)
     return dict(
-        mape_train=final.get("train_loss"), mape_validation=final.get("val_mape"),
+        label=label,  # the training loss is a MAPE against (i) only for the paper's label
+        mape_train=final.get("train_loss") if label == "paper" else None,
+        mape_validation=final.get("val_mape"),
         mape_held_out=final.get("test_mape"),
         images=(settings["epochs"] * settings["steps"] * settings["batch"] if streamed
                 else images), images_streamed=bool(streamed),
@@ -226,8 +229,12 @@ def _cnn_rows(cnn) -> list[tuple[str, str, str]]:
 
     p = cnn["paper"]
     images = show(cnn["images"], ",") + (" (streamed)" if cnn["images_streamed"] else "")
+    trained_on = {"paper": "label (i)", "truth": "the geometric truth (ii)"}
     return [
-        ("MAPE, training (%)", show(p["mape_train"]), show(cnn["mape_train"], ".1f")),
+        ("trained on", "label (i), method a's centroid",
+         trained_on.get(cnn["label"], str(cnn["label"]))),
+        ("MAPE, training (%)", show(p["mape_train"]),
+         show(cnn["mape_train"], ".1f") if cnn["label"] == "paper" else "- (not label (i))"),
         ("MAPE, validation 30% (%)", show(p["mape_validation"]),
          show(cnn["mape_validation"], ".1f")),
         ("MAPE, held-out tunnels (%)", "-", show(cnn["mape_held_out"], ".1f")),

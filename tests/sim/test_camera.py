@@ -214,9 +214,10 @@ def test_keys_batches_shapes_and_no_recompile(worlds):
     linears, _ = jax.jit(jax.vmap(lambda q: render_linear(world, params, d, q)))(qposes)
     for i in range(3):
         img, dep = f(params, qposes[i], keys[i])
-        np.testing.assert_array_equal(np.asarray(depths[i]), np.asarray(dep))
         # vmapped and single programs are compiled apart: float32 rounding may differ by
-        # an ulp, which can move a pixel across a rounding boundary by 1 DN
+        # an ulp (ranges and linear values alike; seen on some CPUs), which can move a
+        # pixel across a rounding boundary by 1 DN
+        np.testing.assert_allclose(np.asarray(depths[i]), np.asarray(dep), rtol=1e-6)
         lin, _ = lin_jit(world, params, d, qposes[i])
         np.testing.assert_allclose(np.asarray(linears[i]), np.asarray(lin), rtol=1e-5,
                                    atol=1e-8)
