@@ -234,15 +234,20 @@ def test_randomised_samples_keep_the_pose_and_get_their_truth_from_the_drawn_cam
     b = jax.jit(lambda k: sample(tunnels, randomised, k))(key)
     assert not np.allclose(a["x"], b["x"])
     # the same draw by hand: tunnel, pose, then the randomised render's pose and FoV
-    k_tunnel, k_pose, k_noise = jax.random.split(key, 3)
-    t = int(jax.random.randint(k_tunnel, (), 0, tunnels.size))
-    line = jax.tree.map(lambda x: x[t], tunnels.line)
-    scene = jax.tree.map(lambda x: x[t], tunnels.scene)
-    qpos = random_pose_in(line, k_pose, randomised.max_yaw, randomised.margin)
     cam = randomised.camera()
-    _, _, q_used, fov = render_randomised(scene, cam, Randomisation(), qpos, k_noise)
+
+    @jax.jit
+    def by_hand(key):
+        k_tunnel, k_pose, k_noise = jax.random.split(key, 3)
+        t = jax.random.randint(k_tunnel, (), 0, tunnels.size)
+        line = jax.tree.map(lambda x: x[t], tunnels.line)
+        scene = jax.tree.map(lambda x: x[t], tunnels.scene)
+        qpos = random_pose_in(line, k_pose, randomised.max_yaw, randomised.margin)
+        _, _, q_used, fov = render_randomised(scene, cam, Randomisation(), qpos, k_noise)
+        return (qpos, q_used, fov, *farthest_visible_x_in(line, scene, cam, q_used, fov=fov))
+
+    qpos, q_used, fov, x, ok = by_hand(key)
     assert float(jnp.abs(fov - cam.fov)) > 0 and not np.allclose(q_used, qpos)
-    x, ok = farthest_visible_x_in(line, scene, cam, q_used, fov=fov)
     assert bool(b["truth_ok"]) == bool(ok)
     if bool(ok):
         assert float(b["truth"]) == pytest.approx(float(x) / randomised.width, abs=1e-5)
