@@ -1,6 +1,7 @@
 """Geometric truth of where the tunnel goes, as the camera sees it, and random poses.
 
-The label is the image x of the farthest visible centreline point: centreline samples at
+`pursuit_x_in` gives another target: the image x of the centreline point a fixed distance
+ahead (pure pursuit). The label is the image x of the farthest visible centreline point: centreline samples at
 mid-height ahead of the MAV are projected into the camera; a sample counts if it lies in
 front of the camera, inside the image, and nothing blocks the ray to it. The farthest
 such sample along the tunnel is where the open space is.
@@ -23,10 +24,11 @@ from jaxheading.sim.rays import cast_scene, scene_of, stack_scenes
 from jaxheading.sim.world import CAMERA_OFFSET
 
 __all__ = ["Centreline", "centreline_of", "stack_centrelines", "stack_tunnels",
-           "farthest_visible_x", "farthest_visible_x_in", "random_pose", "random_pose_in",
-           "LOOKAHEAD", "STEP"]
+           "farthest_visible_x", "farthest_visible_x_in", "pursuit_x_in", "random_pose",
+           "random_pose_in", "LOOKAHEAD", "PURSUIT_LOOKAHEAD", "STEP"]
 
 LOOKAHEAD = 40.0  # m of centreline examined ahead of the MAV
+PURSUIT_LOOKAHEAD = 2.0  # m: the pure-pursuit target (`pursuit_x_in`); 1-2 m centre best
 STEP = 0.25  # m between examined samples
 
 
@@ -105,6 +107,25 @@ def farthest_visible_x_in(line: Centreline, scene, camera, qpos, spacing: float 
     visible = inside & (hit >= dist - 0.05) & (idx < line.count - 1)
     far = jnp.max(jnp.where(visible, jnp.arange(count), -1))
     return jnp.where(far >= 0, x[jnp.maximum(far, 0)], camera.width / 2), far >= 0
+
+
+def pursuit_x_in(line: Centreline, camera, qpos, lookahead: float = PURSUIT_LOOKAHEAD,
+                 spacing: float = 0.1, fov=None):
+    """(x_px, valid): image x (continuous px, clipped to 0..W) of the centreline point
+    `lookahead` m ahead of the sample nearest the MAV, at mid-height: a pure-pursuit
+    target. Steering at it pulls the MAV onto the centreline, where steering at the
+    farthest visible point cuts every bend (`benchmarks/oracle_heading.py`). A point
+    outside the view (or behind) gives the edge on its side; valid is always True."""
+    origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
+    ahead = jnp.clip(_nearest(line, qpos[:3]) + int(round(lookahead / spacing)), 0,
+                     line.count - 1)
+    up = jnp.cross(line.tangent[ahead], line.normal[ahead])
+    body = (line.centre[ahead] + 0.5 * line.height * up - origin) @ rot
+    fov = camera.fov if fov is None else fov
+    f = (camera.width / 2) / jnp.tan(fov / 2)
+    x = camera.width / 2 - f * body[1] / jnp.maximum(body[0], 1e-3)
+    x = jnp.where(body[0] > 1e-3, x, jnp.where(body[1] > 0, 0.0, camera.width))
+    return jnp.clip(x, 0.0, camera.width), jnp.bool_(True)
 
 
 def farthest_visible_x(world, camera, d, qpos):

@@ -11,6 +11,9 @@ the truth computed with the drawn pose and FoV), and
              512x512 (paper 2.2.3: "[0, 511] -> [0, 1]"), as sx / 512 in [0, 1]
     truth    (ii) the geometric truth: the image x of the farthest visible centreline
              point / W (sim.truth), with `truth_ok` False where none is visible
+    pursuit  (iii) a steering target: the image x of the centreline point
+             `sim.truth.PURSUIT_LOOKAHEAD` m ahead / W, clipped to the frame
+             (`sim.truth.pursuit_x_in`); NaN for real images and older shards
 
 `sample_batch` is pure and jittable, so the training step can draw a fresh batch on the
 device with no host round trip. `generate` draws N samples in fixed-size jitted chunks;
@@ -37,7 +40,7 @@ from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.camera import CameraParams, render_scene
 from jaxheading.sim.randomise import Randomisation, render_randomised
-from jaxheading.sim.truth import farthest_visible_x_in, random_pose_in, stack_tunnels
+from jaxheading.sim.truth import farthest_visible_x_in, pursuit_x_in, random_pose_in, stack_tunnels
 from jaxheading.sim.tunnel import random_tunnel
 from jaxheading.sim.world import make_world
 from jaxheading.train.files import write_atomic
@@ -46,7 +49,7 @@ __all__ = ["DataSettings", "TunnelSet", "tunnel_set", "sample", "sample_batch", 
            "save_shards", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
 
 LABEL_SIZE = PAPER.cnn_label_size  # paper: the offline labels come from 512x512 images
-FIELDS = ("x", "label", "truth", "truth_ok")
+FIELDS = ("x", "label", "truth", "truth_ok", "pursuit")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,8 +126,10 @@ def sample(tunnels: TunnelSet, settings: DataSettings, key):
     else:
         (image, _), fov = render_scene(scene, camera, qpos, k_noise), None
     truth_x, truth_ok = farthest_visible_x_in(line, scene, camera, qpos, fov=fov)
+    pursuit_x, _ = pursuit_x_in(line, camera, qpos, fov=fov)
     return dict(x=preprocess(image, INPUT_SIZE), label=paper_label(image, settings.label_size),
-                truth=truth_x / settings.width, truth_ok=truth_ok)
+                truth=truth_x / settings.width, truth_ok=truth_ok,
+                pursuit=pursuit_x / settings.width)
 
 
 def sample_batch(tunnels: TunnelSet, settings: DataSettings, key, batch: int,
@@ -186,10 +191,12 @@ def load_shards(folder) -> dict:
     parts = []
     for path in paths:
         with np.load(path, allow_pickle=False) as z:
-            missing = set(FIELDS) - set(z.files)
+            missing = set(FIELDS) - set(z.files) - {"pursuit"}  # older shards lack it
             if missing:
                 raise ValueError(f"{path} lacks {sorted(missing)}")
-            parts.append({f: z[f] for f in FIELDS})
+            part = {f: z[f] for f in FIELDS if f in z.files}
+            part.setdefault("pursuit", np.full(len(part["label"]), np.nan, np.float32))
+            parts.append(part)
     return {f: np.concatenate([p[f] for p in parts]) for f in FIELDS}
 
 
@@ -217,4 +224,5 @@ def label_folder(folder, size: int = LABEL_SIZE, progress=None) -> dict:
             progress(1)
     n = len(paths)
     return dict(x=np.stack(xs), label=np.asarray(labels, np.float32),
-                truth=np.full(n, np.nan, np.float32), truth_ok=np.zeros(n, bool))
+                truth=np.full(n, np.nan, np.float32), truth_ok=np.zeros(n, bool),
+                pursuit=np.full(n, np.nan, np.float32))

@@ -9,8 +9,11 @@ Targets (`label`, `LABELS`):
   - "truth": label (ii), the image x of the farthest visible centreline point
     (`sim.truth`), with a cross-entropy loss on the logit over the frames that have one
     (`soft_cross_entropy`; MAPE divides by the target, and the truth reaches 0 at the
-    image's left edge). The CNN then learns where the tunnel goes, which is what the
-    controller needs.
+    image's left edge). The CNN then learns where the tunnel goes.
+  - "pursuit": label (iii), the image x of the centreline point 2 m ahead
+    (`sim.truth.pursuit_x_in`), with the same loss: a steering target. Steered at, it keeps
+    the MAV on the centreline, where the farthest visible point cuts the bends
+    (BENCHMARKS.md, "What heading regulation alone can do").
 
 Data (train.cnn_data), one of:
   - stream (`images=0`): every step renders a fresh batch from the training tunnels inside
@@ -149,6 +152,10 @@ def targets(settings: TrainSettings, data: dict):
     if settings.label == "truth":
         ok = jnp.asarray(data["truth_ok"], jnp.float32)
         return jnp.where(ok > 0, jnp.asarray(data["truth"]), 0.5), ok
+    if settings.label == "pursuit":
+        target = jnp.asarray(data["pursuit"])
+        ok = jnp.isfinite(target).astype(jnp.float32)  # NaN: real images, older shards
+        return jnp.where(ok > 0, target, 0.5), ok
     return jnp.asarray(data["label"]), jnp.ones_like(jnp.asarray(data["label"]))
 
 
@@ -182,7 +189,7 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
 
     def loss_fn(params, x, y, w, key):
         model = nnx.merge(graphdef, params)
-        if settings.label == "truth":
+        if settings.label != "paper":
             return soft_cross_entropy(y, model.logit(x, key), w)
         return mape(y, model(x, key))
 
@@ -228,6 +235,9 @@ def evaluate(pred, data: dict, beta: float = _rate.BETA_CONTOUR) -> dict:
     out = dict(mape=float(100 * np.mean(np.abs(err) / np.maximum(np.abs(label), _EPS))),
                mae=float(np.mean(np.abs(err))), rmse=float(np.sqrt(np.mean(err**2))),
                yaw_rate_mae=float(np.mean(np.abs(rate(pred) - rate(label)))))
+    pursuit = np.asarray(data.get("pursuit", np.full(len(pred), np.nan)))
+    if np.isfinite(pursuit).any():
+        out.update(pursuit_mae=float(np.nanmean(np.abs(pred - pursuit))))
     ok = np.asarray(data["truth_ok"], bool)
     if ok.any():
         truth = data["truth"][ok]
@@ -262,7 +272,7 @@ def plot_history(out: Path, history: list[dict], label: str = "paper") -> Path |
 
     epochs = [h["epoch"] for h in history]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    if label == "truth":  # the loss is a cross-entropy: the right-hand axes, for its trend
+    if label != "paper":  # the loss is a cross-entropy: the right-hand axes, for its trend
         axes[1].plot(epochs, [h["train_loss"] for h in history],
                      label="train loss (cross-entropy)")
     else:
@@ -340,7 +350,7 @@ def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_
         save_shards(cache, pool, meta={"seeds": list(settings.train_seeds),
                                        "data": dataclasses.asdict(settings.data)})
     if real_dir is not None:
-        if settings.label == "truth":
+        if settings.label != "paper":
             raise ValueError("real images have no geometric truth: train on them with "
                              "--label paper")
         real = label_folder(real_dir, settings.data.label_size, progress=progress)
@@ -436,7 +446,7 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
         history.append(row)
         _save(manager, epoch, params, opt_state, key)
         _write_history(out, history)
-        unit = "" if settings.label == "truth" else "%"
+        unit = "" if settings.label != "paper" else "%"
         log(f"epoch {epoch}/{settings.epochs}: loss {train_loss:.4g}{unit}  val MAPE "
             f"{val_m['mape']:.2f}%  held-out MAPE {test_m['mape']:.2f}%  held-out MAE "
             f"{test_m['mae']:.4f}  vs truth {test_m.get('truth_mae', math.nan):.4f}")

@@ -297,7 +297,8 @@ def add_parsers(sub) -> None:
                     help="pool of N rendered frames; 0 streams fresh frames every step")
     tc.add_argument("--label", choices=schema.CNN_LABELS,
                     help="truth: the geometric target, where the tunnel goes (the default); "
-                         "paper: label (i), method a's centroid, with the paper's MAPE loss")
+                         "paper: label (i), method a's centroid, with the paper's MAPE loss; "
+                         "pursuit: the centreline point 2 m ahead, a steering target")
     tc.add_argument("--family", metavar="F",
                     help="tunnel family of the frames (mixed, mjolkudd-like, ..., or a .json); "
                          "'' for the random tunnels random:SEED")

@@ -229,7 +229,8 @@ def _cnn_rows(cnn) -> list[tuple[str, str, str]]:
 
     p = cnn["paper"]
     images = show(cnn["images"], ",") + (" (streamed)" if cnn["images_streamed"] else "")
-    trained_on = {"paper": "label (i)", "truth": "the geometric truth (ii)"}
+    trained_on = {"paper": "label (i)", "truth": "the geometric truth (ii)",
+                  "pursuit": "the pursuit target (iii)"}
     return [
         ("trained on", "label (i), method a's centroid",
          trained_on.get(cnn["label"], str(cnn["label"]))),

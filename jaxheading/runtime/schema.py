@@ -82,7 +82,7 @@ PAPER = _Paper(trials=(
 ))
 SENSORS = ("camera", "lidar")
 CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour's docstring
-CNN_LABELS = ("truth", "paper")  # what the CNN regresses (train.cnn_train's docstring)
+CNN_LABELS = ("truth", "paper", "pursuit")  # what the CNN regresses (train.cnn_train's doc)
 
 
 class SettingError(ValueError):

@@ -96,14 +96,15 @@ def test_tiny_training_lowers_the_loss_on_a_toy_set():
 
 @pytest.mark.parametrize("label", cnn_train.LABELS)
 def test_the_label_setting_picks_what_the_net_learns(label):
-    lr = {"truth": 2e-2, "paper": 1e-3}[label]  # MAPE saturates the sigmoid at higher rates
-    """Label (i) says 0.2 everywhere, the truth 0.8 where there is one (and 0.0, flagged
-    missing, elsewhere): the net learns the label it is told, and a missing truth is not
-    learned."""
+    lr = {"truth": 2e-2, "pursuit": 2e-2, "paper": 1e-3}[label]  # MAPE saturates the sigmoid at higher rates
+    """Label (i) says 0.2 everywhere, the truth and the pursuit target 0.8 where there is
+    one (elsewhere: 0.0 flagged missing, and NaN): the net learns the label it is told, and
+    a missing target is not learned."""
     x = jax.random.uniform(jax.random.key(0), (32, 128, 128, 1))
     ok = np.arange(32) % 4 != 0
     data = dict(x=x, label=np.full(32, 0.2, np.float32), truth_ok=ok,
-                truth=np.where(ok, 0.8, 0.0).astype(np.float32))
+                truth=np.where(ok, 0.8, 0.0).astype(np.float32),
+                pursuit=np.where(ok, 0.8, np.nan).astype(np.float32))
     arch = Architecture(widths=(4, 8), dense=16)
     settings = cnn_train.TrainSettings(arch=arch, label=label, lr=lr)
     graphdef, params = nnx.split(HeadingCNN(arch, rngs=nnx.Rngs(0)))
@@ -114,7 +115,7 @@ def test_the_label_setting_picks_what_the_net_learns(label):
     for i in range(100):
         params, opt_state, _ = step(params, opt_state, x, y, w, jax.random.key(i))
     pred = float(jnp.mean(nnx.merge(graphdef, params)(x)))
-    if label == "truth":  # the missing truths (0.0) would pull it to 0.6 if they counted
+    if label != "paper":  # the missing targets would pull it to 0.6 (or NaN) if they counted
         assert pred == pytest.approx(0.8, abs=0.05)
     else:  # MAPE with Adam overshoots towards 0 (the reason the truth has another loss)
         assert pred < 0.3
@@ -340,6 +341,13 @@ def test_shards_round_trip_and_real_images_are_labelled_by_method_a(tmp_path, tu
     back = load_shards(tmp_path / "shards")
     for f in data:
         np.testing.assert_array_equal(back[f], data[f])
+    assert np.all((data["pursuit"] >= 0) & (data["pursuit"] <= 1))
+    # a shard written before the pursuit target existed loads, its pursuit NaN
+    (tmp_path / "old").mkdir()
+    np.savez(tmp_path / "old" / "shard_00000.npz",
+             **{f: data[f] for f in ("x", "label", "truth", "truth_ok")})
+    old = load_shards(tmp_path / "old")
+    assert np.isnan(old["pursuit"]).all() and len(old["pursuit"]) == 5
     frames, _ = _frames(2)
     for i, frame in enumerate(frames):
         iio.imwrite(tmp_path / f"real_{i}.png", frame)

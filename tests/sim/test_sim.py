@@ -365,3 +365,30 @@ def test_potential_field_pushes_away_from_the_near_wall():
     assert float(_potential_field(config, ranges, angles)) < 0  # push right (-y)
     assert float(_potential_field(config, ranges[::-1], angles)) > 0
     assert float(_potential_field(config, jnp.full(360, 1.5), angles)) == pytest.approx(0, abs=1e-6)
+
+
+@pytest.mark.parametrize("offset, yaw", [(0.0, 0.0), (0.5, 0.0), (-0.4, 0.2), (0.3, -1.7)])
+def test_pursuit_target_is_the_centreline_point_ahead_projected_by_hand(offset, yaw):
+    """In the straight tunnel the point 2 m ahead of the nearest sample is (x + 2, 0, 1.5):
+    its pinhole projection from the camera 0.12 m ahead of the body, computed in float64
+    NumPy, is the target; behind the camera (yaw -1.7 rad) it is the edge on its side."""
+    from jaxheading.sim.camera import CameraParams
+    from jaxheading.sim.truth import PURSUIT_LOOKAHEAD, centreline_of, pursuit_x_in
+    from jaxheading.sim.tunnel import PRESETS
+
+    world = make_world(PRESETS["straight"])
+    camera = CameraParams()
+    pos = np.array([5.0, offset, 1.0])
+    qpos = jnp.asarray(np.concatenate([pos, [math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]]),
+                       jnp.float32)
+    x, valid = jax.jit(lambda q: pursuit_x_in(centreline_of(world), camera, q))(qpos)
+    target = np.array([5.0 + PURSUIT_LOOKAHEAD, 0.0, PRESETS["straight"].height / 2])
+    c, s = math.cos(yaw), math.sin(yaw)
+    cam = pos + 0.12 * np.array([c, s, 0.0])
+    rel = target - cam
+    forward, left = rel[0] * c + rel[1] * s, -rel[0] * s + rel[1] * c
+    f = (camera.width / 2) / math.tan(camera.fov / 2)
+    want = camera.width / 2 - f * left / forward if forward > 0 else (
+        0.0 if left > 0 else camera.width)
+    assert bool(valid)
+    assert float(x) == pytest.approx(float(np.clip(want, 0, camera.width)), abs=1e-3)
