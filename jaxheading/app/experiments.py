@@ -157,20 +157,17 @@ def _train_cnn_settings(args):
     flags = {k: getattr(args, k) for k in ("epochs", "steps", "batch", "images", "seed", "lr",
                                            "decay", "eval_images", "label", "family")}
     base.update({k: v for k, v in flags.items() if v is not None})
-    family = base.get("family", "")
-    if family:  # seeds from the family's own train and held-out ranges
+    n_train = args.tunnels or len(base.get("train_seeds", TrainSettings.train_seeds))
+    n_test = args.test_tunnels or len(base.get("test_seeds", TrainSettings.test_seeds))
+    if base.get("family", ""):  # seeds from the family's own train and held-out ranges
         from jaxheading.sim.families import load_family, seeds
 
-        fam = load_family(family)
-        n_train = args.tunnels or len(base.get("train_seeds", TrainSettings.train_seeds))
-        n_test = args.test_tunnels or len(base.get("test_seeds", TrainSettings.test_seeds))
+        fam = load_family(base["family"])
         base["train_seeds"] = tuple(seeds(fam, "train", n_train))
         base["test_seeds"] = tuple(seeds(fam, "heldout", n_test))
-    else:
-        if args.tunnels is not None:
-            base["train_seeds"] = tuple(range(100, 100 + args.tunnels))
-        if args.test_tunnels is not None:
-            base["test_seeds"] = tuple(range(900, 900 + args.test_tunnels))
+    else:  # the random tunnels random:100 on, random:900 on held out
+        base["train_seeds"] = tuple(range(100, 100 + n_train))
+        base["test_seeds"] = tuple(range(900, 900 + n_test))
     data = base.get("data", DataSettings())
     if args.render:
         data = dataclasses.replace(data, width=args.render[0], height=args.render[1])

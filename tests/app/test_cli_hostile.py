@@ -155,6 +155,10 @@ CASES = [
     (["train-cnn", "--batch", "100000"], USAGE, "--batch: must be an integer in [1, 1024]"),
     (["train-cnn", "--decay", "nan"], USAGE, "decay one >= 0"),
     (["train-cnn", "--out", "@file"], USAGE, "--out: "),
+    (["train-cnn", "--family", "nope"], USAGE, "bad tunnel family 'nope'"),
+    (["train-cnn", "--label", "centroid"], USAGE, "--label: invalid choice"),
+    (["train-cnn", "--minutes", "0"], USAGE, "--minutes: "),
+    (["train-cnn", "--gpu", "--paper"], USAGE, "not allowed with argument"),
     # replay: the bag is data
     (["replay", "@random.bag", "--bundle", "@lidar_bundle", "--out", "@new"], DATA,
      "random.bag: not a readable ROS1 .bag or ROS2 bag"),
