@@ -113,7 +113,8 @@ def main(argv=None) -> int:
           f"{platform.processor() or platform.machine()}, jax {jax.__version__} on "
           f"{jax.devices()[0].platform}\n- {args.frames} frames from random poses in "
           f"{args.tunnels} held-out `{family.name}` tunnels (seeds "
-          f"{draws[0].spec.seed}..{draws[-1].spec.seed}), camera {args.width}x{args.height}, seed {args.seed}"
+          f"{draws[0].spec.seed}..{draws[-1].spec.seed}), camera {args.width}x{args.height}, "
+          f"seed {args.seed}"
           + "".join(f"\n- {r}: skipped, {why}" for r, why in skipped.items()) + "\n")
     head = " | ".join(f"{r}: error | {r}: side | {r}: corr | {r}: thirds" for r in shown)
     print(f"| method | {head} |\n|---|" + "---:|" * (4 * len(shown)))

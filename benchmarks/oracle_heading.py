@@ -6,10 +6,10 @@ rate, -(sx / W - 0.5) / beta clipped at the rate limit; the MAV is a unicycle at
 paper's 0.5 m/s, held 1 m above the floor, with no lag, no noise and no crash. Its lateral RMS
 about the centreline is a floor for every camera method that estimates this target with
 this mapping: a real estimate and the real dynamics only add to it. "would crash" counts
-the flights that come closer than the MAV's radius to a surface (the unicycle flies on). Flown on the
-held-out tunnels of a family, with the starts of `sim.rollout` (0.3 m offset, 0.3 rad yaw
-error at most). `--lookahead L` also flies the pure-pursuit target `sim.truth.pursuit_x_in`
-(the centreline point L m ahead) the same way.
+the flights that come closer than the MAV's radius to a surface (the unicycle flies on).
+Flown on the held-out tunnels of a family, with the starts of `sim.rollout` (0.3 m offset,
+0.3 rad yaw error at most). `--lookahead L` also flies the pure-pursuit target
+`sim.truth.pursuit_x_in` (the centreline point L m ahead) the same way.
 
     python -m benchmarks.oracle_heading [--family mixed] [--tunnels 16] [--beta 2.5 1.25]
         [--lookahead 1 2 4]
@@ -18,6 +18,7 @@ error at most). `--lookahead L` also flies the pure-pursuit target `sim.truth.pu
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 
 import jax
@@ -71,8 +72,8 @@ def main(argv=None) -> int:
     bank = make_bank(family, seeds(family, "heldout", args.tunnels))
     camera = CameraParams()
     rng = np.random.default_rng(0)
-    print(f"| target | beta | tunnels | flights | lateral RMS m (mean) | worst flight | flights <= 0.25 m |"
-          f" would crash |\n|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("| target | beta | tunnels | flights | lateral RMS m (mean) | worst flight |"
+          " flights <= 0.25 m | would crash |\n|---|---:|---:|---:|---:|---:|---:|---:|")
     targets = [None] + list(args.lookahead)
     for target, beta in [(t, b) for t in targets for b in args.beta]:
         rms, crash = [], []
@@ -81,8 +82,8 @@ def main(argv=None) -> int:
             tunnel = pick(bank.tunnels, t)
             meta = world.meta
             n_ticks = int((meta.length - 3.0) / (PAPER.vx * TICK))
-            run = jax.jit(lambda start, yaw0: fly(line, tunnel, camera, beta, start, yaw0,
-                                                  n_ticks, target))
+            run = jax.jit(functools.partial(fly, line, tunnel, camera, beta, n_ticks=n_ticks,
+                                            lookahead=target))
             for _ in range(args.starts):
                 i = 10  # 1 m in, as `sim.rollout`'s start
                 offset, yaw_err = rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)
@@ -95,8 +96,8 @@ def main(argv=None) -> int:
                 crash.append(bool(np.any(clear[inside] < MAV_RADIUS)))
         rms = np.asarray(rms)
         name = "farthest visible" if target is None else f"centreline {target:g} m ahead"
-        print(f"| {name} | {beta:g} | {args.tunnels} | {len(rms)} | {rms.mean():.3f} | {rms.max():.3f} |"
-              f" {np.mean(rms <= 0.25):.0%} | {np.mean(crash):.0%} |")
+        print(f"| {name} | {beta:g} | {args.tunnels} | {len(rms)} | {rms.mean():.3f} | "
+              f"{rms.max():.3f} | {np.mean(rms <= 0.25):.0%} | {np.mean(crash):.0%} |")
     return 0
 
 

@@ -22,7 +22,7 @@ _PROBE = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody
           "r.update_scene(mujoco.MjData(m)); r.render(); print('ok')")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def probe(backend: str) -> tuple[bool, str]:
     """(True, "") if MuJoCo renders offscreen with MUJOCO_GL=`backend`, else (False, why)."""
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}

@@ -104,7 +104,8 @@ class GLRenderer:
     Holds an OpenGL context: `close()` it, or use it as a context manager.
     """
 
-    def __init__(self, spec: TunnelSpec, camera: CameraParams = CameraParams()):
+    def __init__(self, spec: TunnelSpec, camera: CameraParams | None = None):
+        camera = CameraParams() if camera is None else camera
         self.spec, self.camera = spec, camera
         mj = _eye_spec(spec, camera)
         mj.visual.global_.offwidth = max(camera.width, 1)

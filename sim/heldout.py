@@ -58,7 +58,7 @@ def frame_set(draws, camera: CameraParams, n: int, seed: int, renderer: str = "s
         raise ValueError(f"need n >= 1 and at least one tunnel, got {n}, {len(draws)}")
     counts = [len(range(t, n, len(draws))) for t in range(len(draws))]
     parts = []
-    for t, (d, count) in enumerate(zip(draws, counts)):
+    for t, (d, count) in enumerate(zip(draws, counts, strict=True)):
         if not count:
             continue
         world = make_world(d.spec)
@@ -77,7 +77,7 @@ def frame_set(draws, camera: CameraParams, n: int, seed: int, renderer: str = "s
             from jaxheading.sim.gl_render import GLRenderer
 
             with GLRenderer(d.spec, cam) as gl:
-                images = np.stack([gl.render(q, k) for q, k in zip(qpos, k_noise)])
+                images = np.stack([gl.render(q, k) for q, k in zip(qpos, k_noise, strict=True)])
         parts.append(dict(image=images, truth=np.asarray(truth, np.float32),
                           truth_ok=np.asarray(ok, bool), qpos=np.asarray(qpos, np.float32),
                           tunnel=np.full(count, t, np.int32)))

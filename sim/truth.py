@@ -1,10 +1,10 @@
 """Geometric truth of where the tunnel goes, as the camera sees it, and random poses.
 
-`pursuit_x_in` gives another target: the image x of the centreline point a fixed distance
-ahead (pure pursuit). The label is the image x of the farthest visible centreline point: centreline samples at
+The label is the image x of the farthest visible centreline point: centreline samples at
 mid-height ahead of the MAV are projected into the camera; a sample counts if it lies in
 front of the camera, inside the image, and nothing blocks the ray to it. The farthest
-such sample along the tunnel is where the open space is.
+such sample along the tunnel is where the open space is. `pursuit_x_in` gives another
+target, for steering: the image x of the centreline point a fixed distance ahead.
 
 Both work on a `Centreline` (the tunnel's centreline samples as arrays, padded by
 repeating the last sample so that tunnels of different lengths stack) and a

@@ -21,8 +21,8 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "LIMITS", "RUN_LIMITS", "Search",
-           "Setting", "Method", "METHODS", "SettingError", "cnn_parameters", "method",
+__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "LIMITS", "RUN_LIMITS",
+           "Search", "Setting", "Method", "METHODS", "SettingError", "cnn_parameters", "method",
            "method_names", "camera_methods"]
 
 

@@ -96,7 +96,8 @@ def test_tiny_training_lowers_the_loss_on_a_toy_set():
 
 @pytest.mark.parametrize("label", cnn_train.LABELS)
 def test_the_label_setting_picks_what_the_net_learns(label):
-    lr = {"truth": 2e-2, "pursuit": 2e-2, "paper": 1e-3}[label]  # MAPE saturates the sigmoid at higher rates
+    # MAPE saturates the sigmoid at higher rates
+    lr = {"truth": 2e-2, "pursuit": 2e-2, "paper": 1e-3}[label]
     """Label (i) says 0.2 everywhere, the truth and the pursuit target 0.8 where there is
     one (elsewhere: 0.0 flagged missing, and NaN): the net learns the label it is told, and
     a missing target is not learned."""

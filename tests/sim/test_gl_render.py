@@ -9,15 +9,14 @@ import mujoco
 import numpy as np
 import pytest
 
+from jaxheading.sim import gl_render
 from jaxheading.sim.camera import CameraParams, render_scene_linear
-from jaxheading.sim.families import Draw, FAMILIES, draw
+from jaxheading.sim.families import FAMILIES, Draw, draw
 from jaxheading.sim.heldout import frame_set, score
 from jaxheading.sim.lidar import sensor_pose
 from jaxheading.sim.rays import scene_of, trace_scene
 from jaxheading.sim.tunnel import PRESETS
 from jaxheading.sim.world import CAMERA_OFFSET, make_world
-
-from jaxheading.sim import gl_render
 
 OK, WHY = gl_render.available()
 needs_gl = pytest.mark.skipif(not OK, reason=f"no OpenGL for MuJoCo's renderer: {WHY}")
