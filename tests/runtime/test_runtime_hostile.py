@@ -639,7 +639,9 @@ def _trusted(lo, hi, bundle_lo=0.15, bundle_hi=12.0):
 SPECIAL = [0.0, -0.0, math.inf, -math.inf, math.nan, 1e-40, -1.0, 0.1, 0.15, 12.0, 30.0,
            1e39, -1e39]
 range_values = st.one_of(st.floats(-2.0, 20.0, width=32),  # float32 arrays: no 1e39 here
-                         st.sampled_from([v for v in SPECIAL if abs(v) != 1e39]),
+                         # as float32 (hypothesis refuses elements a float32 array rounds)
+                         st.sampled_from([float(np.float32(v)) for v in SPECIAL
+                                          if abs(v) != 1e39]),
                          st.floats(width=32))
 limit_values = st.one_of(st.floats(-2.0, 30.0), st.sampled_from(SPECIAL), st.floats())
 angle_min_values = st.one_of(st.floats(-10.0, 10.0), st.sampled_from([-math.pi, 0.0]),

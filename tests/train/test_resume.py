@@ -39,7 +39,8 @@ def shards(tmp_path_factory):
     data = {"x": rng.random((n, TINY.size, TINY.size, 1), np.float32),
             "label": rng.uniform(0.2, 0.8, n).astype(np.float32),
             "truth": rng.uniform(0.2, 0.8, n).astype(np.float32),
-            "truth_ok": np.ones(n, bool)}
+            "truth_ok": np.ones(n, bool),
+            "pursuit": rng.uniform(0.2, 0.8, n).astype(np.float32)}
     assert set(data) == set(FIELDS)
     path = tmp_path_factory.mktemp("pool")
     save_shards(path, data, shard=10)
