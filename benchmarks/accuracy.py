@@ -4,7 +4,8 @@ Frames come from random poses in the held-out tunnels of a family (default `mixe
 its training never sees), each tunnel with its own drawn sensor values. The same poses
 are rendered twice: by the project's ray-cast camera ("sim") and by MuJoCo's OpenGL
 renderer ("gl", `sim.gl_render`; needs EGL or OSMesa, else that column is skipped with
-the reason). The truth is the image x of the farthest visible centreline point
+the reason; "gl-raw", its linear 8-bit colour with no sensor model, a camera response
+nobody modelled, with `--renderers sim,gl,gl-raw`). The truth is the image x of the farthest visible centreline point
 (`sim.truth`). Per method and renderer (`sim.heldout.score`): mean |sx - truth| as a
 fraction of the width, the fraction on the correct side of the image centre, the
 correlation with the truth, and the fraction in the correct third (left/centre/right).
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=int, default=120)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0, help="of the poses and the noise")
-    parser.add_argument("--renderers", default=",".join(RENDERERS))
+    parser.add_argument("--renderers", default="sim,gl", help=f"of {', '.join(RENDERERS)}")
     parser.add_argument("--cnn", action="append", default=[], metavar="NAME=PATH")
     parser.add_argument("--out", help="write the figures as JSON here")
     args = parser.parse_args(argv)
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     figures, skipped = {}, {}
     for renderer in args.renderers.split(","):
-        if renderer == "gl":
+        if renderer.startswith("gl"):
             from jaxheading.sim.gl_render import available
 
             ok, why = available()

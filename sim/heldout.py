@@ -6,6 +6,8 @@ centreline point, `sim.truth`), rendered by
 
   - "sim": the project's ray-cast camera (`sim.camera.render_scene`), or
   - "gl":  MuJoCo's OpenGL renderer (`sim.gl_render.GLRenderer`), an independent one,
+  - "gl-raw": the same, its 8-bit linear colour as it is (no sensor noise, no gamma: a
+    camera whose response nobody modelled, much darker in the far field),
 
 with the same poses, the same intrinsics and each tunnel's own sensor values (its family
 draw's dust, LED power, exposure, noise). Same (draws, camera, n, seed): same poses and
@@ -25,7 +27,7 @@ from jaxheading.sim.truth import centreline_of, farthest_visible_x_in, random_po
 
 __all__ = ["RENDERERS", "frame_set", "score"]
 
-RENDERERS = ("sim", "gl")
+RENDERERS = ("sim", "gl", "gl-raw")
 
 
 @jax.jit
@@ -77,7 +79,8 @@ def frame_set(draws, camera: CameraParams, n: int, seed: int, renderer: str = "s
             from jaxheading.sim.gl_render import GLRenderer
 
             with GLRenderer(d.spec, cam) as gl:
-                images = np.stack([gl.render(q, k) for q, k in zip(qpos, k_noise, strict=True)])
+                images = np.stack([gl.linear(q) if renderer == "gl-raw" else gl.render(q, k)
+                                   for q, k in zip(qpos, k_noise, strict=True)])
         parts.append(dict(image=images, truth=np.asarray(truth, np.float32),
                           truth_ok=np.asarray(ok, bool), qpos=np.asarray(qpos, np.float32),
                           tunnel=np.full(count, t, np.int32)))

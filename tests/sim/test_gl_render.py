@@ -134,6 +134,11 @@ def test_frame_sets_share_poses_and_truth_across_renderers():
     # the two renderers see similar scenes: mean brightness within a factor of two
     ratio = gl["image"].mean() / sim["image"].mean()
     assert 0.5 <= ratio <= 2.0
+    raw = frame_set(draws, CAM, 6, seed=3, renderer="gl-raw")
+    np.testing.assert_array_equal(raw["truth"], gl["truth"])
+    with gl_render.GLRenderer(draws[0].spec, CAM) as renderer:  # tunnel 0: frames 0, 2, 4
+        np.testing.assert_array_equal(raw["image"][0], renderer.linear(raw["qpos"][0]))
+    assert raw["image"].mean() < gl["image"].mean()  # no gamma: darker
 
 
 def test_frame_set_refuses_an_unknown_renderer():
