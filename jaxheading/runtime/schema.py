@@ -450,9 +450,9 @@ _CONTOUR = Method(
     numpy="jaxheading.runtime.estimators:contour_step",
     settings=(
         _beta(2.5, "+-0.2 rad/s"), _alpha(), _gain_rate(),
-        # otsu2 scored best against the sim's geometric truth (BENCHMARKS.md); "paper" is the
-        # method as published.
-        Setting("mode", "otsu2", "", "variant: paper (the literal box centre), moments, otsu2, "
+        # band has the best worst case over three renderings of held-out tunnels (BENCHMARKS.md,
+        # "Camera methods on two renderers"); "paper" is the method as published.
+        Setting("mode", "band", "", "variant: paper (the literal box centre), moments, otsu2, "
                 "band", static=True, flag="contour-mode", choices=CONTOUR_MODES),
         Setting("band", 1 / 3, "", "band mode: band height as a fraction of the image height",
                 _fraction, static=True),

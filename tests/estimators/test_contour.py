@@ -644,7 +644,8 @@ def test_variants_against_references(seed):
 
 
 def test_default_mode_is_the_measured_best():
-    # benchmarks/accuracy.py scored otsu2 best against the geometric truth (BENCHMARKS.md)
-    assert ContourParams().mode == "otsu2"
+    # benchmarks/accuracy.py: band has the best worst case over the project's renderer,
+    # MuJoCo's OpenGL and its raw output (BENCHMARKS.md, "Camera methods on two renderers")
+    assert ContourParams().mode == "band"
     with pytest.raises(ValueError, match="mode"):
         ContourParams(mode="widest")

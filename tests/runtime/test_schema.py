@@ -82,7 +82,7 @@ def test_tuners_search_the_schemas_gains():
 _PAPER_LITERALS = {
     r"beta\W.*\b(1\.25|2\.5)\b": "a beta", r"\bmath\.pi / 3\b": "theta_geom",
     r"range_min\W.*\b0\.15\b": "range_min", r"range_max\W.*\b12(\.0)?\b": "range_max",
-    r'"otsu2"': "the contour default", r"math\.radians\(75": "the camera FoV",
+    r'"band"': "the contour default", r"math\.radians\(75": "the camera FoV",
     r"(width|alpha)\w*\W.*\b640\b": "the image width", r"height\w*\W.*\b480\b": "the image height",
     r'\("paper", "moments"': "the contour modes", r"\b9798\b": "the grey weights",
     r"\bvx\b.*\b0\.5\b": "the forward speed", r"median_window\W.*\b[35]\b": "the median window",
