@@ -5,10 +5,11 @@ its training never sees), each tunnel with its own drawn sensor values. The same
 are rendered twice: by the project's ray-cast camera ("sim") and by MuJoCo's OpenGL
 renderer ("gl", `sim.gl_render`; needs EGL or OSMesa, else that column is skipped with
 the reason; "gl-raw", its linear 8-bit colour with no sensor model, a camera response
-nobody modelled, with `--renderers sim,gl,gl-raw`). The truth is the image x of the farthest visible centreline point
-(`sim.truth`). Per method and renderer (`sim.heldout.score`): mean |sx - truth| as a
-fraction of the width, the fraction on the correct side of the image centre, the
-correlation with the truth, and the fraction in the correct third (left/centre/right).
+nobody modelled, with `--renderers sim,gl,gl-raw`). The truth is the image x of the
+farthest visible centreline point (`sim.truth`). Per method and renderer
+(`sim.heldout.score`): mean |sx - truth| as a fraction of the width, the fraction on the
+correct side of the image centre, the correlation with the truth, and the fraction in the
+correct third (left/centre/right).
 Defaults are chosen on the "gl" column: the renderer nothing was tuned on.
 
     python -m benchmarks.accuracy [--frames 512] [--tunnels 16] [--family mixed]

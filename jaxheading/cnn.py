@@ -75,27 +75,37 @@ class Architecture:
 
 
 class HeadingCNN(nnx.Module):
-    """(B, size, size, 1) float in [0, 1] -> (B,) sx in [0, 1]."""
+    """(B, size, size, 1) float in [0, 1] -> (B,) sx in [0, 1].
 
-    def __init__(self, arch: Architecture = Architecture(), *, rngs: nnx.Rngs):
+    `dtype` is the compute dtype of the convolutions and dense layers (flax's `dtype`):
+    None, the default, computes in the weights' float32; jnp.bfloat16 casts the weights
+    and activations at each layer (mixed-precision training, `TrainSettings.precision`).
+    The weights are float32 either way (`param_dtype`), so the two networks share one
+    parameter state, and the logit comes out float32. It is not part of `arch`: a bundle
+    or a train-cnn folder holds the same weights and rebuilds a float32 network.
+    """
+
+    def __init__(self, arch: Architecture = Architecture(), *, dtype=None, rngs: nnx.Rngs):
         self.arch = arch
         chans = (1,) + tuple(arch.widths)
         k = (arch.kernel, arch.kernel)
-        self.convs = nnx.List([nnx.Conv(cin, cout, k, padding="VALID", rngs=rngs)
+        layer = dict(dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+        self.convs = nnx.List([nnx.Conv(cin, cout, k, padding="VALID", **layer)
                                for cin, cout in zip(chans[:-1], chans[1:], strict=True)])
         flat = arch.feature_side() ** 2 * chans[-1]
-        self.dense = nnx.Linear(flat, arch.dense, rngs=rngs)
+        self.dense = nnx.Linear(flat, arch.dense, **layer)
         self.dropout = nnx.Dropout(arch.dropout)
-        self.head = nnx.Linear(arch.dense, 1, rngs=rngs)
+        self.head = nnx.Linear(arch.dense, 1, **layer)
 
     def logit(self, x, key=None):
-        """(B,) the head's output before the sigmoid: what says whether the net is sane
-        (a NaN or inf logit has a sigmoid that may still look like a position)."""
+        """(B,) float32, the head's output before the sigmoid: what says whether the net is
+        sane (a NaN or inf logit has a sigmoid that may still look like a position)."""
         for conv in self.convs:
             x = nnx.max_pool(nnx.relu(conv(x)), (2, 2), strides=(2, 2))
         x = nnx.relu(self.dense(x.reshape(x.shape[0], -1)))
         x = self.dropout(x, deterministic=key is None, rngs=key)
-        return self.head(x)[:, 0]
+        # the sigmoid and the losses in float32 whatever the compute dtype (a no-op at it)
+        return self.head(x)[:, 0].astype(jnp.float32)
 
     def __call__(self, x, key=None):
         """`key` turns dropout on (training); without it the network is deterministic."""

@@ -27,6 +27,19 @@ generalisation; that is the figure to compare with the paper's 12.9% validation 
 The step is data parallel: the batch is sharded over a 1-D mesh of every device
 (NamedSharding), the parameters replicated; XLA inserts the gradient all-reduce.
 Checkpoints (Orbax) are written after every epoch; `train` resumes from the latest.
+
+Precision (`precision`, `PRECISIONS`): "float32", the default, or "bfloat16", mixed
+precision for GPUs (bf16 on a CPU is emulated, and slower than float32). The weights, the
+optimizer state, the loss and the update stay float32; the step differentiates the same
+network built with flax's dtype=bfloat16 (`HeadingCNN(dtype=...)`, param_dtype float32),
+which casts the weights and the input at each conv and dense layer and returns a float32
+logit, so the gradients arrive float32 through those casts. Evaluation, `weights.npz`
+and the bundle use the float32 network. Layout: the convolutions stay flax's NHWC/HWIO
+(XLA picks the device layouts), and the bf16 step's lowered program holds exactly the
+needed casts more than float32's (per parameter one to bf16 and one of its gradient back,
+plus the input, the logit and its cotangent: 19 converts at any batch and loss) and no
+more transposes (both have the same two, of the dense kernels' gradients); XLA's CPU
+backend compiles it to ~110 converts against float32's 6, emulating bf16 in float32.
 """
 
 from __future__ import annotations
@@ -47,16 +60,17 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
-from jaxheading.runtime.schema import CNN_LABELS, PAPER
+from jaxheading.runtime.schema import CNN_LABELS, CNN_PRECISIONS, PAPER
 from jaxheading.sim import families as _families
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
-__all__ = ["TrainSettings", "LABELS", "mape", "soft_cross_entropy", "targets",
+__all__ = ["TrainSettings", "LABELS", "PRECISIONS", "mape", "soft_cross_entropy", "targets",
            "make_optimizer", "make_step", "replicate", "evaluate", "train", "CPU_DEFAULTS",
            "GPU_DEFAULTS"]
 
 _EPS = 1e-7  # Keras clips |y| at epsilon in MAPE
 LABELS = CNN_LABELS  # what the CNN regresses: label (ii) or (i), the module docstring
+PRECISIONS = CNN_PRECISIONS  # the training step's compute dtype, the module docstring
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +90,7 @@ class TrainSettings:
     seed: int = 0
     label: str = "paper"
     family: str = ""  # "": the random tunnels random:SEED; else a family's draws (sim.families)
+    precision: str = "float32"  # or "bfloat16": the step's convs and matmuls (module doc)
     arch: Architecture = Architecture()
     data: DataSettings = DataSettings()
 
@@ -93,6 +108,8 @@ class TrainSettings:
                              f"{self.lr}, {self.decay}")
         if self.label not in LABELS:
             raise ValueError(f"label must be one of {LABELS}, got {self.label!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.family:
             _families.load_family(self.family)  # a bad family fails here, in one line
         if set(self.train_seeds) & set(self.test_seeds):
@@ -174,14 +191,29 @@ def replicate(tree, mesh=None):
     return jax.device_put(tree, NamedSharding(mesh or _mesh(), PartitionSpec()))
 
 
+def _step_graphdef(graphdef, settings: TrainSettings):
+    """The network the step differentiates: `graphdef` itself at float32; else the same
+    network (`settings.arch`, which `graphdef` must be) computing in `settings.precision`,
+    over the same float32 parameter state."""
+    if settings.precision == "float32":
+        return graphdef
+    build = lambda dtype: nnx.graphdef(nnx.eval_shape(
+        lambda: HeadingCNN(settings.arch, dtype=dtype, rngs=nnx.Rngs(0))))
+    if build(None) != graphdef:
+        raise ValueError("make_step: graphdef is not that of HeadingCNN(settings.arch)")
+    return build(jnp.dtype(settings.precision))
+
+
 def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=None):
     """The jitted train step; give it `replicate`d params and optimizer state.
 
     Pool mode: step(params, opt_state, x, y, w, key) with x, y (target), w (weight) a batch;
     stream mode (`tunnels` given): step(params, opt_state, key) renders its own batch.
     Returns (params, opt_state, loss), the first two replicated like the inputs, so every
-    step after the first hits the same compiled program.
+    step after the first hits the same compiled program. `graphdef` is the float32
+    network's; `settings.precision` picks the compute dtype (params stay float32).
     """
+    graphdef = _step_graphdef(graphdef, settings)
     mesh = mesh or _mesh()
     batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
     replicated = NamedSharding(mesh, PartitionSpec())
@@ -378,7 +410,9 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     mine = settings.to_dict()
     saved = out / "settings.json"
     if saved.exists():  # a resume may only train for more (or fewer) epochs
-        theirs = {**json.loads(saved.read_text()), "epochs": settings.epochs}
+        # (settings.json files from before `precision` existed trained at its default)
+        theirs = {"precision": TrainSettings.precision, **json.loads(saved.read_text()),
+                  "epochs": settings.epochs}
         if theirs != json.loads(json.dumps(mine)):
             raise ValueError(f"{out} holds a run with other settings; use another --out")
     saved.write_text(json.dumps(mine, indent=1))

@@ -1,12 +1,18 @@
 """Section 4 of benchmarks.gpu, CNN training: images/s of `train.cnn_train.make_step` in
 stream mode (frames rendered on the device at 640x480 from `train.cnn_data.tunnel_set`,
-labelled and resized there) and of the train step alone on a fixed batch; the paper's
-architecture, batch 256 (a step that does not fit is recompiled at the batch its planned
-bytes say fits).
+labelled and resized there) and of the train step alone on a fixed batch, in float32 and
+in bfloat16 (`TrainSettings.precision`: float32 weights and optimizer, bf16 convs and
+matmuls) on the same inputs at the same batch; the paper's architecture, batch 256 (a step
+that does not fit is recompiled at the batch its planned bytes say fits, and the bf16 step
+then at the float32 one's).
 
 Baseline: the same steps on the host CPU (JAX CPU backend), compiled beside the device
-ones. Floors: the training FLOPs (cnn_forward_macs) at the default-precision matmul rate;
-rendering (ray tests and shading), labels and resizes at the float32 rate (harness.py).
+ones; both fixed-batch rows divide by the float32 CPU step (a CPU emulates bf16), and the
+bf16 row records its speed-up over the float32 device row (`vs_float32`). Floors: the
+training FLOPs (cnn_forward_macs) at the default-precision matmul rate; rendering (ray
+tests and shading), labels and resizes at the float32 rate (harness.py). The bf16 row's
+floor counts its bytes alone: section 1 measures no bf16 matmul rate, and the float32 one
+is no bound on bf16 (its peak is higher).
 """
 
 from __future__ import annotations
@@ -26,6 +32,11 @@ from benchmarks.gpu.harness import Row, Run
 from jaxheading.cnn import HeadingCNN
 from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
 from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
+
+# The device steps: name -> (data mode, precision). "fixed bf16" is the fixed step at
+# bfloat16, on the float32 one's inputs and batch, so that the two rows compare.
+STEPS = {"stream": ("stream", "float32"), "fixed": ("fixed", "float32"),
+         "fixed bf16": ("fixed", "bfloat16")}
 
 
 def _train_stepper(exe, params, opt_state, keys, xy_sets=None):
@@ -98,25 +109,30 @@ def measure(run: Run) -> None:
                 "cpu stream": lambda: harness.on_cpu(lambda: stream_cpu.lower(p_cpu, o_cpu, k_cpu))}
 
     def device_step(name, batch):
-        """(lower job of the device step `name` at `batch`, its fixed (x, y) sets)."""
-        st = dataclasses.replace(settings, batch=batch)
+        """(lower job of the device step `name` (STEPS) at `batch`, its fixed (x, y) sets)."""
+        mode, precision = STEPS[name]
+        st = dataclasses.replace(settings, batch=batch, precision=precision)
         key = jax.random.key(1)
-        if name == "stream":
+        if mode == "stream":
             step = make_step(graphdef, optimizer, st, tunnels, mesh)
             return (lambda: step.lower(params, opt_state, key)), None
         step = make_step(graphdef, optimizer, st, None, mesh)
         sets = [x_y(batch, k) for k in jax.random.split(jax.random.key(3), p.input_sets)]
         return (lambda: step.lower(params, opt_state, *sets[0], key)), sets
 
-    # Both device steps at the planned batch (and the CPU ones beside them); a step that
+    # The device steps at the planned batch (and the CPU ones beside them); a step that
     # does not fit is recompiled once at the largest power of two that its planned
-    # bytes per image say harness.fits.
-    batches = {"stream": p.cnn_batch, "fixed": p.cnn_batch}
+    # bytes per image say harness.fits; the bf16 step then at the float32 step's batch.
+    batches = {name: p.cnn_batch for name in STEPS}
     jobs, xy_sets = {}, {}
     for name in batches:
         jobs[name], xy_sets[name] = device_step(name, p.cnn_batch)
     compiled = harness.compile_all(run, {**jobs, **cpu_jobs})
-    for name in batches:
+    for name in batches:  # in STEPS' order: "fixed" has its batch before "fixed bf16"
+        if name == "fixed bf16" and batches[name] > batches["fixed"]:
+            batches[name] = batches["fixed"]
+            job, xy_sets[name] = device_step(name, batches[name])
+            compiled.update(harness.compile_all(run, {name: job}))
         while not isinstance(compiled[name], Exception) and run.section_left() > 30:
             ok, need, free = harness.fits(compiled[name][0])
             if ok or batches[name] <= 1:
@@ -129,7 +145,8 @@ def measure(run: Run) -> None:
             compiled.update(harness.compile_all(run, {name: job}))
 
     keys = list(jax.random.split(jax.random.key(2), 64))
-    for name in ("stream", "fixed"):
+    for name in STEPS:
+        mode, precision = STEPS[name]
         result, batch = compiled[name], batches[name]
         if isinstance(result, Exception):
             run.note("cnn", f"{name} step: compile failed: {result!r}"[:400])
@@ -144,21 +161,27 @@ def measure(run: Run) -> None:
                             f"{err!r}"[:400])
             continue
         need = harness.planned_bytes(exe)
-        item = (f"CNN train step, rendered {w}x{h} on device" if name == "stream"
+        item = (f"CNN train step, rendered {w}x{h} on device" if mode == "stream"
                 else f"CNN train step alone, fixed {s}x{s} batch")
+        item += "" if precision == "float32" else f", {precision}"
         row = Row("cnn", item, batch, batch / timing["median_s"], "images/s",
                   median_s=timing["median_s"], reps=timing["reps"], compile_s=compile_s,
                   mem_bytes=(need or 0) / batch or None, mem_unit="image",
-                  extra={**counts, "step": name, "loss": float(loss),
+                  extra={**counts, "step": mode, "precision": precision, "loss": float(loss),
                          "peak_in_use": harness.peak_in_use()})
-        if name == "stream":  # rendering and the HIGHEST-precision resizes: float32 rate
+        twin = next((r for r in run.rows if r.section == "cnn" and r.batch == batch
+                     and r.extra.get("step") == mode
+                     and r.extra.get("precision") == "float32"), None)
+        if precision != "float32" and twin and twin.value:
+            row.extra["vs_float32"] = row.value / twin.value
+        if mode == "stream":  # rendering and the HIGHEST-precision resizes: float32 rate
             row.set_floor(batch * (render_ops + label_ops + pre_ops), run.ceil["f32"],
                           2 * param_bytes, run.ceil["bandwidth"],
                           more_ops=((batch * train_flops, run.ceil["default"]),))
-        else:
-            x, y, w = xy_sets[name][0]
-            row.set_floor(batch * train_flops, run.ceil["default"],
-                          x.nbytes + y.nbytes + w.nbytes + 2 * param_bytes,
+        else:  # the bf16 step: bytes alone (the module docstring)
+            xb, yb, wb = xy_sets[name][0]  # (w is the frame width)
+            row.set_floor(batch * train_flops if precision == "float32" else 0.0,
+                          run.ceil["default"], xb.nbytes + yb.nbytes + wb.nbytes + 2 * param_bytes,
                           run.ceil["bandwidth"])
         run.add(row)
         if not math.isfinite(float(loss)):

@@ -155,7 +155,8 @@ def _train_cnn_settings(args):
 
     base = {} if args.paper else dict(GPU_DEFAULTS if args.gpu else CPU_DEFAULTS)
     flags = {k: getattr(args, k) for k in ("epochs", "steps", "batch", "images", "seed", "lr",
-                                           "decay", "eval_images", "label", "family")}
+                                           "decay", "eval_images", "label", "family",
+                                           "precision")}
     base.update({k: v for k, v in flags.items() if v is not None})
     n_train = args.tunnels or len(base.get("train_seeds", TrainSettings.train_seeds))
     n_test = args.test_tunnels or len(base.get("test_seeds", TrainSettings.test_seeds))
@@ -296,6 +297,11 @@ def add_parsers(sub) -> None:
                     help="truth: the geometric target, where the tunnel goes (the default); "
                          "paper: label (i), method a's centroid, with the paper's MAPE loss; "
                          "pursuit: the centreline point 2 m ahead, a steering target")
+    tc.add_argument("--precision", choices=schema.CNN_PRECISIONS,
+                    help="the training step's compute dtype: float32 (the default) or "
+                         "bfloat16, mixed precision for GPUs (convs and matmuls in bf16; "
+                         "weights, optimizer, loss and the exported bundle stay float32; "
+                         "slow on CPUs, which emulate bf16)")
     tc.add_argument("--family", metavar="F",
                     help="tunnel family of the frames (mixed, mjolkudd-like, ..., or a .json); "
                          "'' for the random tunnels random:SEED")

@@ -21,9 +21,9 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "LIMITS", "RUN_LIMITS",
-           "Search", "Setting", "Method", "METHODS", "SettingError", "cnn_parameters", "method",
-           "method_names", "camera_methods"]
+__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "CNN_PRECISIONS", "LIMITS",
+           "RUN_LIMITS", "Search", "Setting", "Method", "METHODS", "SettingError", "cnn_parameters",
+           "method", "method_names", "camera_methods"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +83,9 @@ PAPER = _Paper(trials=(
 SENSORS = ("camera", "lidar")
 CONTOUR_MODES = ("paper", "moments", "otsu2", "band")  # jaxheading.contour's docstring
 CNN_LABELS = ("truth", "paper", "pursuit")  # what the CNN regresses (train.cnn_train's doc)
+# the compute dtype of the CNN's training step (train.cnn_train's doc); the weights, the
+# optimizer, the loss, the bundle and inference stay float32 either way
+CNN_PRECISIONS = ("float32", "bfloat16")
 
 
 class SettingError(ValueError):
