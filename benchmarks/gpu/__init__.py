@@ -4,9 +4,10 @@ a CPU baseline measured in the same run on the same machine and against a floor.
     python -m benchmarks.gpu                     # full sizes (one H100, 16 host cores)
     python -m benchmarks.gpu --smoke             # every section at tiny sizes (CPU, minutes)
     python -m benchmarks.gpu --out DIR --budget-s 540 --sections 1,2,3,4,5,6
+    python -m benchmarks.gpu --sections 7        # the peers alone (with 1: the floors)
 
-Sections (numbers for --sections), one module each; its docstring says what it measures,
-on which inputs and against which baseline:
+Sections (numbers for --sections; 1-6 by default, 7 when asked for), one module each;
+its docstring says what it measures, on which inputs and against which baseline:
 
   1 ceilings     copy bandwidth and float32 matmul rates: the floors below divide by these
   2 estimators   methods a, b, d over batch sizes, images/s (scans/s); OpenCV / NumPy
@@ -14,6 +15,8 @@ on which inputs and against which baseline:
   4 cnn          CNN training images/s, on frames rendered on the device and alone; JAX CPU
   5 cmaes        wall time of one CMA-ES generation of 64 x 64 episodes; MuJoCo C
   6 grad         one gradient step through the rollout: wall time and memory; JAX CPU
+  7 peers        methods a, b, b's labelling and the CNN step against the GPU tools a user
+                 would pick (CuPy + cupyx.scipy.ndimage, PyTorch), outputs compared
 
 The other modules: `harness` (the command line, section selection, the plan of sizes, the
 budget, the machine header, timing and memory helpers, the compile-result check, the

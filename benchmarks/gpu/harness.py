@@ -31,14 +31,17 @@ from benchmarks._timing import machine, time_calls
 from benchmarks._timing import progress as _progress
 from benchmarks.gpu.baselines import keep_workers_on_cpu
 
-SECTIONS = ("ceilings", "estimators", "closed_loop", "cnn", "cmaes", "grad")
-# Share of the budget per section; unused time rolls over to the next ones.
+SECTIONS = ("ceilings", "estimators", "closed_loop", "cnn", "cmaes", "grad", "peers")
+# Sections run when --sections is not given: 1-6 fill the budget; 7 (peers) is asked for.
+DEFAULT_SECTIONS = "1,2,3,4,5,6"
+# Share of the budget per section; unused time rolls over to the next ones. Sections 1-6
+# share all of it; peers, after them, gets what they leave, and run alone (with 1) 63%.
 SHARES = {"ceilings": 0.03, "estimators": 0.17, "closed_loop": 0.30, "cnn": 0.15,
-          "cmaes": 0.10, "grad": 0.25}
+          "cmaes": 0.10, "grad": 0.25, "peers": 0.60}
 # Seconds a section needs at full size to be worth starting (its compile block, at least
 # one row): a section is skipped when less is left, so it cannot run past the budget.
 NEEDS_S = {"ceilings": 5, "estimators": 30, "closed_loop": 60, "cnn": 60, "cmaes": 40,
-           "grad": 100}
+           "grad": 100, "peers": 60}
 
 # ---------------------------------------------------------------- operation counts
 # Operations per unit of work, each elementwise arithmetic op, compare or select counted
@@ -530,13 +533,13 @@ def parse_args(argv=None):
                    help="folder of gpu.json (default $OUT, else %(default)s)")
     p.add_argument("--budget-s", type=float, default=540.0,
                    help="wall-clock budget; later sections are skipped past it")
-    p.add_argument("--sections", default="1,2,3,4,5,6",
+    p.add_argument("--sections", default=DEFAULT_SECTIONS,
                    help="comma-separated section numbers to run (1 is always run first: "
-                        "the floors need its ceilings)")
+                        "the floors need its ceilings; default %(default)s)")
     args = p.parse_args(argv)
     wanted = {int(s) for s in args.sections.split(",") if s.strip()}
-    if not wanted <= set(range(1, 7)):
-        p.error("--sections takes numbers 1-6")
+    if not wanted <= set(range(1, len(SECTIONS) + 1)):
+        p.error(f"--sections takes numbers 1-{len(SECTIONS)}")
     args.sections = [SECTIONS[i - 1] for i in sorted(wanted | {1})]
     return args
 
