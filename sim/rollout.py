@@ -67,7 +67,10 @@ class FlightConfig:
     max_yaw: float = 0.3  # rad, initial yaw error drawn in +-max_yaw
     yaw_sign: float = 1.0  # -1 flips the estimator's sign (the convention test)
     avoid_walls: bool = static_field(False)  # potential-field lateral push from the lidar
-    field_gain: float = 0.5  # m/s per (1/m^2) of the potential field
+    # m/s per (1/m^2) of the potential field; 4 is the knee on the mixed family's train
+    # tunnels (1, 2, 4, 8: lateral RMS 0.118, 0.093, 0.076, 0.074 m with method b, and 8
+    # starts to chatter in the 2 m tunnels): BENCHMARKS.md, "The potential field"
+    field_gain: float = 4.0
     lidar: LidarSensor = LidarSensor()
     controller: ControllerParams = ControllerParams()
     camera: object = None  # sim.camera.CameraParams for camera methods (None -> default)

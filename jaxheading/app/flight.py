@@ -15,6 +15,7 @@ from jaxheading.app.common import (
     duration,
     output_dir,
     output_file,
+    positive,
     seed,
 )
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
@@ -70,9 +71,27 @@ def _flight_setup(args):
     world = make_world(args.tunnel)
     duration = args.duration or tunnel_duration(world)
     config = FlightConfig(method=args.method, duration=float(duration),
-                          trace=bool(args.out or args.video), avoid_walls=args.avoid_walls,
-                          cnn=cnn)
+                          trace=bool(args.out or args.video), cnn=cnn, **_field(args))
     return world, config, params
+
+
+def _add_field_flags(parser) -> None:
+    """--avoid-walls and --field-gain (fly and evaluate)."""
+    parser.add_argument("--avoid-walls", action="store_true", dest="avoid_walls",
+                        help="add the paper's potential-field lateral avoidance from the 2D "
+                             "lidar (section 4's navigation stack): the camera steers the "
+                             "heading, the field keeps the MAV off the walls")
+    parser.add_argument("--field-gain", type=positive, dest="field_gain",
+                        help="m/s per 1/m^2 of the potential field (default: FlightConfig's; "
+                             "needs --avoid-walls)")
+
+
+def _field(args) -> dict:
+    """FlightConfig keywords of the field flags."""
+    if args.field_gain is not None and not args.avoid_walls:
+        raise CliError("--field-gain", "needs --avoid-walls")
+    gain = {} if args.field_gain is None else {"field_gain": args.field_gain}
+    return {"avoid_walls": args.avoid_walls, **gain}
 
 
 def cmd_fly(args) -> int:
@@ -179,7 +198,7 @@ def cmd_evaluate(args) -> int:
     except ValueError as err:
         raise CliError("--tunnels", err) from None
     config = FlightConfig(method=bundle.method, duration=args.duration or bank.duration,
-                          cnn=cnn)
+                          cnn=cnn, **_field(args))
     runner = runner_for(bank.world, config, bank, args.episodes)
     named = {}
     if not args.no_paper:
@@ -189,9 +208,12 @@ def cmd_evaluate(args) -> int:
         named["paper"] = evaluate_bank(runner, paper, bank, args.episodes, seed)
     named["bundle"] = evaluate_bank(runner, params, bank, args.episodes, seed)
     where = (f"{args.split} tunnels of {tunnels} ({bank.size} tunnels, {args.episodes} "
-             f"episodes, seed {seed})")
+             f"episodes, seed {seed}"
+             f"{f', potential field gain {config.field_gain:g}' if config.avoid_walls else ''})")
     record = {"bundle": str(args.bundle), "method": bundle.method, "tunnels": tunnels,
               "split": args.split, "seed": seed, "episodes": args.episodes,
+              "avoid_walls": config.avoid_walls,
+              "field_gain": config.field_gain if config.avoid_walls else None,
               **{k: {"overall": v.overall, "bins": v.bins, "worst": v.worst()}
                  for k, v in named.items()}}
     if args.json:
@@ -246,8 +268,7 @@ def add_parsers(sub) -> None:
     fly.add_argument("--seed", type=seed, default=0)
     fly.add_argument("--duration", type=duration, help="s (default: the tunnel at 0.5 m/s "
                      "plus 30%%)")
-    fly.add_argument("--avoid-walls", action="store_true",
-                     help="add the paper's potential-field lateral avoidance from the lidar")
+    _add_field_flags(fly)
     fly.add_argument("--json", action="store_true", help="one JSON object with the metrics")
     fly.add_argument("--out", metavar="DIR", type=output_dir,
                      help="write top-down, yaw-rate and frame plots")
@@ -271,6 +292,7 @@ def add_parsers(sub) -> None:
     ev.add_argument("--seed", type=seed, help="episode seed (default: the bundle's tune "
                     "seed + 1, the one its tune judged with)")
     ev.add_argument("--duration", type=duration, help="s (default: the longest tunnel)")
+    _add_field_flags(ev)
     ev.add_argument("--no-paper", action="store_true", dest="no_paper",
                     help="skip the paper's gains (flown on the same episodes by default)")
     ev.add_argument("--json", action="store_true", help="one JSON object")

@@ -192,3 +192,16 @@ def test_fly_bundle_flies_camera_and_cnn_bundles_with_their_settings(method, tmp
                      "--duration", "0.5", "--json"]) == 0
     flown = json.loads(capsys.readouterr().out)
     assert flown["method"] == method and flown["beta"] == pytest.approx(3.0)
+
+
+def test_evaluate_flies_the_potential_field_when_asked(tmp_path, capsys):
+    bundle = tmp_path / "lidar"
+    assert cli.main(["export", "--method", "lidar", "--out", str(bundle)]) == 0
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(bundle), "--field-gain", "2", "--tunnels", "straight"]) == 2
+    assert "--field-gain: needs --avoid-walls" in capsys.readouterr().err
+    assert cli.main(["evaluate", str(bundle), "--tunnels", "straight", "--episodes", "2",
+                     "--duration", "1", "--no-paper", "--avoid-walls", "--field-gain", "2",
+                     "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["avoid_walls"] is True and record["field_gain"] == 2.0
