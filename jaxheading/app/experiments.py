@@ -228,9 +228,12 @@ def cmd_train_cnn(args) -> int:
     export_bundle(out / "bundle", CnnParams(size=result["model"].arch.size),
                   model=result["model"], provenance=provenance)
     final = summary["final"] or {}
-    print(f"held-out tunnels: MAPE {final.get('test_mape', float('nan')):.2f}% vs label (i) "
-          f"(paper validation 12.9%), MAE {final.get('test_mae', float('nan')):.4f}, "
-          f"vs truth (ii) MAE {final.get('test_truth_mae', float('nan')):.4f}")
+    nan = float("nan")
+    pursuit = (f", vs the pursuit target MAE {final.get('test_pursuit_mae', nan):.4f}"
+               if settings.label == "pursuit" else "")
+    print(f"held-out tunnels: vs label (i) MAPE {final.get('test_mape', nan):.2f}% "
+          f"(paper validation 12.9%) and MAE {final.get('test_mae', nan):.4f}, "
+          f"vs truth (ii) MAE {final.get('test_truth_mae', nan):.4f}{pursuit}")
     print(f"{summary['images_per_second']} images/s; weights, curves and bundle in {out}/")
     return 0
 
