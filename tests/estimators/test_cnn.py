@@ -94,7 +94,9 @@ def test_tiny_training_lowers_the_loss_on_a_toy_set():
     assert step._cache_size() == 1  # one compile for every step
 
 
-@pytest.mark.parametrize("label", cnn_train.LABELS)
+# label (i) also trains in test_tiny_training_lowers_the_loss_on_a_toy_set (the default)
+@pytest.mark.parametrize("label", [pytest.param(label, marks=pytest.mark.slow)
+                                   if label == "paper" else label for label in cnn_train.LABELS])
 def test_the_label_setting_picks_what_the_net_learns(label):
     # MAPE saturates the sigmoid at higher rates
     lr = {"truth": 2e-2, "pursuit": 2e-2, "paper": 1e-3}[label]
@@ -255,7 +257,9 @@ def test_randomised_samples_keep_the_pose_and_get_their_truth_from_the_drawn_cam
         assert float(b["truth"]) == pytest.approx(float(x) / randomised.width, abs=1e-5)
 
 
-@pytest.mark.parametrize("s,side", [(9.0, "right"), (21.0, "left")])
+# the left bend is the right one mirrored (tests/sim/test_mirror.py): slow
+@pytest.mark.parametrize("s,side", [(9.0, "right"),
+                                    pytest.param(21.0, "left", marks=pytest.mark.slow)])
 def test_labels_i_and_ii_agree_in_sign_on_clear_bends(s, side):
     """mjolkudd turns right after ~10 m and left after ~22 m (see test_sim's bend test):
     a MAV on the centreline just before a bend, facing along the tunnel."""

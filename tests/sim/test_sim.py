@@ -332,7 +332,8 @@ def test_chunked_flight_equals_one_shot(mjolkudd):
 # ---------------------------------------------------------------- estimators on sim frames
 
 
-@pytest.mark.parametrize("s, side", [(5.0, +1), (20.0, -1)])
+# the other bend is this one mirrored (tests/sim/test_mirror.py): slow
+@pytest.mark.parametrize("s, side", [(5.0, +1), pytest.param(20.0, -1, marks=pytest.mark.slow)])
 def test_camera_estimators_follow_a_bend(mjolkudd, s, side):
     # mjolkudd's S bends right before x = 7.5 m and left before x = 22.5 m: a MAV on the
     # centreline facing the local tangent sees the far end on that side of the image.

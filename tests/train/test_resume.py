@@ -59,7 +59,8 @@ def uninterrupted(shards, tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("stop_at", [3, 9])  # steps: inside epochs 1 and 3
+# steps: inside epochs 1 and 3 (the later one takes the same path: slow)
+@pytest.mark.parametrize("stop_at", [3, pytest.param(9, marks=pytest.mark.slow)])
 def test_train_cnn_interrupted_and_resumed_gives_the_same_weights(shards, uninterrupted,
                                                                   tmp_path, stop_at):
     out = tmp_path / "cut"

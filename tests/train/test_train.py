@@ -362,7 +362,8 @@ def _central_differences(loss_and_grad, u, keys, config, eps):
     return np.array(out)
 
 
-@pytest.mark.parametrize("point", [(0.3, 0.9), (0.4, 0.15)])
+# a second point of the same check: slow
+@pytest.mark.parametrize("point", [(0.3, 0.9), pytest.param((0.4, 0.15), marks=pytest.mark.slow)])
 def test_gradient_matches_central_differences(loss_and_grad, point):
     # Noise-free lidar, no median filter, 3 s. At (0.3, 0.9) the rate limit (1.1 rad/s)
     # never binds, so the loss does not depend on it: both derivatives are exactly 0, and
