@@ -9,7 +9,9 @@ nobody modelled, with `--renderers sim,gl,gl-raw`). The truth is the image x of 
 farthest visible centreline point (`sim.truth`). Per method and renderer
 (`sim.heldout.score`): mean |sx - truth| as a fraction of the width, the fraction on the
 correct side of the image centre, the correlation with the truth, and the fraction in the
-correct third (left/centre/right).
+correct third (left/centre/right). The same frames mirrored left-right are scored too
+(W - sx against the truth), with the asymmetry mean |sx + sx(mirrored) - W| / W: a method
+that learnt which way the training tunnels turn shows it there.
 Defaults are chosen on the "gl" column: the renderer nothing was tuned on.
 
     python -m benchmarks.accuracy [--frames 512] [--tunnels 16] [--family mixed]
@@ -107,6 +109,13 @@ def main(argv=None) -> int:
         sx = run_methods(table, frames["image"], args.batch)
         figures[renderer] = {name: score(v, frames["truth"], frames["truth_ok"], args.width)
                              for name, v in sx.items()}
+        # the same frames mirrored: a method without a side prior answers W - sx
+        flipped = run_methods(table, frames["image"][:, :, ::-1], args.batch)
+        for name, v in flipped.items():
+            ok = frames["truth_ok"]
+            figures[renderer][name].update(
+                mirrored=score(args.width - v, frames["truth"], ok, args.width)["error"],
+                asymmetry=float(np.mean(np.abs(sx[name] + v - args.width)[ok]) / args.width))
         print(f"[{time.perf_counter() - start:6.1f}s] {renderer}: {args.frames} frames",
               flush=True)
     shown = list(figures)
@@ -124,6 +133,14 @@ def main(argv=None) -> int:
         cells = " | ".join(f"{figures[r][name]['error']:.3f} | {figures[r][name]['side']:.1%} | "
                            f"{figures[r][name]['corr']:.2f} | {figures[r][name]['thirds']:.1%}"
                            for r in shown)
+        print(f"| {name} | {cells} |")
+    head = " | ".join(f"{r}: mirrored error | {r}: asymmetry" for r in shown)
+    print(f"\nThe frames mirrored left-right (error of W - sx against the truth) and the "
+          f"asymmetry, mean |sx + sx(mirrored) - W| / W: 0 for a method with no side prior."
+          f"\n\n| method | {head} |\n|---|" + "---:|" * (2 * len(shown)))
+    for name in table:
+        cells = " | ".join(f"{figures[r][name]['mirrored']:.3f} | "
+                           f"{figures[r][name]['asymmetry']:.3f}" for r in shown)
         print(f"| {name} | {cells} |")
     frames_ok = {r: next(iter(figures[r].values()))["frames"] for r in shown}
     print(f"\nFrames with a visible centreline: {frames_ok}. "

@@ -11,10 +11,16 @@ Range keys, SI units:
     albedo_variation (0..1). A key the family leaves out takes `TunnelSpec`'s default.
   - `curvature` (1/m), INSTEAD of s_amplitude: the peak curvature s_amplitude * k^2 of the
     centreline y = s_amplitude * sin(k x), k = 2 pi / s_wavelength; s_amplitude is derived
-    once s_wavelength is drawn.
+    once s_wavelength is drawn. Both ranges are magnitudes (>= 0): the sign is `mirror`'s.
   - sensors (`SENSOR_FIELDS`): dust (1/m), led_power (W per bar), exposure (gain),
     read_noise, shot_noise (fraction of full scale) of `CameraParams`; lidar_noise
     (fraction of range) and lidar_dropout (probability) are `LidarSensor.noise`, `.dropout`.
+
+Mirror: `Family.mirror` (default 0.5) is the chance that a draw is the mirror image of
+the tunnel its ranges give (`sim.tunnel.mirrored`: s_amplitude negated, every bend the
+other way). Real tunnels turn either way first; with every draw bending right first, two
+thirds of the training frames saw the tunnel go right and a CNN learnt that as a prior.
+The coin is drawn after every range, so the other values of a seed do not depend on it.
 
 Bends: `TunnelSpec` refuses curvature * (width / 2 + 0.2 m) >= 0.8 (the outer wall boxes
 would open). A draw clips its curvature (and so its s_amplitude) to at most
@@ -35,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxheading.sim.tunnel import LIMITS, TunnelSpec, random_tunnel, read_json_object
+from jaxheading.sim.tunnel import LIMITS, TunnelSpec, mirrored, random_tunnel, read_json_object
 
 __all__ = ["Family", "Draw", "draw", "seeds", "FAMILIES", "fixed_family", "load_family",
            "is_family", "parse_member", "random_family",
@@ -69,8 +75,8 @@ _SAFE = dict(length=30.0, width=3.5, height=3.0, s_amplitude=0.0, s_wavelength=1
 
 
 def curvature_of(spec: TunnelSpec) -> float:
-    """Peak curvature (1/m) of the centreline: s_amplitude * (2 pi / s_wavelength)^2."""
-    return spec.s_amplitude * (2 * math.pi / spec.s_wavelength) ** 2
+    """Peak curvature (1/m) of the centreline: |s_amplitude| * (2 pi / s_wavelength)^2."""
+    return abs(spec.s_amplitude) * (2 * math.pi / spec.s_wavelength) ** 2
 
 
 def _max_curvature(width: float) -> float:
@@ -85,7 +91,9 @@ class Family:
     ranges: key -> (lo, hi), closed, SI units; a single number v means (v, v).
     train_seeds, heldout_seeds: half-open [a, b) seed ranges, disjoint.
     generator: "ranges" (draw every key from `ranges`), or "random": member SEED is
-    `sim.tunnel.random_tunnel(SEED)` (`random:A-B`; `ranges` unused).
+    `sim.tunnel.random_tunnel(SEED)` (`random:A-B`; `ranges` and `mirror` unused: it
+    mirrors half its tunnels itself).
+    mirror: probability in [0, 1] that a draw is mirrored (module docstring).
     Invalid families raise a one-line ValueError starting `bad tunnel family`.
     """
 
@@ -94,6 +102,7 @@ class Family:
     train_seeds: tuple[int, int] = _TRAIN
     heldout_seeds: tuple[int, int] = _HELDOUT
     generator: str = "ranges"
+    mirror: float = 0.5
 
     def __post_init__(self):
         if self.generator not in ("ranges", "random"):
@@ -106,6 +115,8 @@ class Family:
             raise _bad(self.name, f"ranges must be an object of key -> [min, max], "
                                   f"got {type(self.ranges).__name__}")
         ranges, problems = {}, []
+        if not (_number(self.mirror) and 0 <= self.mirror <= 1):
+            problems.append(f"mirror must be a probability in [0, 1], got {self.mirror!r}")
         for key in sorted(self.ranges, key=str):
             lo_hi = _range(key, self.ranges[key], problems)
             if lo_hi is not None:
@@ -160,8 +171,9 @@ def _range(key, value, problems):
         problems.append(f"clutter is a count: its range must be whole numbers, got {value!r}")
     elif key in _SENSOR_RULES and not all(_SENSOR_RULES[key][0](v) for v in (lo, hi)):
         problems.append(f"{key} range [{lo:g}, {hi:g}] must lie {_SENSOR_RULES[key][1]}")
-    elif key == "curvature" and lo < 0:
-        problems.append(f"curvature range [{lo:g}, {hi:g}] must lie >= 0 1/m")
+    elif key in ("curvature", "s_amplitude") and lo < 0:
+        problems.append(f"{key} range [{lo:g}, {hi:g}] must lie >= 0 (a magnitude: "
+                        f"`mirror` gives the sign)")
     elif key in TUNNEL_KEYS and (why := _outside_limits(key, lo, hi)):
         problems.append(f"{key} range [{lo:g}, {hi:g}] is outside the generator's limits: "
                         f"{why}")
@@ -246,6 +258,8 @@ def draw(family: Family, seed: int) -> Draw:
     if curvature > _max_curvature(width) or "curvature" in values:
         tunnel["s_amplitude"] = min(curvature, _max_curvature(width)) / k2
     spec = TunnelSpec(**tunnel, seed=int(seed))
+    if rng.random() < family.mirror:
+        spec = mirrored(spec)
     return Draw(spec, {k: values[k] for k in sorted(SENSOR_FIELDS) if k in values})
 
 
@@ -264,7 +278,9 @@ def seeds(family: Family, split: str, n: int) -> list[int]:
 
 def fixed_family(spec: TunnelSpec, name: str = "fixed") -> Family:
     """A one-tunnel family: every tunnel key pinned to `spec` (its seed still varies)."""
-    return Family(name, {k: getattr(spec, k) for k in TUNNEL_KEYS})
+    ranges = {k: getattr(spec, k) for k in TUNNEL_KEYS}
+    ranges["s_amplitude"] = abs(spec.s_amplitude)  # the sign is the family's mirror
+    return Family(name, ranges, mirror=float(spec.s_amplitude < 0))
 
 
 _MIXED_SENSORS = dict(dust=(0.02, 0.12), led_power=(6.0, 14.0), exposure=(0.35, 0.7),
@@ -298,7 +314,8 @@ def family_to_dict(family: Family) -> dict:
     """A JSON-ready dict that `load_family` reads back as an equal Family."""
     return {"name": family.name, "ranges": {k: list(v) for k, v in family.ranges.items()},
             "train_seeds": list(family.train_seeds),
-            "heldout_seeds": list(family.heldout_seeds), "generator": family.generator}
+            "heldout_seeds": list(family.heldout_seeds), "generator": family.generator,
+            "mirror": family.mirror}
 
 
 def random_family(text: str) -> Family | None:
@@ -327,7 +344,7 @@ def load_family(text: str) -> Family:
                          f".json file")
     path = Path(text)
     data = read_json_object(path, "bad tunnel family file")
-    known = ["generator", "heldout_seeds", "name", "ranges", "train_seeds"]
+    known = ["generator", "heldout_seeds", "mirror", "name", "ranges", "train_seeds"]
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ValueError(f"bad tunnel family file {text}: unknown keys {unknown}; known: "
@@ -336,7 +353,7 @@ def load_family(text: str) -> Family:
         raise ValueError(f"bad tunnel family file {text}: it has no \"ranges\"")
     return Family(data.get("name", path.stem), data["ranges"],
                   data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT),
-                  data.get("generator", "ranges"))
+                  data.get("generator", "ranges"), data.get("mirror", 0.5))
 
 
 def is_family(text: str) -> bool:

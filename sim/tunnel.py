@@ -5,7 +5,8 @@ and built by `build_tunnel` into the world body of an `MjSpec`:
 
   - the centreline runs from s = 0 to s = length (arc length, m) along world +x, bending
     laterally as y(x) = s_amplitude * sin(2 pi x / s_wavelength) (one full period over the
-    length is an S) and climbing at `inclination` (rad);
+    length is an S; a negative amplitude is the mirror image, its first bend the other way)
+    and climbing at `inclination` (rad);
   - every `segment_length` metres, four boxes (left and right walls, floor, ceiling) line
     the segment, overlapping their neighbours so no ray slips through a bend;
   - a back wall closes the start; the far end is open (no return, as down a real tunnel);
@@ -32,7 +33,7 @@ from jaxheading.runtime.schema import RUN_LIMITS
 
 __all__ = [
     "TunnelSpec", "TunnelMeta", "PRESETS", "parse_tunnel", "build_tunnel", "tunnel_meta",
-    "MAV_RADIUS", "WALL_GROUP", "random_tunnel", "LIMITS",
+    "MAV_RADIUS", "WALL_GROUP", "random_tunnel", "mirrored", "LIMITS",
 ]
 
 MAV_RADIUS = 0.3  # m: rotor tip circle of a 1.5 kg quadrotor; the crash clearance
@@ -61,7 +62,9 @@ CRATE_RGBA = (0.50, 0.40, 0.25, 1.0)
 class TunnelSpec:
     """Generator parameters; SI units. This is also the schema of a `--tunnel FILE.json`.
 
-    Fields: length, width, height (m); s_amplitude (m), s_wavelength (m); inclination
+    Fields: length, width, height (m); s_amplitude (m, signed: y = s_amplitude * sin(k x)
+    with +y to the left: a positive amplitude's first bend turns right, seen from above,
+    and a negative one's left), s_wavelength (m); inclination
     (rad, + climbs); clutter (count of pipes and crates); albedo_variation (0..1, relative
     spread of wall albedo); segment_length (m); seed (int, places the clutter and albedo).
     """
@@ -99,8 +102,6 @@ class TunnelSpec:
         if not _MIN_HEIGHT < self.height <= LIMITS["height"]:
             problems.append(f"height must be in ({_MIN_HEIGHT:.1f}, {LIMITS['height']:g}] m to "
                             f"fly at 1 m, got {self.height}")
-        if not self.s_amplitude >= 0:
-            problems.append(f"s_amplitude must be >= 0, got {self.s_amplitude}")
         if not self.s_wavelength > 0:
             problems.append(f"s_wavelength must be > 0, got {self.s_wavelength}")
         if not abs(self.inclination) < 0.3:
@@ -119,7 +120,7 @@ class TunnelSpec:
             problems.append(f"seed must be in [0, 2**31 - 1], got {self.seed}")
         if not problems:
             k = 2 * math.pi / self.s_wavelength
-            curvature = self.s_amplitude * k * k
+            curvature = abs(self.s_amplitude) * k * k
             if curvature * (self.width / 2 + _THICKNESS) >= 0.8:
                 problems.append(
                     f"bends too sharp for a {self.width} m tunnel: radius "
@@ -163,13 +164,20 @@ def random_tunnel(seed: int) -> TunnelSpec:
     wavelength = float(rng.uniform(20.0, 60.0))
     k = 2 * math.pi / wavelength
     max_amp = 0.5 / (k * k * (width / 2 + _THICKNESS))  # keep bends gentle
-    return TunnelSpec(
+    spec = TunnelSpec(
         length=float(rng.uniform(20.0, 60.0)), width=width,
         height=float(rng.uniform(2.5, 4.5)),
         s_amplitude=float(rng.uniform(0.0, min(3.0, max_amp))), s_wavelength=wavelength,
         inclination=float(rng.uniform(-0.05, 0.05)), clutter=int(rng.integers(0, 8)),
         albedo_variation=float(rng.uniform(0.1, 0.4)), segment_length=1.0, seed=int(seed),
     )
+    # drawn last, so the other values stay those of the seed: half the tunnels bend left first
+    return mirrored(spec) if rng.random() < 0.5 else spec
+
+
+def mirrored(spec: TunnelSpec) -> TunnelSpec:
+    """The tunnel's mirror image across its start axis: every bend turns the other way."""
+    return dataclasses.replace(spec, s_amplitude=-spec.s_amplitude)
 
 
 def read_json_object(path: Path, where: str, of: str = "") -> dict:

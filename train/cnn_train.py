@@ -21,6 +21,12 @@ Data (train.cnn_data), one of:
     tunnels;
   - pool (`images=N`): N frames rendered once (or read from shards), shuffled and split
     70/30, and each step draws a batch from the 70% part.
+Mirroring (`mirror`, on in the CPU and GPU recipes, off in the paper's): each training
+frame is flipped left-right with probability 1/2 and its target with it (sx -> 1 - sx,
+exact for (ii) and (iii) in continuous pixel coordinates, and for (i) up to method a's
+rounding). A tunnel turns either way, so a network that prefers one side has learnt the
+training tunnels, not tunnels; this doubles a pool's looks for free.
+
 Either way a held-out set from tunnels never used for training (`test_seeds`) measures
 generalisation; that is the figure to compare with the paper's 12.9% validation MAPE.
 
@@ -65,8 +71,8 @@ from jaxheading.sim import families as _families
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 
 __all__ = ["TrainSettings", "LABELS", "PRECISIONS", "mape", "soft_cross_entropy", "targets",
-           "make_optimizer", "make_step", "replicate", "evaluate", "train", "CPU_DEFAULTS",
-           "GPU_DEFAULTS"]
+           "make_optimizer", "make_step", "mirror_half", "replicate", "evaluate", "train",
+           "CPU_DEFAULTS", "GPU_DEFAULTS"]
 
 _EPS = 1e-7  # Keras clips |y| at epsilon in MAPE
 LABELS = CNN_LABELS  # what the CNN regresses: label (ii) or (i), the module docstring
@@ -91,6 +97,7 @@ class TrainSettings:
     label: str = "paper"
     family: str = ""  # "": the random tunnels random:SEED; else a family's draws (sim.families)
     precision: str = "float32"  # or "bfloat16": the step's convs and matmuls (module doc)
+    mirror: bool = False  # flip half the training frames and their targets (module doc)
     arch: Architecture = Architecture()
     data: DataSettings = DataSettings()
 
@@ -137,7 +144,7 @@ class TrainSettings:
 # test), domain randomisation (BENCHMARKS.md, "Camera methods on two renderers": on the
 # second renderer it scores as the plain frames do, and hedges against looks not modelled).
 CPU_DEFAULTS = dict(epochs=8, steps=30, batch=32, images=1536, eval_images=128,
-                    label="truth", family="mixed",
+                    label="truth", family="mixed", mirror=True,
                     train_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "train", 24)),
                     test_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "heldout", 3)),
                     data=DataSettings(width=160, height=120, randomise=True))
@@ -145,7 +152,7 @@ CPU_DEFAULTS = dict(epochs=8, steps=30, batch=32, images=1536, eval_images=128,
 # of the mixed family, rendered at 320x240 (the net sees 128x128 either way; a quarter of
 # 640x480's rays per frame buys four times the frames).
 GPU_DEFAULTS = dict(epochs=40, steps=150, batch=128, images=0, eval_images=1024,
-                    label="truth", family="mixed",
+                    label="truth", family="mixed", mirror=True,
                     train_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "train", 64)),
                     test_seeds=tuple(_families.seeds(_families.FAMILIES["mixed"], "heldout", 16)),
                     data=DataSettings(width=320, height=240, randomise=True))
@@ -227,6 +234,8 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
 
     def update(params, opt_state, x, y, w, key):
         x, y, w = (jax.lax.with_sharding_constraint(a, batch_sharding) for a in (x, y, w))
+        if settings.mirror:
+            x, y, key = mirror_half(x, y, key)
         loss, grads = jax.value_and_grad(loss_fn)(params, x, y, w, key)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
@@ -240,6 +249,15 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
         return update(params, opt_state, data["x"], *targets(settings, data), k_drop)
 
     return jit(stream)
+
+
+def mirror_half(x, y, key):
+    """(x, y, key): each frame of x (B, H, W, C) flipped left-right with probability 1/2,
+    its target y in [0, 1] of the width with it (1 - y); a fresh key for what follows."""
+    k_flip, key = jax.random.split(key)
+    flip = jax.random.bernoulli(k_flip, 0.5, y.shape)
+    x = jnp.where(flip[:, None, None, None], x[:, :, ::-1], x)
+    return x, jnp.where(flip, 1.0 - y, y), key
 
 
 def _predict(graphdef, params, x, chunk: int = 256):

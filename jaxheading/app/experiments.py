@@ -156,7 +156,7 @@ def _train_cnn_settings(args):
     base = {} if args.paper else dict(GPU_DEFAULTS if args.gpu else CPU_DEFAULTS)
     flags = {k: getattr(args, k) for k in ("epochs", "steps", "batch", "images", "seed", "lr",
                                            "decay", "eval_images", "label", "family",
-                                           "precision")}
+                                           "precision", "mirror")}
     base.update({k: v for k, v in flags.items() if v is not None})
     n_train = args.tunnels or len(base.get("train_seeds", TrainSettings.train_seeds))
     n_test = args.test_tunnels or len(base.get("test_seeds", TrainSettings.test_seeds))
@@ -318,6 +318,9 @@ def add_parsers(sub) -> None:
     tc.add_argument("--randomise", action=argparse.BooleanOptionalAction,
                     help="domain randomisation of every frame (sim.randomise's ranges: lights, "
                          "walls, dust, sensor, blur, FoV, pitch and roll)")
+    tc.add_argument("--mirror", action=argparse.BooleanOptionalAction,
+                    help="flip half the training frames left-right, and their targets "
+                         "(on in the CPU and --gpu recipes, off in --paper's)")
     tc.add_argument("--widths", type=_widths,
                     help="conv filters per block, e.g. 32,64 (the default)")
     tc.add_argument("--dense", type=count, help="dense units (default 128)")

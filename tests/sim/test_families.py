@@ -57,7 +57,9 @@ def test_every_draw_is_a_valid_tunnel_inside_the_ranges(name):
         spec = TunnelSpec(**d.spec.to_dict())  # re-validated from scratch
         assert spec.seed == seed
         for key, (lo, hi) in family.ranges.items():
-            if key in fam.TUNNEL_KEYS:
+            if key == "s_amplitude":  # a magnitude; the sign is the mirror's
+                assert lo <= abs(spec.s_amplitude) <= hi, (key, seed)
+            elif key in fam.TUNNEL_KEYS:
                 assert lo <= getattr(spec, key) <= hi, (key, seed)
             elif key == "curvature":
                 assert fam.curvature_of(spec) <= hi * (1 + 1e-12), seed
@@ -154,14 +156,14 @@ def test_curvature_derives_the_amplitude():
     for seed in range(20):
         spec = fam.draw(family, seed).spec
         assert fam.curvature_of(spec) == pytest.approx(0.1, rel=1e-12)
-        assert spec.s_amplitude == pytest.approx(0.1 / (2 * math.pi / spec.s_wavelength) ** 2)
+        assert abs(spec.s_amplitude) == pytest.approx(0.1 / (2 * math.pi / spec.s_wavelength) ** 2)
 
 
 def test_amplitude_is_clipped_at_the_bend_bound():
     # amplitude 0..3 m at a 10 m wavelength in a 4 m tunnel: up to 1.18 1/m, bound 0.327
     family = fam.Family("clip", {"s_amplitude": (0.0, 3.0), "s_wavelength": 10.0,
                                  "width": 4.0})
-    amps = [fam.draw(family, s).spec.s_amplitude for s in range(50)]
+    amps = [abs(fam.draw(family, s).spec.s_amplitude) for s in range(50)]
     cap = fam.BEND_MARGIN * 0.8 / (4.0 / 2 + 0.2) / (2 * math.pi / 10.0) ** 2
     assert max(amps) == pytest.approx(cap) and min(amps) < cap
     assert sum(math.isclose(a, cap) for a in amps) > 30  # most of 0..3 m is past the bound
