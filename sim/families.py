@@ -18,8 +18,8 @@ Range keys, SI units:
 
 Mirror: `Family.mirror` (default 0.5) is the chance that a draw is the mirror image of
 the tunnel its ranges give (`sim.tunnel.mirrored`: s_amplitude negated, every bend the
-other way). Real tunnels turn either way first; with every draw bending right first, two
-thirds of the training frames saw the tunnel go right and a CNN learnt that as a prior.
+other way). Real tunnels turn either way first; when every draw bent right first, 66% of
+held-out `mixed` frames saw the tunnel go right, and a CNN learnt that as a prior.
 The coin is drawn after every range, so the other values of a seed do not depend on it.
 
 Bends: `TunnelSpec` refuses curvature * (width / 2 + 0.2 m) >= 0.8 (the outer wall boxes
