@@ -136,6 +136,8 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys, argv, code, text):
     assert not (tmp_path / "out").exists()
 
 
+# three flights' compiles, the suite's longest case (150 s on 2 cores): slow
+@pytest.mark.slow
 def test_a_tiny_run_writes_the_figures_paper_json_and_the_table(tmp_path, capsys):
     from flax import nnx
 

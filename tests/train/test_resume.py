@@ -167,6 +167,8 @@ def test_a_mismatched_sweep_is_refused_before_anything_is_written(tmp_path, caps
 _SWEEP = "import sys; from jaxheading.app import cli; sys.exit(cli.main(sys.argv[1:]))"
 
 
+# SIGKILL mid-sweep; an interrupted sweep's resume is also test_sweep_report_and_resume's: slow
+@pytest.mark.slow
 def test_a_sweep_killed_and_resumed_writes_the_uninterrupted_chunks(tmp_path):
     tunnel = tmp_path / "t.json"
     tunnel.write_text(json.dumps(TUNNEL))

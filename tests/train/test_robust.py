@@ -123,6 +123,8 @@ def test_tune_on_a_family_and_evaluate_reproduces_its_held_out_figures(tiny, tmp
                                                                  rel=1e-6), key
 
 
+# the family version, test_tune_on_a_family_and_evaluate_reproduces_..., stays fast: slow
+@pytest.mark.slow
 def test_fly_bundle_reproduces_a_one_tunnel_tune(tmp_path, capsys):
     tunnel = tmp_path / "t.json"
     tunnel.write_text(json.dumps({"length": 6.0, "s_amplitude": 0.3, "s_wavelength": 12.0}))

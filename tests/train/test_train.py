@@ -419,6 +419,8 @@ def test_gradient_is_finite_in_a_cluttered_tunnel():
         assert np.isfinite(float(loss)) and np.all(np.isfinite(np.asarray(grad))), point
 
 
+# the gradient's correctness stays fast (central differences); the descent is slow
+@pytest.mark.slow
 def test_gradient_descent_improves_on_a_bad_start(world, loss_and_grad):
     settings = GradSettings("lidar", steps=5, episodes=2, horizon=CONFIG.duration,
                             learning_rate=0.2, seed=0)
