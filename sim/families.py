@@ -353,7 +353,7 @@ def load_family(text: str) -> Family:
         raise ValueError(f"bad tunnel family file {text}: it has no \"ranges\"")
     return Family(data.get("name", path.stem), data["ranges"],
                   data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT),
-                  data.get("generator", "ranges"), data.get("mirror", 0.5))
+                  data.get("generator", "ranges"), data.get("mirror", Family.mirror))
 
 
 def is_family(text: str) -> bool:
