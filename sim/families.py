@@ -41,7 +41,14 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxheading.sim.tunnel import LIMITS, TunnelSpec, mirrored, random_tunnel, read_json_object
+from jaxheading.sim.tunnel import (
+    LIMITS,
+    MIRROR_CHANCE,
+    TunnelSpec,
+    mirrored,
+    random_tunnel,
+    read_json_object,
+)
 
 __all__ = ["Family", "Draw", "draw", "seeds", "FAMILIES", "fixed_family", "load_family",
            "is_family", "parse_member", "random_family",
@@ -102,7 +109,7 @@ class Family:
     train_seeds: tuple[int, int] = _TRAIN
     heldout_seeds: tuple[int, int] = _HELDOUT
     generator: str = "ranges"
-    mirror: float = 0.5
+    mirror: float = MIRROR_CHANCE
 
     def __post_init__(self):
         if self.generator not in ("ranges", "random"):

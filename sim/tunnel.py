@@ -33,9 +33,12 @@ from jaxheading.runtime.schema import RUN_LIMITS
 
 __all__ = [
     "TunnelSpec", "TunnelMeta", "PRESETS", "parse_tunnel", "build_tunnel", "tunnel_meta",
-    "MAV_RADIUS", "WALL_GROUP", "random_tunnel", "mirrored", "LIMITS",
+    "MAV_RADIUS", "WALL_GROUP", "random_tunnel", "mirrored", "MIRROR_CHANCE",
+    "LIMITS",
 ]
 
+# chance that a generated tunnel is mirrored (first bend left): tunnels turn either way
+MIRROR_CHANCE = 0.5
 MAV_RADIUS = 0.3  # m: rotor tip circle of a 1.5 kg quadrotor; the crash clearance
 WALL_GROUP = 1  # geom group of the tunnel's geoms (sensors cast against this group)
 _THICKNESS = 0.2  # m, wall box thickness
@@ -172,7 +175,7 @@ def random_tunnel(seed: int) -> TunnelSpec:
         albedo_variation=float(rng.uniform(0.1, 0.4)), segment_length=1.0, seed=int(seed),
     )
     # drawn last, so the other values stay those of the seed: half the tunnels bend left first
-    return mirrored(spec) if rng.random() < 0.5 else spec
+    return mirrored(spec) if rng.random() < MIRROR_CHANCE else spec
 
 
 def mirrored(spec: TunnelSpec) -> TunnelSpec:
