@@ -68,7 +68,7 @@ import numpy as np
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.lidar import sensor_pose
-from jaxheading.sim.rays import scene_normals, scene_of, trace_scene
+from jaxheading.sim.rays import EXACT, scene_normals, scene_of, trace_scene
 from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
 __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear", "expose",
@@ -172,7 +172,8 @@ def _albedo_texture(params: CameraParams, points):
     """Relative albedo (N,) at world points (N, 3): mean 1, std `texture`, >= 0.05."""
     vecs, amp, phase = _WAVES
     k = 2 * jnp.pi / jnp.maximum(params.texture_size, 1e-3)
-    waves = jnp.sin(k * (points @ vecs.T) + phase) @ amp
+    phases = k * jnp.matmul(points, vecs.T, precision=EXACT) + phase
+    waves = jnp.matmul(jnp.sin(phases), amp, precision=EXACT)
     return jnp.maximum(1.0 + params.texture * waves, 0.05)
 
 
@@ -185,7 +186,8 @@ def _wall_albedo(params: CameraParams, points):
     vecs, amp, phase = _WET
     k = 2 * jnp.pi / jnp.maximum(params.wet_size, 1e-3)
     shifted = points + jnp.asarray(params.wet_offset, jnp.float32)
-    blotch = jnp.sin(k * (shifted @ vecs.T) + phase) @ amp
+    phases = k * jnp.matmul(shifted, vecs.T, precision=EXACT) + phase
+    blotch = jnp.matmul(jnp.sin(phases), amp, precision=EXACT)
     wet = 1.0 - params.wet * _smoothstep(blotch - 0.5)
     return _albedo_texture(params, points) * strata * wet * params.albedo_scale
 
@@ -202,7 +204,8 @@ def _irradiance(params: CameraParams, leds, axis, points, normals):
     to_led = w / jnp.sqrt(r2)[..., None]
     cos_inc = jnp.maximum(jnp.sum(normals[:, None, :] * to_led, -1), 0.0)
     cos_edge = jnp.cos(params.led_cone)
-    edge = _smoothstep((-to_led @ axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
+    off_axis = -jnp.matmul(to_led, axis, precision=EXACT)
+    edge = _smoothstep((off_axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
     # edge ** falloff as edge * edge ** (falloff - 1): exp(0) = 1 makes falloff 1 exact, and
     # the log of a clamped edge keeps d/dfalloff finite where the cone is 0
     cone = edge * jnp.exp((params.led_falloff - 1.0) * jnp.log(jnp.maximum(edge, _EPS)))
@@ -216,7 +219,7 @@ def render_scene_linear(scene, params: CameraParams, qpos, fov=None):
     may be traced; None: `params.fov`). Unbatched: vmap over poses and scenes."""
     shape = (params.height, params.width)
     origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
-    dirs = pixel_rays(params, fov).reshape(-1, 3) @ rot.T
+    dirs = jnp.matmul(pixel_rays(params, fov).reshape(-1, 3), rot.T, precision=EXACT)
     t, col, hit = trace_scene(scene, origin, dirs)
     points = origin + t[:, None] * dirs
     normals = scene_normals(scene, col, points, dirs)

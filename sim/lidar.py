@@ -17,7 +17,7 @@ from mujoco import mjx
 
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
-from jaxheading.sim.rays import scene_of, trace_scene
+from jaxheading.sim.rays import EXACT, scene_of, trace_scene
 
 __all__ = ["LidarSensor", "beam_angles", "lidar_scan", "lidar_scan_scene", "sensor_pose"]
 
@@ -53,7 +53,7 @@ def quat_to_mat(quat):
 def sensor_pose(qpos, offset):
     """World position and rotation of a sensor at body-frame `offset`, from the free joint."""
     rot = quat_to_mat(qpos[3:7])
-    return qpos[:3] + rot @ jnp.asarray(offset, jnp.float32), rot
+    return qpos[:3] + jnp.matmul(rot, jnp.asarray(offset, jnp.float32), precision=EXACT), rot
 
 
 def lidar_scan_scene(scene, sensor: LidarSensor, qpos, key):
@@ -69,7 +69,8 @@ def lidar_scan_scene(scene, sensor: LidarSensor, qpos, key):
     body_dirs = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros_like(angles)], -1)
     # a return past 1.5 x range_max reads in range only with a -33% range error (33 sigma
     # at the default 1% noise): the cast stops there
-    rng, _, hit = trace_scene(scene, origin, body_dirs @ rot.T, _CUTOFF * sensor.range_max)
+    rng, _, hit = trace_scene(scene, origin, jnp.matmul(body_dirs, rot.T, precision=EXACT),
+                              _CUTOFF * sensor.range_max)
     truth = jnp.where(hit, rng, jnp.inf)
     k_noise, k_drop = jax.random.split(key)
     finite = jnp.where(hit, rng, 0.0)

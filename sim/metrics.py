@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxheading.pytree import pytree_dataclass
+from jaxheading.sim.rays import EXACT
 
 __all__ = ["TunnelArrays", "tunnel_arrays", "locate", "WINDOW", "aggregate", "per_drone",
            "metrics_arrays"]
@@ -62,7 +63,7 @@ def _clutter_clearance(t: TunnelArrays, pos):
         dist = jnp.sqrt((gap * gap).sum(-1) + 1e-12) - t.capsule_radius
         best = jnp.minimum(best, dist.min())
     if t.box_half.shape[0]:
-        local = jnp.einsum("nji,nj->ni", t.box_rot, pos - t.box_centre)
+        local = jnp.einsum("nji,nj->ni", t.box_rot, pos - t.box_centre, precision=EXACT)
         q = jnp.abs(local) - t.box_half
         outside = jnp.sqrt((jnp.maximum(q, 0.0) ** 2).sum(-1) + 1e-12)
         dist = outside + jnp.minimum(q.max(-1), 0.0)

@@ -32,12 +32,12 @@ import jax.numpy as jnp
 
 from jaxheading.pytree import pytree_dataclass, register
 from jaxheading.sim.camera import CameraParams, expose, render_scene_linear
+from jaxheading.sim.rays import EXACT
 
 __all__ = ["Randomisation", "Draw", "draw", "render_drawn", "render_randomised", "tilt",
            "motion_blur", "reduce_resolution"]
 
 _DEG = math.pi / 180
-_HIGHEST = jax.lax.Precision.HIGHEST  # the resampling matmuls: no TF32 on GPUs
 
 
 def _range(default, words, test):
@@ -231,7 +231,7 @@ def motion_blur(image, length):
     lo = j.at[0].set(-jnp.inf)  # pixel j covers [j, j + 1]; the ends reach outwards
     hi = (j + 1).at[-1].set(jnp.inf)
     weights = _overlap(lo, hi, j + 0.5 - span / 2, j + 0.5 + span / 2) / span
-    return jnp.einsum("ij,hjc->hic", weights, image, precision=_HIGHEST)
+    return jnp.einsum("ij,hjc->hic", weights, image, precision=EXACT)
 
 
 def _resampling(n: int, factor):
@@ -243,15 +243,15 @@ def _resampling(n: int, factor):
     # output pixel centres in coarse pixels, clamped to the coarse centres (edge = nearest)
     u = jnp.clip((k + 0.5) / s - 0.5, 0.0, jnp.ceil(n / s) - 1)
     up = jnp.maximum(1.0 - jnp.abs(u[:, None] - k[None, :]), 0.0)
-    return jnp.matmul(up, down, precision=_HIGHEST)
+    return jnp.matmul(up, down, precision=EXACT)
 
 
 def reduce_resolution(image, factor):
     """`image` (H, W, C) float with the detail of a camera of 1/`factor` (>= 1, may be
     traced) the pixels per axis, at the same shape. factor 1: unchanged."""
     h, w = image.shape[:2]
-    rows = jnp.einsum("ij,jwc->iwc", _resampling(h, factor), image, precision=_HIGHEST)
-    return jnp.einsum("ij,hjc->hic", _resampling(w, factor), rows, precision=_HIGHEST)
+    rows = jnp.einsum("ij,jwc->iwc", _resampling(h, factor), image, precision=EXACT)
+    return jnp.einsum("ij,hjc->hic", _resampling(w, factor), rows, precision=EXACT)
 
 
 def render_drawn(scene, d: Draw, qpos, key):

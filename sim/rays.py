@@ -59,7 +59,12 @@ from jaxheading.pytree import pytree_dataclass
 from jaxheading.sim.tunnel import WALL_GROUP
 
 __all__ = ["Scene", "scene_of", "stack_scenes", "scene_size", "cast_scene", "trace_scene",
-           "scene_normals", "cast_rays", "trace_rays", "CELL", "REACH", "COVER_MARGIN"]
+           "scene_normals", "cast_rays", "trace_rays", "CELL", "REACH", "COVER_MARGIN", "EXACT"]
+
+# The precision of every geometric dot and einsum: by default a GPU runs float32 matmuls in
+# TF32 (10-bit mantissa), which puts ~0.3 m into a box-local origin 600 m down a tunnel and
+# let the culled cast skip geometry on an H100 (30 m errors in BENCHMARKS.md, "Ray casting").
+EXACT = lax.Precision.HIGHEST
 
 _EPS = 1e-12
 _BOX, _CAPSULE = int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE)
@@ -251,7 +256,7 @@ def _safe(v):
 def _box_hits(pos, rot, half, live, origin, dirs):
     """(N, K) distance to each box (inf: miss or dead); from inside a box, to its exit.
     Box arrays are (K, ...) shared by all rays or (N, K, ...) per ray."""
-    local_o = jnp.einsum("...ji,...j->...i", rot, origin - pos)
+    local_o = jnp.einsum("...ji,...j->...i", rot, origin - pos, precision=EXACT)
     near = far = None
     for a in range(3):
         inv = 1.0 / _safe(_local_dir(dirs, rot[..., :, a]))
@@ -280,7 +285,7 @@ def _closest_root(tc, miss2, radius, a=1.0):
 def _capsule_hits(pos, rot, size, live, origin, dirs):
     """(N, C) distance to each capsule (cylinder side or end spheres; inf: miss or dead),
     solved in each capsule's local frame (axis z) like MuJoCo. Arrays as `_box_hits`."""
-    o = jnp.einsum("...ji,...j->...i", rot, origin - pos)
+    o = jnp.einsum("...ji,...j->...i", rot, origin - pos, precision=EXACT)
     ox, oy, oz = o[..., 0], o[..., 1], o[..., 2]
     radius, half = size[..., 0], size[..., 1]
     vx, vy, vz = (_local_dir(dirs, rot[..., :, a]) for a in range(3))
@@ -341,16 +346,16 @@ def _small(s: Scene) -> bool:
 def _ball_span(origin, dirs, centre, radius):
     """(enter, leave) distances (N,) of unit rays through a ball; (inf, -inf) if they miss."""
     oc = origin - centre
-    b = dirs @ oc
-    disc = b * b - (oc @ oc - radius * radius)
+    b = jnp.matmul(dirs, oc, precision=EXACT)
+    disc = b * b - (jnp.sum(oc * oc) - radius * radius)
     root = jnp.sqrt(jnp.maximum(disc, 0.0))
     return jnp.where(disc >= 0, -b - root, jnp.inf), jnp.where(disc >= 0, -b + root, -jnp.inf)
 
 
 def _exit_distance(s: Scene, origin, dirs):
     """Distance (N,) at which each ray is past the exit plane for good (inf: never)."""
-    along = dirs @ s.exit_normal
-    t = (s.exit_point - origin) @ s.exit_normal / jnp.where(along > 0, along, 1.0)
+    along = jnp.matmul(dirs, s.exit_normal, precision=EXACT)
+    t = jnp.sum((s.exit_point - origin) * s.exit_normal) / jnp.where(along > 0, along, 1.0)
     return jnp.where(along > 0, jnp.maximum(t, 0.0), jnp.inf)
 
 
@@ -453,19 +458,19 @@ def scene_normals(s: Scene, col, points, dirs):
     is_box = col < n_box
     b = jnp.clip(col, 0, n_box - 1)
     rot_b = s.box_rot[b]
-    local_b = jnp.einsum("nji,nj->ni", rot_b, points - s.box_pos[b])
+    local_b = jnp.einsum("nji,nj->ni", rot_b, points - s.box_pos[b], precision=EXACT)
     half = s.box_half[b]
     face = jnp.argmax(jnp.abs(local_b) / jnp.where(half > 0, half, 1.0), axis=-1)
     side = jnp.where(jnp.take_along_axis(local_b, face[:, None], -1) >= 0, 1.0, -1.0)
     n_box_local = jax.nn.one_hot(face, 3, dtype=points.dtype) * side
-    normal = jnp.einsum("nij,nj->ni", rot_b, n_box_local)
+    normal = jnp.einsum("nij,nj->ni", rot_b, n_box_local, precision=EXACT)
     if s.cap_pos.shape[0]:
         c = jnp.clip(col - n_box, 0, s.cap_pos.shape[0] - 1)
         rot_c = s.cap_rot[c]
-        local_c = jnp.einsum("nji,nj->ni", rot_c, points - s.cap_pos[c])
+        local_c = jnp.einsum("nji,nj->ni", rot_c, points - s.cap_pos[c], precision=EXACT)
         axial = jnp.clip(local_c[:, 2], -s.cap_size[c, 1], s.cap_size[c, 1])
         radial = local_c - axial[:, None] * jnp.array([0.0, 0.0, 1.0])
-        cap_normal = jnp.einsum("nij,nj->ni", rot_c, radial)
+        cap_normal = jnp.einsum("nij,nj->ni", rot_c, radial, precision=EXACT)
         normal = jnp.where(is_box[:, None], normal, cap_normal)
     normal = _safe_normalize(normal, -dirs)
     return jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)

@@ -20,7 +20,7 @@ import numpy as np
 
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.sim.lidar import sensor_pose
-from jaxheading.sim.rays import cast_scene, scene_of, stack_scenes
+from jaxheading.sim.rays import EXACT, cast_scene, scene_of, stack_scenes
 from jaxheading.sim.world import CAMERA_OFFSET
 
 __all__ = ["Centreline", "centreline_of", "stack_centrelines", "stack_tunnels",
@@ -96,7 +96,7 @@ def farthest_visible_x_in(line: Centreline, scene, camera, qpos, spacing: float 
     points = line.centre[idx] + 0.5 * line.height * up
     rel = points - origin
     dist = jnp.linalg.norm(rel, axis=-1)
-    body = rel @ rot  # camera frame = body frame: x forward, y left, z up
+    body = jnp.matmul(rel, rot, precision=EXACT)  # camera = body frame: x ahead, y left, z up
     fov = camera.fov if fov is None else fov
     f = (camera.width / 2) / jnp.tan(fov / 2)
     ahead = body[:, 0] > 0.05
@@ -120,7 +120,7 @@ def pursuit_x_in(line: Centreline, camera, qpos, lookahead: float = PURSUIT_LOOK
     ahead = jnp.clip(_nearest(line, qpos[:3]) + int(round(lookahead / spacing)), 0,
                      line.count - 1)
     up = jnp.cross(line.tangent[ahead], line.normal[ahead])
-    body = (line.centre[ahead] + 0.5 * line.height * up - origin) @ rot
+    body = jnp.matmul(line.centre[ahead] + 0.5 * line.height * up - origin, rot, precision=EXACT)
     fov = camera.fov if fov is None else fov
     f = (camera.width / 2) / jnp.tan(fov / 2)
     x = camera.width / 2 - f * body[1] / jnp.maximum(body[0], 1e-3)

@@ -182,3 +182,46 @@ def test_a_2_km_tunnel_flies():
     assert np.all(np.isfinite(np.asarray(metrics.rms_lateral)))
     assert not np.any(np.asarray(metrics.crashed))
     assert np.all(np.asarray(metrics.progress) > 1.0)
+
+
+def _dots(jaxpr):
+    """Every dot_general's precision in a jaxpr, sub-jaxprs (loops, conds) included."""
+    from jax.extend.core import jaxprs_in_params
+
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            found.append(eqn.params["precision"])
+        for sub in jaxprs_in_params(eqn.params):
+            found.extend(_dots(sub))
+    return found
+
+
+def test_every_geometric_dot_is_exact_float32():
+    """A GPU runs default-precision float32 dots in TF32, which puts decimetres into
+    positions hundreds of metres down a tunnel (the culled cast then skipped geometry on an
+    H100): the lidar scan, the camera, the truth and the metrics ask for HIGHEST."""
+    from jaxheading.sim.bank import tunnel_of
+    from jaxheading.sim.camera import CameraParams, render_scene_linear
+    from jaxheading.sim.lidar import LidarSensor, lidar_scan_scene
+    from jaxheading.sim.metrics import locate
+    from jaxheading.sim.truth import centreline_of, farthest_visible_x_in, pursuit_x_in
+
+    world = make_world(LONG)
+    scene, line, camera = rays.scene_of(world), centreline_of(world), CameraParams(width=8,
+                                                                                   height=6)
+    middle = world.meta.centre[len(world.meta.s) // 2] + [0, 0, 1.0]
+    qpos = jnp.asarray(world.model.qpos0, jnp.float32).at[:3].set(jnp.asarray(middle))
+    cluttered = tunnel_of(make_world(CLUTTERED)).arrays  # the metrics' dots are the clutter's
+    traced = {
+        "lidar": (lambda q: lidar_scan_scene(scene, LidarSensor(), q, jax.random.key(0))),
+        "camera": (lambda q: render_scene_linear(scene, camera, q)),
+        "truth": (lambda q: farthest_visible_x_in(line, scene, camera, q)),
+        "pursuit": (lambda q: pursuit_x_in(line, camera, q)),
+        "metrics": (lambda q: locate(cluttered, q[:3], jnp.int32(100))),
+    }
+    for name, fn in traced.items():
+        dots = _dots(jax.make_jaxpr(fn)(qpos).jaxpr)
+        assert dots, f"{name}: no dot found, so this test checks nothing there"
+        highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
+        assert all(p == highest for p in dots), f"{name}: {dots}"
