@@ -115,10 +115,11 @@ def main(argv=None):
             n_rays = batch * body_dirs.shape[0]
             for label, (t, dist) in out.items():
                 both = np.isfinite(base) & np.isfinite(dist)
+                diff = np.abs(base[both] - dist[both]).max(initial=0)
                 rows.append({"length_m": length, "case": name, "batch": batch,
                              "boxes": size[0], "listed": size[3], "caster": label,
                              "rays_per_s": n_rays / t, "seconds": t,
-                             "max_abs_diff_m": float(np.abs(base - dist)[both].max()),
+                             "max_abs_diff_m": float(diff),
                              "hit_agreement": float(np.mean(np.isfinite(base)
                                                             == np.isfinite(dist)))})
                 progress(json.dumps(rows[-1]))

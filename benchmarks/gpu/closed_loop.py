@@ -21,7 +21,7 @@ from benchmarks.gpu.baselines import c_lidar_rate, camera_init, camera_task, spa
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.params import default_params
 from jaxheading.sim.camera import CameraParams
-from jaxheading.sim.rays import scene_size
+from jaxheading.sim.rays import scene_of
 from jaxheading.sim.rollout import FlightConfig, fly
 from jaxheading.sim.tunnel import PRESETS
 
@@ -29,8 +29,8 @@ from jaxheading.sim.tunnel import PRESETS
 def measure(run: Run) -> None:
     p = run.plan
     world = run.world()
-    n_box, n_cap = scene_size(world)
-    test_ops = harness.ray_ops(n_box, n_cap)  # one ray, all geoms
+    n_box, n_cap = harness.tested_geoms(scene_of(world))
+    test_ops = harness.ray_ops(n_box, n_cap)  # one ray, its culled list (a floor)
     camera = CameraParams(width=p.camera_size[0], height=p.camera_size[1])
     configs = {"lidar": FlightConfig(method="lidar", duration=p.loop_duration)}
     for method in ("depth", "contour"):

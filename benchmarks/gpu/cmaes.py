@@ -18,7 +18,7 @@ from benchmarks.gpu import harness
 from benchmarks.gpu.baselines import c_lidar_rate
 from benchmarks.gpu.harness import Row, Run
 from jaxheading.params import default_params
-from jaxheading.sim.rays import scene_size
+from jaxheading.sim.rays import scene_of
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.train.cmaes import CmaesSettings, run_cmaes
 
@@ -55,7 +55,7 @@ def measure(run: Run) -> None:
                      "peak_in_use_after": harness.peak_in_use(),
                      "history": [{k: h[k] for k in ("best", "mean", "success_rate")}
                                  for h in history]})
-    n_box, n_cap = scene_size(world)
+    n_box, n_cap = harness.tested_geoms(scene_of(world))
     ops = n * steps * harness.lidar_ops_per_step(n_box, n_cap)
     row.set_floor(ops, run.ceil["f32"])
     run.add(row)

@@ -74,7 +74,7 @@ def measure(run: Run) -> None:
 
     # counts per image
     h, w, s = data.height, data.width, arch.size
-    n_box, n_cap = tunnels.scene.box_pos.shape[1], tunnels.scene.cap_pos.shape[1]
+    n_box, n_cap = harness.tested_geoms(tunnels.scene)
     ray_ops = harness.ray_ops(n_box, n_cap)
     train_flops = 3 * 2 * harness.cnn_forward_macs(arch)  # forward + backward ~ 3 forwards
     render_ops = h * w * (ray_ops + harness.SHADE_OPS_PER_PIXEL) + 160 * ray_ops  # + truth rays

@@ -90,6 +90,14 @@ def ray_ops(n_box: int, n_cap: int) -> int:
     return n_box * BOX_TEST_OPS + n_cap * CAPSULE_TEST_OPS
 
 
+def tested_geoms(scene) -> tuple[int, int]:
+    """(boxes, capsules) one ray is tested against after culling (sim.rays' module doc):
+    its origin cell's list, or every geom in a scene small enough to cast in one pass. A
+    floor: rays that see far also sweep wide lists."""
+    n_box, n_cap = scene.box_pos.shape[-2], scene.cap_pos.shape[-2]
+    return min(n_box, scene.cell_boxes.shape[-1]), min(n_cap, scene.cell_caps.shape[-1])
+
+
 def lidar_ops_per_step(n_box: int, n_cap: int) -> float:
     """Ray-test ops per physics step of one lidar drone: a 360-beam scan every 10 steps."""
     return 360 * ray_ops(n_box, n_cap) / 10
