@@ -7,6 +7,7 @@ so that the estimators need nothing beyond JAX.
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 
 import jax
@@ -33,11 +34,11 @@ def register(cls):
 
 
 def check_positive(owner: str, **values) -> None:
-    """Raise ValueError for a plain Python number that is not > 0.
+    """Raise ValueError for a plain Python number that is not finite and > 0.
 
     Arrays and tracers pass through unchecked: under `jit`/`vmap` the values are not known,
     and the estimators make their divisors safe anyway.
     """
     for name, value in values.items():
-        if isinstance(value, numbers.Real) and not value > 0:
-            raise ValueError(f"{owner}.{name} must be > 0, got {value!r}")
+        if isinstance(value, numbers.Real) and not (value > 0 and math.isfinite(value)):
+            raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")

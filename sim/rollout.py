@@ -28,20 +28,32 @@ from mujoco import mjx
 import jaxheading as jh
 from jaxheading import methods
 from jaxheading import rate as _rate
-from jaxheading.pytree import pytree_dataclass, static_field
-from jaxheading.runtime.schema import PAPER, RUN_LIMITS
+from jaxheading.pytree import check_positive, pytree_dataclass, static_field
+from jaxheading.runtime.schema import FIELD_LAW, FIELD_LAWS, PAPER, RUN_LIMITS
 from jaxheading.sim import world as _world
 from jaxheading.sim.bank import Tunnel, tunnel_of, with_sensors
 from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan_scene
 from jaxheading.sim.metrics import locate
+from jaxheading.sim.rays import EXACT
 from jaxheading.sim.tunnel import MAV_RADIUS
 
 __all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
            "init_state", "advance", "finish", "timing", "tunnel_duration", "FINISH_MARGIN",
-           "camera_params", "broadcast_params"]
+           "camera_params", "broadcast_params", "FIELD_LAWS", "field_gain_of"]
 
 FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
+
+# The lateral laws of `FlightConfig.avoid_walls` (schema.FIELD_LAWS), from the 2D lidar's
+# side beams:
+#   inverse_square  the paper's potential field [28]: field_gain m/s per 1/m^2 of the mean
+#                   -sin(angle) / r^2; for an offset d in a tunnel of width w it pushes about
+#                   32 d / w^3, 8x weaker at 6 m than at 3 m
+#   balance         centring_gain (1/s) times half the difference of the nearest left and
+#                   right returns, which is the offset itself in a straight tunnel, at any width
+SIDE_BEAMS_FROM = math.radians(30)  # side beams are 30-150 deg off the nose: nearer the axis
+#                                     they see the far tunnel, which says nothing of the offset
+FIELD_MAX_SPEED = 0.3  # m/s sideways at most, 60% of the paper's vd,x: the heading loop leads
 
 
 def tunnel_duration(world, vx: float = PAPER.vx) -> float:
@@ -67,10 +79,13 @@ class FlightConfig:
     max_yaw: float = 0.3  # rad, initial yaw error drawn in +-max_yaw
     yaw_sign: float = 1.0  # -1 flips the estimator's sign (the convention test)
     avoid_walls: bool = static_field(False)  # potential-field lateral push from the lidar
-    # m/s per (1/m^2) of the potential field; 4 is the knee on the mixed family's train
-    # tunnels (1, 2, 4, 8: lateral RMS 0.118, 0.093, 0.076, 0.074 m with method b, and 8
-    # starts to chatter in the 2 m tunnels): BENCHMARKS.md, "The potential field"
-    field_gain: float = 4.0
+    # The law and its gain were chosen on the mixed family's train tunnels with method b
+    # (BENCHMARKS.md, "The potential field"): inverse_square at 1, 2, 4, 8 m/s per 1/m^2
+    # gave lateral RMS 0.118, 0.093, 0.076, 0.074 m (8 chatters in the 2 m tunnels), balance
+    # at 1, 2, 4 1/s gave 0.078, 0.071, 0.075 m (worst tunnel 0.112, 0.090, 0.092 m)
+    field_law: str = static_field(FIELD_LAW)  # a key of FIELD_LAWS
+    field_gain: float = 4.0  # m/s per 1/m^2 of the inverse_square law
+    centring_gain: float = 2.0  # 1/s of the balance law
     lidar: LidarSensor = LidarSensor()
     controller: ControllerParams = ControllerParams()
     camera: object = None  # sim.camera.CameraParams for camera methods (None -> default)
@@ -81,6 +96,11 @@ class FlightConfig:
         if spec.weights and self.cnn is None:
             raise ValueError("the cnn method needs a trained network: FlightConfig(cnn=model), "
                              "or --weights/--bundle on the command line")
+        if self.field_law not in FIELD_LAWS:
+            raise ValueError(f"field_law must be one of {', '.join(FIELD_LAWS)}, "
+                             f"got {self.field_law!r}")
+        check_positive("FlightConfig", field_gain=self.field_gain,
+                       centring_gain=self.centring_gain)  # a negative gain pulls to the wall
         limit = RUN_LIMITS["duration"]
         if not (isinstance(self.duration, (int, float)) and 0 < self.duration <= limit):
             raise ValueError(f"duration must be in (0, {limit:g}] s, got {self.duration!r}")
@@ -185,17 +205,29 @@ def _soft_cnn_rate(camera, params, model, linear):
     from jaxheading.cnn import preprocess_grey
 
     encoded = jnp.power(jnp.clip(linear, 1e-8, 1.0), 1.0 / camera.gamma)
-    grey = 255.0 * encoded @ jnp.array([0.299, 0.587, 0.114], jnp.float32)
+    grey = 255.0 * jnp.matmul(encoded, jnp.array([0.299, 0.587, 0.114], jnp.float32),
+                             precision=EXACT)
     sx = model(preprocess_grey(grey, model.arch.size)[None])[0]
     return _rate.centroid_to_yaw_rate(sx, 1.0, params.beta, params.max_yaw_rate)
 
 
+def field_gain_of(config: FlightConfig) -> float:
+    """The gain of the config's field law, in that law's unit."""
+    return getattr(config, FIELD_LAWS[config.field_law])
+
+
 def _potential_field(config, ranges, angles):
-    """Lateral velocity away from close side returns (paper section 4's potential field)."""
-    r = jnp.where(ranges > 0, ranges, config.lidar.range_max)
-    side = jnp.abs(jnp.sin(angles)) > math.sin(math.pi / 6)  # beams 30-150 deg off the nose
-    push = jnp.where(side, -jnp.sin(angles) / (r * r), 0.0).sum() / side.sum()
-    return jnp.clip(config.field_gain * push, -0.3, 0.3)
+    """Lateral velocity (+y, left) away from the nearer wall, by `config.field_law`."""
+    r = jnp.where(ranges > 0, ranges, config.lidar.range_max)  # a miss: nothing near
+    sin = jnp.sin(angles)
+    side = jnp.abs(sin) > math.sin(SIDE_BEAMS_FROM)
+    if config.field_law == "balance":
+        left = jnp.where(side & (sin > 0), r, jnp.inf).min()
+        right = jnp.where(side & (sin < 0), r, jnp.inf).min()
+        push = config.centring_gain * 0.5 * (left - right)
+    else:
+        push = config.field_gain * jnp.where(side, -sin / (r * r), 0.0).sum() / side.sum()
+    return jnp.clip(push, -FIELD_MAX_SPEED, FIELD_MAX_SPEED)
 
 
 @pytree_dataclass

@@ -81,17 +81,25 @@ def _add_field_flags(parser) -> None:
                         help="add the paper's potential-field lateral avoidance from the 2D "
                              "lidar (section 4's navigation stack): the camera steers the "
                              "heading, the field keeps the MAV off the walls")
+    parser.add_argument("--field-law", choices=list(schema.FIELD_LAWS), dest="field_law",
+                        help="inverse_square: the paper's field, 1/r^2 from the side beams; "
+                             "balance: proportional to half the difference of the nearest "
+                             "left and right returns, the same push at any tunnel width "
+                             f"(default: {schema.FIELD_LAW}; needs --avoid-walls)")
     parser.add_argument("--field-gain", type=positive, dest="field_gain",
-                        help="m/s per 1/m^2 of the potential field (default: FlightConfig's; "
-                             "needs --avoid-walls)")
+                        help="the law's gain: m/s per 1/m^2 (inverse_square) or 1/s (balance) "
+                             "(default: FlightConfig's; needs --avoid-walls)")
 
 
 def _field(args) -> dict:
     """FlightConfig keywords of the field flags."""
-    if args.field_gain is not None and not args.avoid_walls:
-        raise CliError("--field-gain", "needs --avoid-walls")
-    gain = {} if args.field_gain is None else {"field_gain": args.field_gain}
-    return {"avoid_walls": args.avoid_walls, **gain}
+    for flag, value in (("--field-law", args.field_law), ("--field-gain", args.field_gain)):
+        if value is not None and not args.avoid_walls:
+            raise CliError(flag, "needs --avoid-walls")
+    law = {} if args.field_law is None else {"field_law": args.field_law}
+    named = args.field_law or schema.FIELD_LAW
+    gain = {} if args.field_gain is None else {schema.FIELD_LAWS[named]: args.field_gain}
+    return {"avoid_walls": args.avoid_walls, **law, **gain}
 
 
 def cmd_fly(args) -> int:
@@ -174,7 +182,7 @@ def cmd_evaluate(args) -> int:
     from jaxheading.params import default_params
     from jaxheading.sim import families
     from jaxheading.sim.bank import make_bank, single_bank
-    from jaxheading.sim.rollout import FlightConfig
+    from jaxheading.sim.rollout import FlightConfig, field_gain_of
     from jaxheading.sim.tunnel import parse_tunnel
     from jaxheading.train import report
     from jaxheading.train.evaluation import (
@@ -207,13 +215,15 @@ def cmd_evaluate(args) -> int:
             paper = paper.replace(size=params.size)
         named["paper"] = evaluate_bank(runner, paper, bank, args.episodes, seed)
     named["bundle"] = evaluate_bank(runner, params, bank, args.episodes, seed)
+    field = (f", {config.field_law} field gain {field_gain_of(config):g}"
+             if config.avoid_walls else "")
     where = (f"{args.split} tunnels of {tunnels} ({bank.size} tunnels, {args.episodes} "
-             f"episodes, seed {seed}"
-             f"{f', potential field gain {config.field_gain:g}' if config.avoid_walls else ''})")
+             f"episodes, seed {seed}{field})")
     record = {"bundle": str(args.bundle), "method": bundle.method, "tunnels": tunnels,
               "split": args.split, "seed": seed, "episodes": args.episodes,
               "avoid_walls": config.avoid_walls,
-              "field_gain": config.field_gain if config.avoid_walls else None,
+              "field_law": config.field_law if config.avoid_walls else None,
+              "field_gain": field_gain_of(config) if config.avoid_walls else None,
               **{k: {"overall": v.overall, "bins": v.bins, "worst": v.worst()}
                  for k, v in named.items()}}
     if args.json:

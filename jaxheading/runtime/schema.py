@@ -21,9 +21,10 @@ import math
 import numbers
 from collections.abc import Callable
 
-__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "CNN_PRECISIONS", "LIMITS",
-           "RUN_LIMITS", "Search", "Setting", "Method", "METHODS", "SettingError", "cnn_parameters",
-           "method", "method_names", "camera_methods"]
+__all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "CNN_PRECISIONS",
+           "FIELD_LAWS", "FIELD_LAW", "LIMITS", "RUN_LIMITS", "Search", "Setting", "Method",
+           "METHODS", "SettingError", "cnn_parameters", "method", "method_names",
+           "camera_methods"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +169,12 @@ LIMITS = {
     "kernel": 15,  # conv kernel side, px
     "cnn_params": 2**26,  # 67M weights = 256 MiB of float32; the default net has 7.4M
 }
+
+# The lateral laws of a flight's --avoid-walls, each with the FlightConfig field of its gain
+# (sim.rollout: what each law computes), and the default, chosen on train tunnels
+# (BENCHMARKS.md, "The potential field").
+FIELD_LAWS = {"inverse_square": "field_gain", "balance": "centring_gain"}
+FIELD_LAW = "balance"
 
 # Limits of a run, shared by the sim, the tuners and the command line (README, "Failure
 # behaviour"); a batch under them can still be refused by the memory check.

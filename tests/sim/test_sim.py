@@ -357,15 +357,60 @@ def test_camera_estimators_follow_a_bend(mjolkudd, s, side):
         assert np.sign(float(estimate.yaw_rate)) == -side  # REP-103: right bend, right turn
 
 
-def test_potential_field_pushes_away_from_the_near_wall():
+@pytest.mark.parametrize("law", ["balance", "inverse_square"])
+def test_potential_field_pushes_away_from_the_near_wall(law):
     from jaxheading.sim.rollout import _potential_field
 
-    config = FlightConfig(avoid_walls=True)
+    config = FlightConfig(avoid_walls=True, field_law=law)
     angles = beam_angles(360)
     ranges = jnp.where(jnp.sin(angles) > 0, 0.6, 2.5)  # left wall 0.6 m, right 2.5 m
     assert float(_potential_field(config, ranges, angles)) < 0  # push right (-y)
     assert float(_potential_field(config, ranges[::-1], angles)) > 0
     assert float(_potential_field(config, jnp.full(360, 1.5), angles)) == pytest.approx(0, abs=1e-6)
+
+
+def _straight_walls(width, offset, angles):
+    """Exact ranges from (0, offset) to the walls y = +-width / 2, in float64 NumPy."""
+    a = np.asarray(angles, np.float64)
+    wall = np.where(np.sin(a) > 0, width / 2 - offset, width / 2 + offset)
+    with np.errstate(divide="ignore"):
+        r = wall / np.abs(np.sin(a))
+    return jnp.asarray(np.where(np.abs(np.sin(a)) > 1e-9, np.minimum(r, 12.0), 12.0),
+                       jnp.float32)
+
+
+@pytest.mark.parametrize("width", [2.0, 3.0, 6.0])
+def test_balance_law_pushes_the_offset_back_at_any_width(width):
+    """Between straight walls the balance law's push is -centring_gain * offset whatever
+    the width, while the paper's 1/r^2 field weakens as about 1 / width^3."""
+    from jaxheading.sim.rollout import _potential_field
+
+    angles = beam_angles(360)
+    balance = FlightConfig(avoid_walls=True, field_law="balance", centring_gain=1.5)
+    square = FlightConfig(avoid_walls=True, field_law="inverse_square")
+    for offset in (0.1, -0.15):  # +y: left of the centreline
+        ranges = _straight_walls(width, offset, angles)
+        assert float(_potential_field(balance, ranges, angles)) == pytest.approx(
+            -1.5 * offset, abs=1e-5)
+    pushes = [float(_potential_field(square, _straight_walls(w, 0.1, angles), angles))
+              for w in (3.0, 6.0)]
+    assert 5.0 < pushes[0] / pushes[1] < 10.0  # 8 for a pure 1 / w^3
+
+
+def test_field_laws_clip_and_refuse_unknown_names():
+    from jaxheading.sim.rollout import FIELD_MAX_SPEED, _potential_field
+
+    angles = beam_angles(360)
+    ranges = _straight_walls(10.0, 4.0, angles)  # 1 m from the left wall, 9 m from the right
+    for law in ("balance", "inverse_square"):
+        config = FlightConfig(avoid_walls=True, field_law=law, centring_gain=5.0,
+                              field_gain=100.0)
+        assert float(_potential_field(config, ranges, angles)) == pytest.approx(-FIELD_MAX_SPEED)
+    with pytest.raises(ValueError, match="field_law must be one of inverse_square, balance"):
+        FlightConfig(field_law="magnetic")
+    for bad in (-1.0, 0.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="centring_gain must be a finite number > 0"):
+            FlightConfig(centring_gain=bad)
 
 
 @pytest.mark.parametrize("offset, yaw", [(0.0, 0.0), (0.5, 0.0), (-0.4, 0.2), (0.3, -1.7)])

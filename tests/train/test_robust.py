@@ -207,3 +207,11 @@ def test_evaluate_flies_the_potential_field_when_asked(tmp_path, capsys):
                      "--json"]) == 0
     record = json.loads(capsys.readouterr().out)
     assert record["avoid_walls"] is True and record["field_gain"] == 2.0
+    assert record["field_law"] == "balance"  # the default law takes --field-gain
+    assert cli.main(["evaluate", str(bundle), "--tunnels", "straight", "--episodes", "2",
+                     "--duration", "1", "--no-paper", "--avoid-walls", "--field-law",
+                     "inverse_square", "--field-gain", "0.7", "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["field_law"] == "inverse_square" and record["field_gain"] == 0.7
+    assert cli.main(["evaluate", str(bundle), "--field-law", "balance"]) == 2
+    assert "--field-law: needs --avoid-walls" in capsys.readouterr().err
