@@ -40,7 +40,7 @@ from jaxheading.sim.tunnel import MAV_RADIUS
 
 __all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
            "init_state", "advance", "finish", "timing", "tunnel_duration", "FINISH_MARGIN",
-           "camera_params", "broadcast_params", "FIELD_LAWS", "field_gain_of"]
+           "camera_params", "broadcast_params", "field_gain_of"]
 
 FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
 

@@ -78,9 +78,9 @@ def _flight_setup(args):
 def _add_field_flags(parser) -> None:
     """--avoid-walls and --field-gain (fly and evaluate)."""
     parser.add_argument("--avoid-walls", action="store_true", dest="avoid_walls",
-                        help="add the paper's potential-field lateral avoidance from the 2D "
-                             "lidar (section 4's navigation stack): the camera steers the "
-                             "heading, the field keeps the MAV off the walls")
+                        help="add a sideways push from the 2D lidar, away from the nearer "
+                             "wall (the paper's section 4 navigation stack): the estimator "
+                             "steers the heading, the push keeps the MAV off the walls")
     parser.add_argument("--field-law", choices=list(schema.FIELD_LAWS), dest="field_law",
                         help="inverse_square: the paper's field, 1/r^2 from the side beams; "
                              "balance: proportional to half the difference of the nearest "
