@@ -1,7 +1,8 @@
 """Ray casters on one device, same run: every geom (the brute-force baseline) against the
 culled cells of `sim.rays.cast_scene`, in a 30 m and a 600 m tunnel; optionally `mjx.ray`.
+Each with the box test in XLA and, where asked, in the Pallas kernel (`sim.ray_kernel`).
 
-    python -m benchmarks.raycast [--smoke] [--lengths 30,600] [--mjx]
+    python -m benchmarks.raycast [--smoke] [--lengths 30,600] [--kernels xla,pallas] [--mjx]
 
 The tunnel is mjolkudd's cross-section continued to each length. The same rays (a lidar
 scan: 360 beams; a camera frame) from B random poses, cast every way; median of repeats
@@ -28,17 +29,17 @@ import numpy as np
 from benchmarks._timing import machine, progress, time_calls
 
 
-def cast_every_geom(scene, origin, dirs):
+def cast_every_geom(scene, origin, dirs, kernel="xla"):
     """The caster before culling: each ray against every box and capsule of the scene."""
     from jaxheading.sim.rays import _listed_hits
 
     boxes = jnp.arange(scene.box_pos.shape[0], dtype=jnp.int32)
     caps = jnp.arange(scene.cap_pos.shape[0], dtype=jnp.int32)
-    t, _ = _listed_hits(scene, boxes, caps, origin, dirs)
+    t, _ = _listed_hits(scene, boxes, caps, origin, dirs, kernel)
     return t
 
 
-def _casters(world, scene, body_dirs, with_mjx: bool) -> dict:
+def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
     """name -> function of a pose (qpos) that casts `body_dirs` from its camera."""
     from jaxheading.sim.lidar import sensor_pose
     from jaxheading.sim.rays import cast_scene
@@ -49,8 +50,11 @@ def _casters(world, scene, body_dirs, with_mjx: bool) -> dict:
         origin, rot = sensor_pose(q, CAMERA_OFFSET)
         return origin, body_dirs @ rot.T
 
-    fns = {"every geom": lambda q: cast_every_geom(scene, *rays(q)),
-           "culled": lambda q: cast_scene(scene, *rays(q))[0]}
+    fns = {}
+    for k in kernels:
+        tag = "" if k == "xla" else f" ({k})"
+        fns["every geom" + tag] = lambda q, k=k: cast_every_geom(scene, *rays(q), kernel=k)
+        fns["culled" + tag] = lambda q, k=k: cast_scene(scene, *rays(q), kernel=k)[0]
     if with_mjx:
         full = mjx.put_model(world.model)
         d = mjx.make_data(full)
@@ -65,6 +69,93 @@ def _casters(world, scene, body_dirs, with_mjx: bool) -> dict:
     return fns
 
 
+BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
+    "xla": None,
+    "pallas (32 rays / 1 warp)": {},
+    "pallas, no sphere skip": {"skip": False},
+    "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
+    "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
+    "box parameters alone": "prep",
+}
+
+
+def box_test_rows(scene, boxes, body_dirs, qpos, min_time):
+    """The rays x boxes test alone (no capsules, no culling) for each variant: the listed
+    boxes `boxes` (L,) against `body_dirs` from the camera at each pose of `qpos`."""
+    from jaxheading.sim import ray_kernel
+    from jaxheading.sim.lidar import sensor_pose
+    from jaxheading.sim.rays import EXACT, _box_hits, _nearest
+    from jaxheading.sim.world import CAMERA_OFFSET
+
+    box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
+           scene.live[boxes])
+    origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
+    dirs = jnp.einsum("nj,bij->bni", body_dirs, rot)
+
+    def variant(kw):
+        if kw is None:
+            return lambda o, v: _nearest(_box_hits(*box, o, v))[0]
+        if kw == "prep":
+            return lambda o, v: ray_kernel._box_params(*box, o, EXACT)
+        return lambda o, v: ray_kernel.cast_boxes(*box, o, v, EXACT, **kw)[0]
+
+    out, base = {}, None
+    for name, kw in BOX_TEST_VARIANTS.items():
+        f = jax.jit(jax.vmap(variant(kw)))
+        call = lambda f=f: jax.block_until_ready(f(origin, dirs))
+        call()
+        t = time_calls(call, min_time=min_time, min_reps=3)["median_s"]
+        res = np.asarray(f(origin, dirs))
+        if kw is None:
+            base = res
+        # a hit one side misses counts as inf
+        diff = (float(np.where(np.isfinite(base) == np.isfinite(res), np.abs(
+            np.where(np.isfinite(base), base - res, 0)), np.inf).max())
+            if kw != "prep" else float("nan"))
+        out[name] = (t, diff)
+        progress(f"box test {name}: {t * 1e6:.0f} us, max diff {diff:.1e} m")
+    return out
+
+
+def loop_rows(batches: dict, duration: float, min_time: float, kernels) -> list[dict]:
+    """Closed loops on mjolkudd (`sim.rollout.fly`), once per box-test kernel, same keys:
+    drone-steps/s and how far the flights differ (progress, m). The kernel is switched by
+    `ray_kernel.RAY_KERNEL`, which `sim.rays` reads when a flight is traced."""
+    from benchmarks.sim import make_keys
+    from jaxheading.params import default_params
+    from jaxheading.sim import ray_kernel
+    from jaxheading.sim.camera import CameraParams
+    from jaxheading.sim.rollout import FlightConfig, fly
+    from jaxheading.sim.tunnel import PRESETS
+    from jaxheading.sim.world import make_world
+
+    world = make_world(PRESETS["mjolkudd"])
+    rows = []
+    for method, batch in batches.items():
+        camera = {} if method == "lidar" else {"camera": CameraParams(width=160, height=120)}
+        config = FlightConfig(method=method, duration=duration, **camera)
+        keys = make_keys(0, batch)
+        steps = int(round(duration / 0.01))
+        progress_by = {}
+        for kernel in kernels:
+            ray_kernel.RAY_KERNEL = kernel
+            f = jax.jit(lambda k, c=config, m=method: fly(world, c, default_params(m), k)[0])
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(f(keys))
+            compile_s = time.perf_counter() - t0
+            t = time_calls(lambda f=f, k=keys: jax.block_until_ready(f(k)), min_time=min_time,
+                           min_reps=3)["median_s"]
+            progress_by[kernel] = np.asarray(out.progress)
+            diff = float(np.abs(progress_by[kernel] - progress_by[kernels[0]]).max())
+            rows.append({"loop": method, "batch": batch, "kernel": kernel,
+                         "drone_steps_per_s": batch * steps / t, "seconds": t,
+                         "compile_s": compile_s, "max_progress_diff_m": diff,
+                         "mean_progress_m": float(progress_by[kernel].mean())})
+            progress(json.dumps(rows[-1]))
+    ray_kernel.RAY_KERNEL = "auto"
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--smoke", action="store_true")
@@ -74,6 +165,14 @@ def main(argv=None):
     parser.add_argument("--camera", default="160x120", help="frame size WxH")
     parser.add_argument("--mjx", action="store_true",
                         help="also vmap(mjx.ray) (its compile grows with the batch)")
+    parser.add_argument("--kernels", default="xla",
+                        help="box-test kernels to time, of xla,pallas (the baseline is xla)")
+    parser.add_argument("--box-test", action="store_true",
+                        help="time the rays x boxes test alone, XLA against the kernel's "
+                             "variants (GPU only)")
+    parser.add_argument("--loops", default="",
+                        help="closed loops to time per kernel instead, e.g. "
+                             "lidar=65536,contour=1024 (2 s episodes on mjolkudd)")
     parser.add_argument("--min-time", type=float, default=1.0, help="s of repeats per case")
     args = parser.parse_args(argv)
     from jaxheading.sim.camera import CameraParams, pixel_rays
@@ -92,15 +191,47 @@ def main(argv=None):
     cases = [("lidar 360 beams", lidar, 8 if args.smoke else args.lidar_batch),
              (f"camera {small.width}x{small.height}", camera,
               2 if args.smoke else args.camera_batch)]
+    cases = [c for c in cases if c[2] > 0]  # a batch of 0 skips the case
+    if args.loops:
+        batches = {k: int(v) for k, v in (x.split("=") for x in args.loops.split(","))}
+        kernels = args.kernels.split(",")
+        print("| loop | batch | kernel | drone-steps/s | vs first | compile s "
+              "| max progress diff m |\n|---|---:|---|---:|---:|---:|---:|")
+        rows = loop_rows(batches, 0.2 if args.smoke else 2.0, args.min_time, kernels)
+        for r in rows:
+            first = next(b for b in rows if b["loop"] == r["loop"])
+            print(f"| {r['loop']} | {r['batch']} | {r['kernel']} | "
+                  f"{r['drone_steps_per_s']:,.0f} | "
+                  f"{r['drone_steps_per_s'] / first['drone_steps_per_s']:.2f} | "
+                  f"{r['compile_s']:.0f} | {r['max_progress_diff_m']:.1e} |")
+        return
     rows = []
+    if args.box_test:
+        print("| tunnel m | rays | boxes | variant | us per call | Grays/s | G box tests/s "
+              "| vs xla | max diff m |\n|---:|---|---:|---|---:|---:|---:|---:|---:|")
     for length in (float(x) for x in args.lengths.split(",")):
         world = make_world(dataclasses.replace(PRESETS["mjolkudd"], length=length))
         scene = scene_of(world)
         size = scene_size(world)
+        if args.box_test:
+            for name, body_dirs, batch in cases:
+                qpos = jax.vmap(lambda k, w=world: random_pose(w, k))(
+                    jax.random.split(jax.random.key(0), batch))
+                # the home list of the middle cell (every box in a short tunnel)
+                boxes = (jnp.arange(size[0]) if size[0] <= size[3] else
+                         scene.cell_boxes[size[2] // 2])
+                n_rays, n_box = batch * body_dirs.shape[0], boxes.shape[0]
+                res = box_test_rows(scene, boxes, body_dirs, qpos, args.min_time)
+                for variant, (t, diff) in res.items():
+                    print(f"| {length:g} | {name} x {batch} | {n_box} | {variant} | "
+                          f"{t * 1e6:.0f} | {n_rays / t / 1e9:.2f} | "
+                          f"{n_rays * n_box / t / 1e9:.0f} | {res['xla'][0] / t:.2f} | "
+                          f"{diff:.1e} |")
+            continue
         for name, body_dirs, batch in cases:
             qpos = jax.vmap(lambda k, w=world: random_pose(w, k))(
                 jax.random.split(jax.random.key(0), batch))
-            fns = _casters(world, scene, body_dirs, args.mjx)
+            fns = _casters(world, scene, body_dirs, args.mjx, args.kernels.split(","))
             out = {}
             for label, fn in fns.items():
                 f = jax.jit(jax.vmap(fn))
@@ -111,7 +242,7 @@ def main(argv=None):
                          f"{time.perf_counter() - t0:.1f} s")
                 t = time_calls(call, min_time=args.min_time, min_reps=3)["median_s"]
                 out[label] = (t, np.asarray(f(qpos)))
-            base = out["every geom"][1]
+            base = next(iter(out.values()))[1]  # the first caster is the baseline
             n_rays = batch * body_dirs.shape[0]
             for label, (t, dist) in out.items():
                 both = np.isfinite(base) & np.isfinite(dist)
@@ -127,12 +258,12 @@ def main(argv=None):
     print(f"- date {env['date_utc']}; {env['cpu_model'] or env['processor']}, "
           f"{env['cpu_count']} cores; jax {jax.__version__} on {jax.devices()[0].device_kind}")
     print("\n| tunnel m | case | batch | caster | boxes tested per ray | Mrays/s "
-          "| vs every geom | max diff m | same hit/miss |")
+          "| vs first | max diff m | same hit/miss |")
     print("|---:|---|---:|---|---:|---:|---:|---:|---:|")
     for r in rows:
         base = next(b for b in rows if b["length_m"] == r["length_m"]
-                    and b["case"] == r["case"] and b["caster"] == "every geom")
-        tested = r["listed"] if r["caster"] == "culled" else r["boxes"]
+                    and b["case"] == r["case"])
+        tested = r["listed"] if r["caster"].startswith("culled") else r["boxes"]
         print(f"| {r['length_m']:g} | {r['case']} | {r['batch']} | {r['caster']} | {tested} | "
               f"{r['rays_per_s'] / 1e6:.1f} | {r['rays_per_s'] / base['rays_per_s']:.2f} | "
               f"{r['max_abs_diff_m']:.1e} | {r['hit_agreement']:.4f} |")

@@ -35,8 +35,11 @@ is exact from any origin (a far one just sweeps more); tests compare with MuJoCo
 
 The hit tests are elementwise (rays x listed geoms) expressions followed by a min: slab
 tests for boxes, quadratics for capsules, each direction's local components written as
-three multiply-adds so XLA fuses the whole test into the reduction. Coplanar overlapping
-boxes at segment seams may report either box; the distance is the same.
+three multiply-adds so XLA fuses the whole test into the reduction. On a GPU the box test
+of a shared list runs as one Pallas kernel instead (`sim.ray_kernel`: each ray in a
+register walking the list, blocks skipping boxes by their bounding spheres), the same
+arithmetic at 1.3-1.8x the speed. Coplanar overlapping boxes at segment seams may report
+either box; the distance is the same.
 
 `trace_scene` casts on stop-gradient rays and gives the range its gradient by the
 implicit-function theorem on the hit surface's tangent plane: D = n . (p - o) / (n . v)
@@ -56,6 +59,7 @@ import numpy as np
 from jax import lax
 
 from jaxheading.pytree import pytree_dataclass
+from jaxheading.sim import ray_kernel
 from jaxheading.sim.tunnel import WALL_GROUP
 
 __all__ = ["Scene", "scene_of", "stack_scenes", "scene_size", "cast_scene", "trace_scene",
@@ -318,14 +322,18 @@ def _nearest(t):
     return jnp.min(t, -1), jnp.min(key, -1) & low
 
 
-def _listed_hits(s: Scene, boxes, caps, origin, dirs):
+def _listed_hits(s: Scene, boxes, caps, origin, dirs, kernel=None):
     """(distance, scene column) of the first hit among listed geoms: index arrays (L,)
-    shared by all rays, or (N, L) per ray."""
+    shared by all rays, or (N, L) per ray. Shared box lists go through the Pallas kernel
+    where `ray_kernel.use_kernel(kernel)` says so."""
     n_box = s.box_pos.shape[0]
     pick = (lambda a, i: a[i])
-    t = _box_hits(pick(s.box_pos, boxes), pick(s.box_rot, boxes), pick(s.box_half, boxes),
-                  pick(s.live, boxes), origin, dirs)
-    best, c = _nearest(t)
+    box = (pick(s.box_pos, boxes), pick(s.box_rot, boxes), pick(s.box_half, boxes),
+           pick(s.live, boxes))
+    if boxes.ndim == 1 and ray_kernel.use_kernel(kernel):
+        best, c = ray_kernel.cast_boxes(*box, origin, dirs, EXACT)
+    else:
+        best, c = _nearest(_box_hits(*box, origin, dirs))
     col = boxes[c] if boxes.ndim == 1 else jnp.take_along_axis(boxes, c[:, None], 1)[:, 0]
     if caps.shape[-1]:
         t = _capsule_hits(pick(s.cap_pos, caps), pick(s.cap_rot, caps), pick(s.cap_size, caps),
@@ -359,16 +367,17 @@ def _exit_distance(s: Scene, origin, dirs):
     return jnp.where(along > 0, jnp.maximum(t, 0.0), jnp.inf)
 
 
-def cast_scene(s: Scene, origin, directions, max_distance=float("inf")):
+def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=None):
     """Distances (N,) (m, inf: no hit) and scene columns (N,) (-1: no hit) of unit rays
     `directions` (N, 3) from `origin` (3,), culled by cells (module doc). Hits beyond
-    `max_distance` (m, may be traced) are reported as none. Unbatched; vmap over scenes
-    and origins."""
+    `max_distance` (m, may be traced) are reported as none. `kernel` (static): the box
+    test's implementation, one of `ray_kernel.KERNELS` (None: `ray_kernel.RAY_KERNEL`).
+    Unbatched; vmap over scenes and origins."""
     n = directions.shape[0]
     if _small(s):  # one pass over every geom is as cheap as a list, and exact at any range
         every = lambda k: jnp.arange(k, dtype=jnp.int32)
         best, col = _listed_hits(s, every(s.box_pos.shape[0]), every(s.cap_pos.shape[0]),
-                                 origin, directions)
+                                 origin, directions, kernel)
         best = jnp.where(best <= max_distance, best, jnp.inf)
         return best, jnp.where(jnp.isinf(best), -1, col)
     n_cells = s.cell_centre.shape[0]
@@ -384,7 +393,8 @@ def cast_scene(s: Scene, origin, directions, max_distance=float("inf")):
         enter, leave = _ball_span(origin, dirs, centre, radius)
         return jnp.where(enter <= cleared, jnp.maximum(cleared, leave), cleared)
 
-    best, col = _listed_hits(s, s.cell_boxes[home], s.cell_caps[home], origin, directions)
+    best, col = _listed_hits(s, s.cell_boxes[home], s.cell_caps[home], origin, directions,
+                             kernel)
     cleared = grow(jnp.zeros(n), directions, s.cell_centre[home], near_ball)
     done = (best <= cleared) | (cleared >= stop)
 
@@ -394,7 +404,7 @@ def cast_scene(s: Scene, origin, directions, max_distance=float("inf")):
         take = lambda a: jnp.take(a, idx, axis=0, mode="clip")
         put = lambda a, v: a.at[idx].set(v, mode="drop")
         dirs = take(directions)
-        t, c = _listed_hits(s, boxes, caps, origin, dirs)
+        t, c = _listed_hits(s, boxes, caps, origin, dirs, kernel)
         old = take(best)
         t_best, grown = jnp.minimum(old, t), grow(take(cleared), dirs, centre, radius)
         finished = (t_best <= grown) | (grown >= take(stop))

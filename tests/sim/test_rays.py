@@ -86,6 +86,77 @@ def test_culled_casts_equal_mj_ray_far_and_near(world):
         assert np.sum(~hit) > 0  # and out of the open end
 
 
+def test_the_pallas_box_kernel_casts_equal_mj_ray(world):
+    """The GPU's box test (sim.ray_kernel, here in Pallas's interpreter) in the culled
+    cast, against MuJoCo's C mj_ray like the XLA path above."""
+    scene = rays.scene_of(world)
+    origins, dirs = _rays(world, np.random.default_rng(5), n_origins=3, per=96)
+    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v, kernel="pallas")))
+    got, col = cast(jnp.asarray(origins[::96], jnp.float32),
+                    jnp.asarray(dirs.reshape(-1, 96, 3), jnp.float32))
+    got, col = np.asarray(got).ravel(), np.asarray(col).ravel()
+    want, geom = _mj_ray(world, origins, dirs)
+    assert np.array_equal(np.isinf(got), np.isinf(want))
+    hit = np.isfinite(want)
+    np.testing.assert_allclose(got[hit], want[hit], atol=1e-4, rtol=1e-6)
+    assert np.mean(np.asarray(scene.geom)[col[hit]] == geom[hit]) > 0.97
+
+
+def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
+    """Rays at box corners (on the bounding spheres) from up to 500 m away, one box and a
+    block of rays at one of its corners per cast, so a wrongly skipped box is a lost hit:
+    the kernel gives the XLA slab test's distances, and exactly what it gives without the
+    skip (the property; the XLA test is the reference for the slab arithmetic). Spheres
+    1% too small fail it. (An H200 lost such hits 300 m away with the sphere test written
+    as r^2 - |c|^2 + (c.d)^2; the CPU does not reproduce that, so the GPU benchmark's
+    difference column is the check there: BENCHMARKS.md.)"""
+    import itertools
+
+    from jaxheading.sim import ray_kernel
+
+    world = make_world(LONG)
+    scene = rays.scene_of(world)
+    meta = world.meta
+    mid = int(np.argmin(np.abs(meta.s - meta.s[-1] / 2)))
+    ids = np.argsort(np.linalg.norm(np.asarray(scene.box_pos) - meta.centre[mid], axis=1))[:6]
+    pos, rot, half = (np.asarray(a, np.float64)[ids]
+                      for a in (scene.box_pos, scene.box_rot, scene.box_half))
+    signs = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
+    corners = pos[:, None] + np.einsum("kij,ksj->ksi", rot, signs * half[:, None])
+    one_box = lambda a: jnp.repeat(jnp.asarray(a, jnp.float32)[:, None], 8, 1).reshape(
+        -1, 1, *a.shape[1:])  # (boxes x corners, 1, ...)
+    box = (one_box(pos), one_box(rot), one_box(half), jnp.ones((len(ids) * 8, 1), bool))
+    rng = np.random.default_rng(6)
+    block = ray_kernel.BLOCK
+    for away in (5.0, 200.0, 500.0):
+        i = int(np.argmin(np.abs(meta.s - (meta.s[mid] + away))))
+        o = meta.centre[i] + [0.0, 0.0, 1.0]
+        v = corners.reshape(-1, 1, 3) + rng.normal(0, 2e-3, (len(ids) * 8, block, 3)) - o
+        v = jnp.asarray(v / np.linalg.norm(v, axis=-1, keepdims=True), jnp.float32)
+        o = jnp.broadcast_to(jnp.asarray(o, jnp.float32), (len(v), 3))
+        xla = jax.vmap(lambda p, r, h, lv, o, v: rays._box_hits(p, r, h, lv, o, v)[:, 0])
+        want = np.asarray(xla(*box, o, v))
+        kernel = jax.vmap(lambda p, r, h, lv, o, v, skip: ray_kernel.cast_boxes(
+            p, r, h, lv, o, v, rays.EXACT, skip=skip)[0], in_axes=(0,) * 6 + (None,))
+        got, plain = (np.asarray(kernel(*box, o, v, skip)) for skip in (True, False))
+        np.testing.assert_array_equal(got, plain)
+        hit = np.isfinite(want)
+        assert 0.2 < hit.mean() < 0.8  # grazing: about half the rays hit
+        # against XLA's slab test: the same arithmetic, compiled apart, so a ray exactly
+        # at an edge may round to hit in one and miss in the other (1 in 1536 seen)
+        assert np.mean(np.isinf(got) == ~hit) > 0.995
+        hit &= np.isfinite(got)
+        np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-5)
+
+
+def test_an_unknown_ray_kernel_is_refused():
+    from jaxheading.sim import ray_kernel
+
+    with pytest.raises(ValueError, match="ray kernel 'cuda'"):
+        ray_kernel.use_kernel("cuda")
+    assert not ray_kernel.use_kernel("xla") and ray_kernel.use_kernel("pallas")
+
+
 def test_max_distance_reports_farther_hits_as_none():
     world = make_world(LONG)
     scene = rays.scene_of(world)

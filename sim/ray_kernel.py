@@ -1,0 +1,140 @@
+"""The rays x boxes test as one GPU kernel (Pallas, Triton), for `sim.rays`.
+
+XLA runs the slab test of `rays._box_hits` as one fusion per (rays x boxes) block and a
+reduction, at a few percent of an H100's float32 rate (BENCHMARKS.md, "Ray casting"). A
+GPU ray caster keeps each ray in registers and walks the boxes: this kernel does that for
+a block of `BLOCK` rays of one cast, one box at a time, carrying (nearest distance, list
+position). Before the slab test it tests the box's bounding sphere (with a margin): when
+no ray of the block meets the sphere closer than its best hit so far, the block skips the
+box. Camera pixels and neighbouring lidar beams are coherent, so a block skips much of a
+list. (Sorting each cast's list nearest first, to end the walk early, cost more than it
+saved: BENCHMARKS.md.)
+
+The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
+distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
+interpreter on the CPU against the XLA path; on a GPU `sim.rays` uses it by default
+(`RAY_KERNEL`).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
+
+__all__ = ["RAY_KERNEL", "KERNELS", "use_kernel", "cast_boxes", "BLOCK"]
+
+KERNELS = ("auto", "xla", "pallas")
+# "auto": the kernel on a GPU, XLA elsewhere. The variable exists so a benchmark can run a
+# whole closed loop both ways in one process (before/after in the same run).
+RAY_KERNEL = os.environ.get("JAXHEADING_RAY_KERNEL", "auto")
+if RAY_KERNEL not in KERNELS:
+    raise ValueError(f"JAXHEADING_RAY_KERNEL={RAY_KERNEL!r}: expected one of {KERNELS}")
+# rays per program and its warps: of 32-256 rays and 1-8 warps, one warp of 32 was the
+# fastest on an H200 for lidar scans and camera frames (BENCHMARKS.md)
+BLOCK, WARPS = 32, 1
+# growth of a bounding sphere, relative and in m: far above the test's rounding (module doc)
+_SPHERE_SLACK = (1e-4, 1e-3)
+
+
+def use_kernel(kernel: str | None = None) -> bool:
+    """Static: whether a cast runs the Pallas kernel (`kernel` None: `RAY_KERNEL`)."""
+    kernel = RAY_KERNEL if kernel is None else kernel
+    if kernel not in KERNELS:
+        raise ValueError(f"ray kernel {kernel!r}: expected one of {KERNELS}")
+    return kernel == "pallas" or (kernel == "auto" and jax.default_backend() == "gpu")
+
+
+def _box_params(pos, rot, half, live, origin, precision):
+    """(20, L) float32 per box: local origin (3), world-from-local rotation row-major
+    (9), half sizes (3), live (1), centre from the origin (3), squared bounding-sphere
+    radius (negative for a dead box: never met)."""
+    rel = pos - origin
+    local_o = jnp.einsum("kji,kj->ki", rot, -rel, precision=precision)
+    radius = jnp.linalg.norm(half, axis=-1) * (1 + _SPHERE_SLACK[0]) + _SPHERE_SLACK[1]
+    r2 = jnp.where(live, radius * radius, -1.0)
+    return jnp.concatenate(
+        [local_o, rot.reshape(-1, 9), half, live[:, None].astype(jnp.float32), rel,
+         r2[:, None]], axis=-1).T
+
+
+def _safe(v):
+    return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
+
+
+def _kernel(dx_ref, dy_ref, dz_ref, p_ref, t_ref, c_ref, *, n_boxes, skip):
+    dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
+
+    def slab(i, best, col):
+        p = lambda r: p_ref[r, i]
+        near = far = None
+        for a in range(3):  # the slab test of rays._box_hits, axis by axis
+            d = dx * p(3 + a) + dy * p(6 + a) + dz * p(9 + a)
+            inv = 1.0 / _safe(d)
+            t1 = (-p(12 + a) - p(a)) * inv
+            t2 = (p(12 + a) - p(a)) * inv
+            lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+            near = lo if near is None else jnp.maximum(near, lo)
+            far = hi if far is None else jnp.minimum(far, hi)
+        t = jnp.where(near >= 0, near, far)
+        better = (far >= jnp.maximum(near, 0.0)) & (p(15) > 0) & (t < best)
+        return jnp.where(better, t, best), jnp.where(better, i, col)
+
+    def body(i, carry):
+        best, col = carry
+        if not skip:
+            return slab(i, best, col)
+        # the bounding sphere, from the closest approach (exact to ~|c| x 1e-7 m, where
+        # r^2 - |c|^2 + (c.d)^2 cancels ~|c|^2 x 1e-7 m^2 away: 0.01 m^2 at 300 m, and on a
+        # GPU skipped real hits): does any ray meet it, ahead, before its best hit so far?
+        cx, cy, cz = p_ref[16, i], p_ref[17, i], p_ref[18, i]
+        cd = dx * cx + dy * cy + dz * cz
+        mx, my, mz = cx - cd * dx, cy - cd * dy, cz - cd * dz
+        h2 = p_ref[19, i] - (mx * mx + my * my + mz * mz)
+        root = jnp.sqrt(jnp.maximum(h2, 0.0))
+        meets = (h2 >= 0) & (cd + root >= 0) & (cd - root < best)
+        any_meets = jnp.max(meets.astype(jnp.int32)) > 0  # Triton lowers no reduce_or
+        return lax.cond(any_meets, lambda: slab(i, best, col), lambda: (best, col))
+
+    init = (jnp.full(dx.shape, jnp.inf, jnp.float32), jnp.zeros(dx.shape, jnp.int32))
+    best, col = lax.fori_loop(0, n_boxes, body, init)
+    t_ref[...] = best
+    c_ref[...] = col
+
+
+@functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip"))
+def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True):
+    n, n_boxes = dirs.shape[0], params.shape[1]
+    padded = -(-n // block) * block
+    d = jnp.pad(dirs, ((0, padded - n), (0, 0)), constant_values=1.0)
+    ray = pl.BlockSpec((block,), lambda b: (b,))
+    whole = pl.BlockSpec(params.shape, lambda b: (0, 0))
+    t, c = pl.pallas_call(
+        functools.partial(_kernel, n_boxes=n_boxes, skip=skip),
+        grid=(padded // block,),
+        in_specs=[ray, ray, ray, whole],
+        out_specs=[ray, ray],
+        out_shape=[jax.ShapeDtypeStruct((padded,), jnp.float32),
+                   jax.ShapeDtypeStruct((padded,), jnp.int32)],
+        interpret=interpret,
+        compiler_params=pl_triton.CompilerParams(num_warps=warps),  # Triton, not Mosaic
+    )(d[:, 0], d[:, 1], d[:, 2], params)
+    return t[:n], c[:n]
+
+
+def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
+               block=BLOCK, warps=WARPS, skip=True):
+    """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
+    for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
+    all rays), walked in list order. `interpret` None: Pallas's interpreter unless on a
+    GPU. `block`, `warps` and `skip` (the sphere test) are there for `benchmarks.raycast`
+    to compare."""
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    params = _box_params(pos, rot, half, live, origin, precision)
+    return _run(params, dirs, interpret, block, warps, skip)
