@@ -13,7 +13,7 @@ saved: BENCHMARKS.md.)
 The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
 distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
 interpreter on the CPU against the XLA path; on a GPU `sim.rays` uses it by default
-(`RAY_KERNEL`).
+(`RAY_KERNEL`, `nearest_box`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
-__all__ = ["RAY_KERNEL", "KERNELS", "use_kernel", "cast_boxes", "BLOCK"]
+__all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS"]
 
 KERNELS = ("auto", "xla", "pallas")
 # "auto": the kernel on a GPU, XLA elsewhere. The variable exists so a benchmark can run a
@@ -42,12 +42,20 @@ BLOCK, WARPS = 32, 1
 _SPHERE_SLACK = (1e-4, 1e-3)
 
 
-def use_kernel(kernel: str | None = None) -> bool:
-    """Static: whether a cast runs the Pallas kernel (`kernel` None: `RAY_KERNEL`)."""
+def nearest_box(box, origin, dirs, precision, xla, kernel: str | None = None):
+    """(distance, list position) (N,) of the nearest listed box, by the kernel or by
+    `xla()` (the fused XLA test, same outputs): `kernel` "xla", "pallas" (compiled on a
+    GPU, interpreted elsewhere: for tests) or "auto" (the kernel on a GPU, `xla` elsewhere);
+    None: `RAY_KERNEL`. The choice is made per platform when the program is lowered, so a
+    computation placed on the host CPU of a GPU machine takes the XLA path."""
     kernel = RAY_KERNEL if kernel is None else kernel
     if kernel not in KERNELS:
         raise ValueError(f"ray kernel {kernel!r}: expected one of {KERNELS}")
-    return kernel == "pallas" or (kernel == "auto" and jax.default_backend() == "gpu")
+    if kernel == "xla":
+        return xla()
+    run = lambda interpret: lambda: cast_boxes(*box, origin, dirs, precision, interpret)
+    return lax.platform_dependent(cuda=run(False),
+                                  default=run(True) if kernel == "pallas" else xla)
 
 
 def _box_params(pos, rot, half, live, origin, precision):
@@ -131,9 +139,9 @@ def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
                block=BLOCK, warps=WARPS, skip=True):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
-    all rays), walked in list order. `interpret` None: Pallas's interpreter unless on a
-    GPU. `block`, `warps` and `skip` (the sphere test) are there for `benchmarks.raycast`
-    to compare."""
+    all rays), walked in list order. `interpret` None: Pallas's interpreter unless the
+    default backend is a GPU (`nearest_box` decides per platform instead). `block`,
+    `warps` and `skip` (the sphere test) are there for `benchmarks.raycast` to compare."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     params = _box_params(pos, rot, half, live, origin, precision)

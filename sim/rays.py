@@ -325,15 +325,14 @@ def _nearest(t):
 def _listed_hits(s: Scene, boxes, caps, origin, dirs, kernel=None):
     """(distance, scene column) of the first hit among listed geoms: index arrays (L,)
     shared by all rays, or (N, L) per ray. Shared box lists go through the Pallas kernel
-    where `ray_kernel.use_kernel(kernel)` says so."""
+    where `ray_kernel.nearest_box` says so (on a GPU, by default)."""
     n_box = s.box_pos.shape[0]
     pick = (lambda a, i: a[i])
     box = (pick(s.box_pos, boxes), pick(s.box_rot, boxes), pick(s.box_half, boxes),
            pick(s.live, boxes))
-    if boxes.ndim == 1 and ray_kernel.use_kernel(kernel):
-        best, c = ray_kernel.cast_boxes(*box, origin, dirs, EXACT)
-    else:
-        best, c = _nearest(_box_hits(*box, origin, dirs))
+    xla = lambda: _nearest(_box_hits(*box, origin, dirs))
+    best, c = (ray_kernel.nearest_box(box, origin, dirs, EXACT, xla, kernel)
+               if boxes.ndim == 1 else xla())
     col = boxes[c] if boxes.ndim == 1 else jnp.take_along_axis(boxes, c[:, None], 1)[:, 0]
     if caps.shape[-1]:
         t = _capsule_hits(pick(s.cap_pos, caps), pick(s.cap_rot, caps), pick(s.cap_size, caps),

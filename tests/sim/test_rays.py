@@ -149,12 +149,19 @@ def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
         np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-5)
 
 
-def test_an_unknown_ray_kernel_is_refused():
+def test_the_kernel_is_chosen_per_platform_when_lowered():
+    """'auto' lowers the Pallas kernel for CUDA and XLA's test for the CPU, in one trace:
+    a program placed on the host CPU of a GPU machine must not meet the GPU kernel."""
     from jaxheading.sim import ray_kernel
 
+    scene = rays.scene_of(make_world(LONG))
+    cast = jax.jit(lambda o, v: rays.cast_scene(scene, o, v, kernel="auto"))
+    args = (jnp.zeros(3), jnp.ones((64, 3)) / np.sqrt(3.0))
+    text = {p: cast.trace(*args).lower(lowering_platforms=(p,)).as_text()
+            for p in ("cuda", "cpu")}
+    assert "triton" in text["cuda"] and "triton" not in text["cpu"]
     with pytest.raises(ValueError, match="ray kernel 'cuda'"):
-        ray_kernel.use_kernel("cuda")
-    assert not ray_kernel.use_kernel("xla") and ray_kernel.use_kernel("pallas")
+        ray_kernel.nearest_box(None, None, None, None, None, kernel="cuda")
 
 
 def test_max_distance_reports_farther_hits_as_none():
