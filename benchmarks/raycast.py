@@ -3,11 +3,16 @@ culled cells of `sim.rays.cast_scene`, in a 30 m and a 600 m tunnel; optionally 
 Each with the box test in XLA and, where asked, in the Pallas kernel (`sim.ray_kernel`).
 
     python -m benchmarks.raycast [--smoke] [--lengths 30,600] [--kernels xla,pallas] [--mjx]
+    python -m benchmarks.raycast --box-test              # the box test alone, per variant
+    python -m benchmarks.raycast --loops lidar=65536,contour=1024 --kernels xla,pallas
 
 The tunnel is mjolkudd's cross-section continued to each length. The same rays (a lidar
 scan: 360 beams; a camera frame) from B random poses, cast every way; median of repeats
-after a warm-up. Distances are compared with the brute-force cast (ties at coplanar seams
-aside they agree to float32). Markdown on stdout, progress on stderr.
+after a warm-up. Distances are compared with the first caster (ties at coplanar seams
+aside they agree to float32). A batch of 0 skips a case. `--box-test` times the rays x
+boxes test alone (XLA against the kernel's block sizes and without its sphere skip);
+`--loops` flies closed loops once per kernel with the same keys. Markdown on stdout,
+progress on stderr.
 """
 
 from __future__ import annotations
@@ -257,6 +262,8 @@ def main(argv=None):
     env = machine()
     print(f"- date {env['date_utc']}; {env['cpu_model'] or env['processor']}, "
           f"{env['cpu_count']} cores; jax {jax.__version__} on {jax.devices()[0].device_kind}")
+    if args.box_test:
+        return
     print("\n| tunnel m | case | batch | caster | boxes tested per ray | Mrays/s "
           "| vs first | max diff m | same hit/miss |")
     print("|---:|---|---:|---|---:|---:|---:|---:|---:|")
