@@ -57,6 +57,23 @@ def _rays(world, rng, n_origins=6, per=200):
     return np.concatenate(origins), np.concatenate(dirs)
 
 
+def _assert_casts_equal_mj_ray(world, scene, origins, dirs, per, kernel):
+    """The culled cast of rays in groups of `per` from one origin each, with the box test
+    `kernel`, against mj_ray; returns mj_ray's distances."""
+    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v, kernel=kernel)))
+    got, col = cast(jnp.asarray(origins[::per], jnp.float32),
+                    jnp.asarray(dirs.reshape(-1, per, 3), jnp.float32))
+    got, col = np.asarray(got).ravel(), np.asarray(col).ravel()
+    want, geom = _mj_ray(world, origins, dirs)
+    assert np.array_equal(np.isinf(got), np.isinf(want))
+    hit = np.isfinite(want)
+    # float32 against float64: 1e-4 m near, a few float32 ulps of the range far away
+    np.testing.assert_allclose(got[hit], want[hit], atol=1e-4, rtol=1e-6)
+    # only near-ties (coplanar boxes overlapping at seams) may name another geom
+    assert np.mean(np.asarray(scene.geom)[col[hit]] == geom[hit]) > 0.97
+    return want
+
+
 def test_culled_casts_equal_mj_ray_far_and_near(world):
     scene = rays.scene_of(world)
     assert not rays._small(scene)  # the culled path is the one under test
@@ -69,17 +86,8 @@ def test_culled_casts_equal_mj_ray_far_and_near(world):
             v = v + rng.normal(0, 0.004, (per, 3))
             origins = np.concatenate([origins, np.repeat([[x, 0.0, 1.2]], per, 0)])
             dirs = np.concatenate([dirs, v / np.linalg.norm(v, axis=1, keepdims=True)])
-    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v)))
-    got, col = cast(jnp.asarray(origins[::per], jnp.float32),
-                    jnp.asarray(dirs.reshape(-1, per, 3), jnp.float32))
-    got, col = np.asarray(got).ravel(), np.asarray(col).ravel()
-    want, geom = _mj_ray(world, origins, dirs)
-    assert np.array_equal(np.isinf(got), np.isinf(want))
+    want = _assert_casts_equal_mj_ray(world, scene, origins, dirs, per, "xla")
     hit = np.isfinite(want)
-    # float32 against float64: 1e-4 m near, a few float32 ulps of the range far away
-    np.testing.assert_allclose(got[hit], want[hit], atol=1e-4, rtol=1e-6)
-    # only near-ties (coplanar boxes overlapping at seams) may name another geom
-    assert np.mean(np.asarray(scene.geom)[col[hit]] == geom[hit]) > 0.97
     assert np.sum(want > 2 * rays.REACH + 10) > 5  # rays that needed the sweep
     if world.spec is LONG:
         assert want[hit].max() > 100  # down the see-through strip of the long S
@@ -89,17 +97,8 @@ def test_culled_casts_equal_mj_ray_far_and_near(world):
 def test_the_pallas_box_kernel_casts_equal_mj_ray(world):
     """The GPU's box test (sim.ray_kernel, here in Pallas's interpreter) in the culled
     cast, against MuJoCo's C mj_ray like the XLA path above."""
-    scene = rays.scene_of(world)
     origins, dirs = _rays(world, np.random.default_rng(5), n_origins=3, per=96)
-    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v, kernel="pallas")))
-    got, col = cast(jnp.asarray(origins[::96], jnp.float32),
-                    jnp.asarray(dirs.reshape(-1, 96, 3), jnp.float32))
-    got, col = np.asarray(got).ravel(), np.asarray(col).ravel()
-    want, geom = _mj_ray(world, origins, dirs)
-    assert np.array_equal(np.isinf(got), np.isinf(want))
-    hit = np.isfinite(want)
-    np.testing.assert_allclose(got[hit], want[hit], atol=1e-4, rtol=1e-6)
-    assert np.mean(np.asarray(scene.geom)[col[hit]] == geom[hit]) > 0.97
+    _assert_casts_equal_mj_ray(world, rays.scene_of(world), origins, dirs, 96, "pallas")
 
 
 def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
