@@ -4,8 +4,9 @@ A batch is a flat list of (params, key) work items: the method's params pytree w
 leading axis, one candidate per episode, and with a tunnel bank (`sim.bank.Tunnel`
 stacked) the index of each episode's tunnel. It is padded to a multiple of the
 device count, placed with a `NamedSharding` over a 1-D mesh of all devices, and flown by
-one jitted, vmapped rollout, so the same code runs on one CPU, on 8 forced host devices
-(`XLA_FLAGS=--xla_force_host_platform_device_count=8`) and on several GPUs.
+one jitted, vmapped rollout per device (`shard_map`), so the same code runs on one CPU, on
+8 forced host devices (`XLA_FLAGS=--xla_force_host_platform_device_count=8`) and on
+several GPUs.
 """
 
 from __future__ import annotations
@@ -44,12 +45,21 @@ class BatchRunner:
         self.tunnels = None if tunnels is None else jax.device_put(
             tunnels, NamedSharding(mesh, PartitionSpec()))
 
-        def run(params, keys, index, tunnels):
-            self.traces += 1
+        def local(params, keys, index, tunnels):  # one device's slice of the episodes
             if tunnels is None:
                 return jax.vmap(lambda p, k: rollout(world, config, p, k)[0])(params, keys)
             return jax.vmap(lambda p, k, i: rollout(world, config, p, k, pick(tunnels, i))[0])(
                 params, keys, index)
+
+        # shard_map, not XLA's partitioner: the GPU ray kernel is a custom call it has no
+        # rule to split (no collectives here, so no varying-axes check either)
+        episodes = PartitionSpec("episodes")
+        spread = jax.shard_map(local, mesh=mesh, out_specs=episodes, check_vma=False,
+                               in_specs=(episodes, episodes, episodes, PartitionSpec()))
+
+        def run(params, keys, index, tunnels):
+            self.traces += 1
+            return spread(params, keys, index, tunnels)
 
         self._run = jax.jit(run, out_shardings=self.sharding)
 

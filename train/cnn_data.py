@@ -138,19 +138,26 @@ def sample_batch(tunnels: TunnelSet, settings: DataSettings, key, batch: int,
 
     Rendered `chunk` at a time (a `lax.map` over vmapped chunks): the ray caster's
     (rays x geoms) work per frame is large, and a whole batch at once would not fit.
-    With a `mesh` (axis "batch"), each chunk is split over its devices.
+    With a `mesh` (axis "batch"), each device renders its share of the batch, `chunk` at
+    a time.
     """
     keys = jax.random.split(key, batch)
     draw = jax.vmap(lambda k: sample(tunnels, settings, k))
-    if batch <= chunk or batch % chunk:
-        return draw(_shard(keys, mesh, P("batch")))
-    keys = _shard(keys.reshape(batch // chunk, chunk), mesh, P(None, "batch"))
-    out = jax.lax.map(draw, keys)
-    return jax.tree.map(lambda a: a.reshape((batch,) + a.shape[2:]), out)
 
+    def chunked(keys):
+        n = keys.shape[0]
+        if n <= chunk or n % chunk:
+            return draw(keys)
+        out = jax.lax.map(draw, keys.reshape(n // chunk, chunk))
+        return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), out)
 
-def _shard(x, mesh, spec):
-    return x if mesh is None else jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+    if mesh is None:
+        return chunked(keys)
+    # each device renders its own slice (shard_map): the GPU ray kernel is a custom call
+    # XLA's partitioner has no rule to split
+    keys = jax.lax.with_sharding_constraint(keys, NamedSharding(mesh, P("batch")))
+    return jax.shard_map(chunked, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
+                         check_vma=False)(keys)
 
 
 def generate(tunnels: TunnelSet, settings: DataSettings, key, n: int, chunk: int = 64,

@@ -206,6 +206,33 @@ def test_sharded_train_step_equals_single_device(tmp_path):
         np.testing.assert_allclose(out[8][k], out[1][k], rtol=1e-5, atol=1e-6)
 
 
+_SHARDED_DRAW = textwrap.dedent("""
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax, numpy as np
+    from jax.sharding import Mesh
+    from jaxheading.train.cnn_data import DataSettings, sample_batch, tunnel_set
+    tunnels, data = tunnel_set([3, 4]), DataSettings(width=64, height=48)
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    draw = lambda mesh: jax.jit(lambda k: sample_batch(tunnels, data, k, 8, chunk=2,
+                                                       mesh=mesh))(jax.random.key(3))
+    alone, spread = draw(None), draw(mesh)
+    assert len(spread["x"].sharding.device_set) == 2
+    for f in alone:  # each device renders its half of the same keys
+        np.testing.assert_allclose(np.asarray(spread[f]), np.asarray(alone[f]), atol=1e-6)
+    print("ok")
+""")
+
+
+def test_a_batch_drawn_over_two_devices_is_the_one_device_batch():
+    """`sample_batch` with a mesh (shard_map: each device renders its share, `chunk` at
+    a time) gives the samples of the same keys drawn on one device."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", _SHARDED_DRAW], capture_output=True,
+                          text=True, env=env, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-3000:]
+
+
 @pytest.fixture(scope="module")
 def tunnels():
     return tunnel_set([3, 4])
