@@ -224,6 +224,7 @@ _SHARDED_DRAW = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # ~45 s: two compiles of the renderer in a subprocess
 def test_a_batch_drawn_over_two_devices_is_the_one_device_batch():
     """`sample_batch` with a mesh (shard_map: each device renders its share, `chunk` at
     a time) gives the samples of the same keys drawn on one device."""
