@@ -31,7 +31,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 import jaxheading as jh
@@ -155,7 +154,6 @@ def sample_batch(tunnels: TunnelSet, settings: DataSettings, key, batch: int,
         return chunked(keys)
     # each device renders its own slice (shard_map): the GPU ray kernel is a custom call
     # XLA's partitioner has no rule to split
-    keys = jax.lax.with_sharding_constraint(keys, NamedSharding(mesh, P("batch")))
     return jax.shard_map(chunked, mesh=mesh, in_specs=P("batch"), out_specs=P("batch"),
                          check_vma=False)(keys)
 
