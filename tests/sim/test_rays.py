@@ -148,6 +148,35 @@ def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
         np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-5)
 
 
+@pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
+                    "Triton kernel (the CPU runs it interpreted, above)")
+def test_the_compiled_kernel_keeps_every_hit_from_anywhere_in_a_long_tunnel():
+    """On a GPU: the middle cell's list cast from random poses all along 600 m (up to 300 m
+    away), as benchmarks.raycast --box-test does, where the first sphere test lost hits."""
+    from jaxheading.sim import ray_kernel
+    from jaxheading.sim.camera import CameraParams, pixel_rays
+    from jaxheading.sim.lidar import sensor_pose
+    from jaxheading.sim.truth import random_pose
+    from jaxheading.sim.world import CAMERA_OFFSET
+
+    world = make_world(LONG)
+    scene = rays.scene_of(world)
+    boxes = scene.cell_boxes[rays.scene_size(world)[2] // 2]
+    box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
+           scene.live[boxes])
+    body = pixel_rays(CameraParams(width=80, height=60)).reshape(-1, 3)
+    qpos = jax.vmap(lambda k: random_pose(world, k))(jax.random.split(jax.random.key(0), 64))
+    origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
+    dirs = jnp.einsum("nj,bij->bni", body, rot)
+    xla = jax.jit(jax.vmap(lambda o, v: rays._nearest(rays._box_hits(*box, o, v))[0]))
+    kernel = jax.jit(jax.vmap(lambda o, v: ray_kernel.cast_boxes(
+        *box, o, v, rays.EXACT, interpret=False)[0]))
+    want, got = np.asarray(xla(origin, dirs)), np.asarray(kernel(origin, dirs))
+    assert np.array_equal(np.isinf(got), np.isinf(want)) and np.isfinite(want).any()
+    hit = np.isfinite(want)
+    np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-4)
+
+
 def test_the_kernel_is_chosen_per_platform_when_lowered():
     """'auto' lowers the Pallas kernel for CUDA and XLA's test for the CPU, in one trace:
     a program placed on the host CPU of a GPU machine must not meet the GPU kernel."""
