@@ -36,7 +36,8 @@ RAY_KERNEL = os.environ.get("JAXHEADING_RAY_KERNEL", "auto")
 if RAY_KERNEL not in KERNELS:
     raise ValueError(f"JAXHEADING_RAY_KERNEL={RAY_KERNEL!r}: expected one of {KERNELS}")
 # rays per program and its warps: of 32-256 rays and 1-8 warps, one warp of 32 was the
-# fastest on an H200 for lidar scans and camera frames (BENCHMARKS.md)
+# fastest on an H200 for lidar scans and camera frames in a 30 m tunnel (at 600 m, 64 rays
+# and 2 warps: BENCHMARKS.md)
 BLOCK, WARPS = 32, 1
 # growth of a bounding sphere, relative and in m: far above the test's rounding (module doc)
 _SPHERE_SLACK = (1e-4, 1e-3)
