@@ -72,7 +72,9 @@ def _box_params(pos, rot, half, live, origin, precision):
          r2[:, None]], axis=-1).T
 
 
-def _safe(v):
+def safe_divisor(v):
+    """v with |v| >= 1e-12 (sign kept), so a slab divisor is never 0 (here and in
+    `rays._box_hits`)."""
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
@@ -84,7 +86,7 @@ def _kernel(dx_ref, dy_ref, dz_ref, p_ref, t_ref, c_ref, *, n_boxes, skip):
         near = far = None
         for a in range(3):  # the slab test of rays._box_hits, axis by axis
             d = dx * p(3 + a) + dy * p(6 + a) + dz * p(9 + a)
-            inv = 1.0 / _safe(d)
+            inv = 1.0 / safe_divisor(d)
             t1 = (-p(12 + a) - p(a)) * inv
             t2 = (p(12 + a) - p(a)) * inv
             lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)

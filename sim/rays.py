@@ -252,18 +252,13 @@ def _local_dir(dirs, axis):
             + dirs[:, 2:3] * axis[..., 2])
 
 
-def _safe(v):
-    """v with |v| >= 1e-12 (sign kept), so a slab divisor is never 0."""
-    return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
-
-
 def _box_hits(pos, rot, half, live, origin, dirs):
     """(N, K) distance to each box (inf: miss or dead); from inside a box, to its exit.
     Box arrays are (K, ...) shared by all rays or (N, K, ...) per ray."""
     local_o = jnp.einsum("...ji,...j->...i", rot, origin - pos, precision=EXACT)
     near = far = None
     for a in range(3):
-        inv = 1.0 / _safe(_local_dir(dirs, rot[..., :, a]))
+        inv = 1.0 / ray_kernel.safe_divisor(_local_dir(dirs, rot[..., :, a]))
         t1 = (-half[..., a] - local_o[..., a]) * inv
         t2 = (half[..., a] - local_o[..., a]) * inv
         lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
