@@ -19,7 +19,6 @@ interpreter on the CPU against the XLA path; on a GPU `sim.rays` uses it by defa
 from __future__ import annotations
 
 import functools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -27,14 +26,12 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
+from jaxheading._kernels import KERNELS, dispatch, kernel_setting
+
 __all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS"]
 
-KERNELS = ("auto", "xla", "pallas")
-# "auto": the kernel on a GPU, XLA elsewhere. The variable exists so a benchmark can run a
-# whole closed loop both ways in one process (before/after in the same run).
-RAY_KERNEL = os.environ.get("JAXHEADING_RAY_KERNEL", "auto")
-if RAY_KERNEL not in KERNELS:
-    raise ValueError(f"JAXHEADING_RAY_KERNEL={RAY_KERNEL!r}: expected one of {KERNELS}")
+# "auto" (the kernel on a GPU), "xla" or "pallas": jaxheading._kernels
+RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
 # rays per program and its warps: of 32-256 rays and 1-8 warps, one warp of 32 was the
 # fastest on an H200 for lidar scans and camera frames in a 30 m tunnel (at 600 m, 64 rays
 # and 2 warps: BENCHMARKS.md)
@@ -45,18 +42,11 @@ _SPHERE_SLACK = (1e-4, 1e-3)
 
 def nearest_box(box, origin, dirs, precision, xla, kernel: str | None = None):
     """(distance, list position) (N,) of the nearest listed box, by the kernel or by
-    `xla()` (the fused XLA test, same outputs): `kernel` "xla", "pallas" (compiled on a
-    GPU, interpreted elsewhere: for tests) or "auto" (the kernel on a GPU, `xla` elsewhere);
-    None: `RAY_KERNEL`. The choice is made per platform when the program is lowered, so a
-    computation placed on the host CPU of a GPU machine takes the XLA path."""
+    `xla()` (the fused XLA test, same outputs), as `kernel` says (`jaxheading._kernels`;
+    None: `RAY_KERNEL`)."""
     kernel = RAY_KERNEL if kernel is None else kernel
-    if kernel not in KERNELS:
-        raise ValueError(f"ray kernel {kernel!r}: expected one of {KERNELS}")
-    if kernel == "xla":
-        return xla()
-    run = lambda interpret: lambda: cast_boxes(*box, origin, dirs, precision, interpret)
-    return lax.platform_dependent(cuda=run(False),
-                                  default=run(True) if kernel == "pallas" else xla)
+    run = lambda interpret: cast_boxes(*box, origin, dirs, precision, interpret)
+    return dispatch("ray", kernel, run, xla)
 
 
 def _box_params(pos, rot, half, live, origin, precision):
