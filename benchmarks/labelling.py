@@ -14,19 +14,23 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  on the frames' dark masks
   label pixels   the pixel-level union-find with only pixels that see a smaller label
                  scattering and `jumps` pointer jumps per round (jumps 1, 2, 4)
-  label after    `jaxheading.contour.label_components`: the same over 2x2 blocks, 4x fewer
+  label xla      `jaxheading.contour._label_xla`: the same over 2x2 blocks, 4x fewer
                  nodes (jumps 1, 2 = the default, 4)
+  label kernel   `jaxheading.contour.label_components` with the block union-find kernel of
+                 `jaxheading.label_kernel` (compiled on a GPU, interpreted elsewhere)
+  roots bB wW    (--roots) that kernel alone at B blocks per program and W warps
   full before    `contour_heading(mode="paper")` with the histogram, labelling and areas as
                  they were
-  full after     `contour_heading(mode="paper")` as it is
+  full xla       `contour_heading(mode="paper")` with the XLA labelling and areas
+  full kernel    `contour_heading(mode="paper")` with the kernel's (the GPU default)
   depth before   method a (`depth_heading`) with its K-means cluster sizes counted by one
                  scatter-add per pixel into K bins, as it was
   depth after    method a as it is (sizes by comparison and sum)
 
 With --loop-batch B it also flies method b's closed loop (mjolkudd, 160x120 camera at
-20 Hz, 2 s episodes, B drones) with the labelling before and after: drone-steps/s.
+20 Hz, 2 s episodes, B drones) with the XLA labelling and with the kernel: drone-steps/s.
 
-Every "after" output is compared with its "before" on the timed batch (labels, box, area,
+Every newer output is compared with its "before" on the timed batch (labels, box, area,
 mask, threshold and sx must be identical). Timing: median of repeated calls after one
 untimed warm-up, each ending in block_until_ready; inputs rotate over several batches.
 """
@@ -46,7 +50,7 @@ from jax import lax
 
 from benchmarks._timing import machine, progress, time_calls
 from benchmarks.estimators import tunnel_frames
-from jaxheading import contour, depth
+from jaxheading import contour, depth, label_kernel
 from jaxheading._image import grey_levels
 
 PAPER = contour.ContourParams(mode="paper")
@@ -101,7 +105,7 @@ def largest_before(mask):
     labels = label_before(mask)
     areas = jnp.zeros(h * w + 1, jnp.int32).at[labels.ravel()].add(1)[: h * w]
     best = jnp.argmax(areas).astype(jnp.int32)
-    return labels == best, areas[best]
+    return labels == best, areas[best], contour._bounding_box(labels == best)
 
 
 # ---------------------------------------------------------------- candidate: per pixel
@@ -145,8 +149,9 @@ def _dark(image):
     return levels <= contour._otsu_from_levels(levels)[0]
 
 
-def pipelines():
-    """name -> (jitted fn, input kind 'rgb' or 'mask')."""
+def pipelines(roots=()):
+    """name -> (jitted fn, input kind 'rgb' or 'mask'); `roots`: (block, warps) of the
+    labelling kernel to time alone."""
     def full_before(x):
         with mock.patch.object(contour, "_largest_component", largest_before), \
                 mock.patch.object(contour, "_histogram", histogram_before):
@@ -163,8 +168,14 @@ def pipelines():
         out[f"label pixels j{jumps}"] = (
             jax.jit(jax.vmap(partial(label_pixels, jumps=jumps))), "mask")
     for jumps in (1, 2, 4):
-        out[f"label after j{jumps}"] = (
-            jax.jit(jax.vmap(partial(contour.label_components, jumps=jumps))), "mask")
+        out[f"label xla j{jumps}"] = (
+            jax.jit(jax.vmap(partial(contour._label_xla, jumps=jumps))), "mask")
+    out["label kernel"] = (
+        jax.jit(jax.vmap(partial(contour.label_components, kernel="pallas"))), "mask")
+    for block, warps in roots:
+        out[f"roots b{block} w{warps}"] = (jax.jit(jax.vmap(partial(
+            label_kernel.block_roots, interpret=jax.default_backend() != "gpu",
+            block=block, warps=warps))), "mask")
     def depth_before(x):  # method a with its cluster sizes counted by a scatter-add, as it was
         sizes = lambda labels, k: jnp.zeros(k, jnp.int32).at[labels].add(1)
         with mock.patch.object(depth, "_cluster_sizes", sizes):
@@ -173,12 +184,19 @@ def pipelines():
     out["depth before"] = (jax.jit(depth_before), "rgb")
     out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
     out["full before"] = (jax.jit(full_before), "rgb")
-    out["full after"] = (jax.jit(lambda x: contour.contour_heading(PAPER, x)), "rgb")
+    def full(kernel):
+        def fn(x):
+            with mock.patch.object(label_kernel, "LABEL_KERNEL", kernel):
+                return contour.contour_heading(PAPER, x)
+        return jax.jit(fn)
+
+    out["full xla"] = (full("xla"), "rgb")
+    out["full kernel"] = (full("pallas"), "rgb")
     return out
 
 
 def loop_rows(batch: int, min_time: float) -> list:
-    """Method b's closed loop with the labelling before and after: drone-steps/s."""
+    """Method b's closed loop with the XLA labelling and with the kernel: drone-steps/s."""
     from benchmarks.sim import episode_steps, make_keys
     from jaxheading.params import default_params
     from jaxheading.sim.camera import CameraParams
@@ -191,15 +209,12 @@ def loop_rows(batch: int, min_time: float) -> list:
     gains = default_params("contour")
     keys = [make_keys(seed, batch) for seed in range(3)]
 
-    def lowered(before: bool):
-        fn = jax.jit(lambda k: fly(world, config, gains, k))
-        if not before:
-            return fn.lower(keys[0])
-        with mock.patch.object(contour, "_largest_component", largest_before):
-            return fn.lower(keys[0])
+    def lowered(kernel: str):
+        with mock.patch.object(label_kernel, "LABEL_KERNEL", kernel):
+            return jax.jit(lambda k: fly(world, config, gains, k)).lower(keys[0])
 
-    progress(f"contour loop, {batch} drones: compiling before and after")
-    low = {"before": lowered(True), "after": lowered(False)}
+    progress(f"contour loop, {batch} drones: compiling with XLA and with the kernel")
+    low = {"xla": lowered("xla"), "kernel": lowered("pallas")}
     with ThreadPoolExecutor(2) as ex:
         exes = dict(zip(low, ex.map(lambda lo: lo.compile(), low.values()), strict=True))
     steps = batch * episode_steps(2.0, 20.0)
@@ -216,7 +231,7 @@ def loop_rows(batch: int, min_time: float) -> list:
         row[name] = steps / time_calls(call, min_time, 3)["median_s"]
         progress(f"contour loop {name}: {row[name]:,.0f} drone-steps/s")
     row["identical"] = all(np.array_equal(a, b) for a, b in zip(
-        jax.tree.leaves(outs["before"]), jax.tree.leaves(outs["after"]), strict=True))
+        jax.tree.leaves(outs["xla"]), jax.tree.leaves(outs["kernel"]), strict=True))
     return [row]
 
 
@@ -229,12 +244,22 @@ def main(argv=None):
     parser.add_argument("--min-time", type=float, default=1.0)
     parser.add_argument("--loop-batch", type=int, default=0,
                         help="also time the contour closed loop at this many drones")
+    parser.add_argument("--roots", default="",
+                        help="also time the labelling kernel alone at these BLOCKxWARPS, "
+                             "e.g. 256x2,1024x4")
+    parser.add_argument("--pipelines", default="",
+                        help="only the pipelines whose names start with one of these "
+                             "comma-separated prefixes (and those the checks compare with)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
     sizes = [tuple(int(v) for v in s.split("x")) for s in
              ("64x48,32x32" if args.smoke else args.sizes).split(",")]
     batches = [int(b) for b in ("2,8" if args.smoke else args.batches).split(",")]
-    fns = pipelines()
+    fns = pipelines([tuple(int(v) for v in r.split("x")) for r in args.roots.split(",") if r])
+    if args.pipelines:  # the references of the checks below stay
+        keep = tuple(args.pipelines.split(",")) + ("label before", "full before",
+                                                   "depth before", "otsu before")
+        fns = {k: v for k, v in fns.items() if k.startswith(keep)}
     dark = jax.jit(jax.vmap(_dark))
     rng = np.random.default_rng(0)
     env = machine()
@@ -274,21 +299,29 @@ def main(argv=None):
                 progress(json.dumps(row))
             same = {}
             for name in results:
-                if name.startswith(("label after", "label pixels")):
+                if name.startswith(("label xla", "label pixels", "label kernel")):
                     same[name] = bool(np.array_equal(results[name], results["label before"]))
-            fb, fa = results["full before"], results["full after"]
-            same["full"] = all(np.array_equal(getattr(fa, f), getattr(fb, f))
-                               for f in ("sx", "sy", "box", "area", "mask", "threshold"))
-            da, db = results["depth after"], results["depth before"]
-            same["depth"] = all(np.array_equal(getattr(da, f), getattr(db, f))
-                                for f in ("sx", "sy", "mask", "centres"))
-            if not same["depth"]:  # float sums may run in another order in another program
-                same["depth_max_abs_diff"] = {
-                    f: float(np.abs(np.asarray(getattr(da, f), np.float64)
-                                    - np.asarray(getattr(db, f), np.float64)).max())
-                    for f in ("sx", "sy", "mask", "centres")}
-                same["depth_mask_pixels_differing"] = int((da.mask != db.mask).sum())
-            same["otsu"] = bool(np.array_equal(results["otsu after"], results["otsu before"]))
+                if name.startswith("roots"):  # the roots, at pixel resolution, on the mask
+                    r = np.repeat(np.repeat(results[name][0], 2, 1), 2, 2)[:, :h, :w]
+                    m = np.asarray(masks[0])
+                    same[name] = bool(np.array_equal(np.where(m, r, h * w),
+                                                     results["label before"]))
+            fb = results["full before"]
+            for name in [n for n in ("full xla", "full kernel") if n in results]:
+                same[name] = all(np.array_equal(getattr(results[name], f), getattr(fb, f))
+                                 for f in ("sx", "sy", "box", "area", "mask", "threshold"))
+            if "depth after" in results:
+                da, db = results["depth after"], results["depth before"]
+                same["depth"] = all(np.array_equal(getattr(da, f), getattr(db, f))
+                                    for f in ("sx", "sy", "mask", "centres"))
+                if not same["depth"]:  # float sums may run in another order elsewhere
+                    same["depth_max_abs_diff"] = {
+                        f: float(np.abs(np.asarray(getattr(da, f), np.float64)
+                                        - np.asarray(getattr(db, f), np.float64)).max())
+                        for f in ("sx", "sy", "mask", "centres")}
+                    same["depth_mask_pixels_differing"] = int((da.mask != db.mask).sum())
+            if "otsu after" in results:
+                same["otsu"] = bool(np.array_equal(results["otsu after"], results["otsu before"]))
             rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})
             progress(json.dumps(rows[-1]))
             del sets, masks, compiled
@@ -308,8 +341,8 @@ def main(argv=None):
             print(f"| {w}x{h} | {b} | " + " | ".join(cells) + " |")
     for r in rows:
         if "loop" in r:
-            print(f"\ncontour loop, {r['batch']} drones: before {r['before']:,.0f}, after "
-                  f"{r['after']:,.0f} drone-steps/s ({r['after'] / r['before']:.2f}x), same "
+            print(f"\ncontour loop, {r['batch']} drones: XLA {r['xla']:,.0f}, kernel "
+                  f"{r['kernel']:,.0f} drone-steps/s ({r['kernel'] / r['xla']:.2f}x), same "
                   f"flights: {r['identical']}")
     print("\nimages/s; identical outputs: "
           + json.dumps([r for r in rows if "identical" in r]))

@@ -4,7 +4,7 @@ Each kernel module (`jaxheading.label_kernel`, `sim.ray_kernel`) has an environm
 variable taking one of `KERNELS`, so a benchmark can run the same program both ways in one
 process (before/after in the same run):
 
-  "auto"    the kernel on a GPU, XLA elsewhere (the default)
+  "auto"    the kernel on a GPU, XLA elsewhere
   "xla"     XLA everywhere
   "pallas"  the kernel, compiled on a GPU and in Pallas's interpreter elsewhere (tests)
 
@@ -21,9 +21,10 @@ from jax import lax
 KERNELS = ("auto", "xla", "pallas")
 
 
-def kernel_setting(variable: str) -> str:
-    """The environment's choice for one kernel, checked against `KERNELS`."""
-    value = os.environ.get(variable, "auto")
+def kernel_setting(variable: str, default: str = "auto") -> str:
+    """The environment's choice for one kernel (`default` when unset), checked against
+    `KERNELS`."""
+    value = os.environ.get(variable, default)
     if value not in KERNELS:
         raise ValueError(f"{variable}={value!r}: expected one of {KERNELS}")
     return value

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxheading import label_kernel
 from jaxheading import rate as _rate
 from jaxheading._image import (
     finite_image,
@@ -32,6 +33,7 @@ from jaxheading._image import (
     pixel_grid,
     split_batch,
 )
+from jaxheading._kernels import dispatch
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import conventions
@@ -126,11 +128,34 @@ def _shift(x, dy: int, dx: int, fill):
     return lax.dynamic_slice(padded, (1 - dy, 1 - dx), (h, w))
 
 
-def label_components(mask, jumps: int = 2) -> jax.Array:
+def label_components(mask, jumps: int = 2, kernel: str | None = None) -> jax.Array:
     """8-connected component labels of a boolean `(H, W)` mask (unbatched; vmap it).
 
     Each foreground pixel gets the raster index (y * W + x) of its component's first pixel,
     so labels order components as scipy.ndimage.label does; background gets H * W.
+
+    `kernel` (one of `jaxheading._kernels.KERNELS`; None: `label_kernel.LABEL_KERNEL`)
+    picks the block union-find kernel of `jaxheading.label_kernel` on a GPU, or
+    `_label_xla`, which `jumps` tunes (always on a CPU, unless "pallas": interpreted).
+    """
+    def run(interpret):
+        roots = label_kernel.block_roots(mask, interpret)[0]
+        return jnp.where(mask, _pixels(roots, mask.shape), mask.size)
+    return dispatch("label", _kernel_choice(kernel), run, lambda: _label_xla(mask, jumps))
+
+
+def _kernel_choice(kernel):
+    return label_kernel.LABEL_KERNEL if kernel is None else kernel
+
+
+def _pixels(blocks, shape):
+    """A per-2x2-block array at pixel resolution, cut to `shape`."""
+    h, w = shape
+    return jnp.repeat(jnp.repeat(blocks, 2, axis=0), 2, axis=1)[:h, :w]
+
+
+def _label_xla(mask, jumps: int = 2) -> jax.Array:
+    """`label_components` in XLA, the same labels.
 
     Union-find with min-hooking over 2x2 blocks, run until nothing changes, so it is exact
     for any shape (spirals, serpentines). In 8-connectivity the foreground pixels of a 2x2
@@ -152,8 +177,7 @@ def label_components(mask, jumps: int = 2) -> jax.Array:
     a, b, c, d = m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2]
     bh, bw = a.shape
     nb = bh * bw
-    top = 2 * w * jnp.arange(bh, dtype=jnp.int32)[:, None] + 2 * jnp.arange(bw, dtype=jnp.int32)
-    first = jnp.select([a, b, c, d], [top, top + 1, top + w, top + w + 1], n)  # n: empty
+    first = label_kernel.block_planes(mask)[1]  # n: empty
     # Block (i, j) joins (i, j + 1), (i + 1, j), (i + 1, j + 1), (i + 1, j - 1) when:
     right = (b | d) & _shift(a | c, 0, -1, False)
     down = (c | d) & _shift(a | b, -1, 0, False)
@@ -188,20 +212,52 @@ def label_components(mask, jumps: int = 2) -> jax.Array:
 
     parent = jnp.append(first.ravel(), n)
     parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
-    roots = parent[:nb].reshape(bh, bw)
-    pixels = jnp.repeat(jnp.repeat(roots, 2, axis=0), 2, axis=1)[:h, :w]
-    return jnp.where(mask, pixels, n)
+    return jnp.where(mask, _pixels(parent[:nb].reshape(bh, bw), mask.shape), n)
 
 
-def _largest_component(mask):
-    """(region mask, area) of the largest 8-connected component; first in raster order on ties.
+def _largest_component(mask, kernel: str | None = None):
+    """(region mask, area, box) of the largest 8-connected component, first in raster order
+    on ties; box as `_bounding_box`. With the kernel (`label_components`' `kernel`) from its
+    roots and areas, the box from the 2x2 blocks; otherwise in XLA."""
+    def run(interpret):
+        roots, areas, first = label_kernel.block_roots(mask, interpret)
+        area = areas.max()
+        best = jnp.min(jnp.where(areas == area, first, mask.size))  # ties: first pixel
+        inside = (roots == best) & (area > 0)
+        bits = label_kernel.block_planes(mask)[0]
+        return mask & _pixels(inside, mask.shape), area, _block_box(inside, bits, mask.shape)
+
+    def xla():
+        region, area = _largest_xla(mask)
+        return region, area, _bounding_box(region)
+    return dispatch("label", _kernel_choice(kernel), run, xla)
+
+
+def _block_box(inside, bits, shape):
+    """`_bounding_box` of the region made of the 2x2 blocks `inside`, from their pixel bits
+    (`label_kernel.block_planes`): a block's leftmost pixel is in its left column when
+    either left pixel is set, and so on; 4x fewer elements than the pixel map."""
+    h, w = shape
+    bh, bw = bits.shape
+    y = 2 * jnp.arange(bh, dtype=jnp.int32)[:, None]
+    x = 2 * jnp.arange(bw, dtype=jnp.int32)[None, :]
+    edge = lambda pixels: (bits & pixels) != 0
+    lo = lambda v: jnp.min(jnp.where(inside, v, max(h, w)))
+    hi = lambda v: jnp.max(jnp.where(inside, v, -1))
+    box = jnp.stack([lo(x + ~edge(1 | 4)), lo(y + ~edge(1 | 2)),
+                     hi(x + edge(2 | 8)), hi(y + edge(4 | 8))])
+    return jnp.where(inside.any(), box, jnp.array([0, 0, w - 1, h - 1])).astype(jnp.int32)
+
+
+def _largest_xla(mask):
+    """`_largest_component` in XLA.
 
     Areas are summed per horizontal run, x_end + 1 - x_start, scattered from each run's
     two ends: a few hundred updates per component instead of one per pixel, and no
     cumulative max along rows (XLA lowers that to a window as wide as the image).
     """
     h, w = mask.shape
-    labels = label_components(mask)
+    labels = _label_xla(mask)
     first = mask & ~_shift(mask, 0, 1, False)
     last = mask & ~_shift(mask, 0, -1, False)
     x = jnp.arange(w, dtype=jnp.int32)
@@ -242,8 +298,7 @@ def _contour_core(params: ContourParams, image) -> ContourResult:
     levels = grey_levels(image)
     h, w = levels.shape
     dark, threshold, contrast = _dark_class(params, levels)
-    region, area = _largest_component(dark)
-    box = _bounding_box(region)
+    region, area, box = _largest_component(dark)
     if params.mode == "moments":
         xs, ys = pixel_grid(h, w)
         n = jnp.maximum(area, 1).astype(jnp.float32)

@@ -6,6 +6,8 @@ connected components, Otsu + findContours pipeline, contour points).
 
 from __future__ import annotations
 
+from unittest import mock
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -17,6 +19,7 @@ from skimage.filters import threshold_otsu
 
 import jaxheading
 from jaxheading import ContourParams, contour_heading, label_components, moore_boundary
+from jaxheading import label_kernel as label_kernel_module
 from jaxheading._image import grey_levels
 
 EIGHT = np.ones((3, 3), dtype=int)  # scipy structuring element for 8-connectivity
@@ -649,3 +652,126 @@ def test_default_mode_is_the_measured_best():
     assert ContourParams().mode == "band"
     with pytest.raises(ValueError, match="mode"):
         ContourParams(mode="widest")
+
+
+# --------------------------------------------------------------------------- GPU kernel
+# jaxheading.label_kernel, the block union-find that method b uses on a GPU: here in
+# Pallas's interpreter (its atomics lane by lane), compiled on a GPU below.
+
+label_kernel_jit = jax.jit(lambda m: label_components(m, kernel="pallas"))
+
+
+def _kernel_masks():
+    rng = np.random.default_rng(11)
+    masks = {f"random {d}": rng.random((37, 53)) < d for d in (0.41, 0.55, 0.7)}
+    masks |= {"square spiral": square_spiral(63), "diagonal spiral": diagonal_spiral(32),
+              "serpentine": serpentine(48, 64), "serpentine vertical": serpentine(48, 64, True),
+              "checkerboard": np.indices((33, 47)).sum(0) % 2 == 0,
+              "full": np.ones((9, 11), bool), "empty": np.zeros((9, 11), bool)}
+    return masks
+
+
+@pytest.mark.parametrize("name", list(_kernel_masks()))
+def test_kernel_labels_equal_scipy(name):
+    mask = _kernel_masks()[name]
+    got = np.asarray(label_kernel_jit(jnp.asarray(mask)))
+    assert got.dtype == np.int32
+    mismatch = np.argwhere(got != expected_labels(mask))
+    assert mismatch.size == 0, f"{len(mismatch)} pixels mislabelled, first at {mismatch[:3]}"
+
+
+def test_kernel_labels_every_3x5_mask():
+    """Every mask of 3x5 pixels (each way 2x2 blocks touch, odd sizes padded), against
+    scipy; the blocks of one mask run as lanes of one program."""
+    codes = np.arange(1 << 15)
+    masks = ((codes[:, None] >> np.arange(15)) & 1).astype(bool).reshape(-1, 3, 5)
+    got = np.asarray(jax.jit(jax.vmap(label_kernel_jit))(jnp.asarray(masks)))
+    want = np.stack([expected_labels(m) for m in masks])
+    bad = np.flatnonzero((got != want).any(axis=(1, 2)))
+    assert bad.size == 0, f"{bad.size} masks mislabelled, first {masks[bad[0]].astype(int)}"
+
+
+def test_kernel_areas_and_roots_across_programs():
+    """Several programs of a few lanes each (unions across program boundaries, areas from
+    the per-program sums and the per-block atomics): every root holds its component's
+    area, against scipy, and nothing else holds any."""
+    from jaxheading import label_kernel
+
+    rng = np.random.default_rng(3)
+    mask = rng.random((40, 60)) < 0.5
+    roots, areas, _ = jax.jit(lambda m: label_kernel.block_roots(m, True, block=64))(
+        jnp.asarray(mask))
+    roots, areas = np.asarray(roots), np.asarray(areas)
+    want = expected_labels(mask)
+    pixels = np.repeat(np.repeat(roots, 2, 0), 2, 1)[:40, :60]
+    assert np.array_equal(np.where(mask, pixels, mask.size), want)
+    first, count = np.unique(want[mask], return_counts=True)
+    expected = np.zeros_like(areas)
+    expected[first // 60 // 2, first % 60 // 2] = count
+    assert np.array_equal(areas, expected)
+
+
+def test_kernel_largest_region_equals_xla():
+    """Method b's whole result with the kernel's regions equals the XLA path's, on a
+    tunnel frame, two regions of equal area (the first in raster order wins) and noise."""
+    tie = np.full((30, 45), 200, np.uint8)
+    tie[10:14, 2:6] = tie[2:6, 20:24] = 10
+    noise = np.random.default_rng(4).integers(0, 256, (30, 45)).astype(np.uint8)
+    rgb = np.stack([tunnel_image(30, 45, 0.3, 0.4, noise=8.0, seed=2),
+                    *(np.repeat(g[..., None], 3, -1) for g in (tie, noise))])
+    results = {}
+    for kernel in ("xla", "pallas"):
+        with mock.patch.object(label_kernel_module, "LABEL_KERNEL", kernel):
+            results[kernel] = jax.jit(lambda x: contour_heading(PAPER, x))(rgb)
+    for field in ("sx", "sy", "box", "area", "mask", "threshold", "valid"):
+        assert np.array_equal(getattr(results["xla"], field), getattr(results["pallas"], field))
+    assert np.all(np.asarray(results["xla"].area) > 1)
+    assert tuple(np.asarray(results["pallas"].box[1])) == (20, 2, 23, 5)
+
+
+def test_kernel_largest_component_equals_xla_on_random_masks():
+    """Region, area and box (the kernel's from 2x2 blocks) on odd-sized random masks."""
+    from jaxheading import contour
+
+    masks = jnp.asarray(np.random.default_rng(8).random((24, 21, 33)) < 0.45)
+    got, want = (jax.jit(jax.vmap(lambda m, k=k: contour._largest_component(m, k)))(masks)
+                 for k in ("pallas", "xla"))
+    for g, w in zip(got, want, strict=True):
+        assert np.array_equal(g, w)
+
+
+def test_label_kernel_is_chosen_per_platform_when_lowered():
+    """'auto' lowers the Pallas kernel for CUDA and XLA for the CPU, in one trace."""
+    fn = jax.jit(lambda m: label_components(m, kernel="auto"))
+    arg = jax.ShapeDtypeStruct((24, 32), jnp.bool_)
+    text = {p: fn.trace(arg).lower(lowering_platforms=(p,)).as_text() for p in ("cuda", "cpu")}
+    assert "triton" in text["cuda"] and "triton" not in text["cpu"]
+    with pytest.raises(ValueError, match="label kernel 'gpu'"):
+        label_components(jnp.zeros((4, 4), bool), kernel="gpu")
+
+
+def _hard_masks(h, w, n):
+    """n (h, w) masks that stress the union: noise at 8-connected percolation (~0.41) and
+    above, a frame-wide serpentine and spiral, a checkerboard (one diagonal component)."""
+    rng = np.random.default_rng(7)
+    fixed = [serpentine(h, w), serpentine(h, w, True), np.indices((h, w)).sum(0) % 2 == 0]
+    spiral = np.zeros((h, w), bool)
+    s = square_spiral(min(h, w) - 1)
+    spiral[: s.shape[0], : s.shape[1]] = s
+    fixed.append(spiral)
+    noise = [rng.random((h, w)) < rng.uniform(0.38, 0.7) for _ in range(n - len(fixed))]
+    return np.stack(fixed + noise)
+
+
+@pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
+                    "Triton kernel (the CPU runs it interpreted, above)")
+def test_the_compiled_label_kernel_equals_scipy_at_640x480():
+    """On a GPU, where blocks of many programs race: labels of hard 640x480 masks equal
+    scipy's, twice (a race that loses a union would show as a difference between runs)."""
+    masks = _hard_masks(480, 640, 48)
+    fn = jax.jit(jax.vmap(lambda m: label_components(m, kernel="pallas")))
+    want = np.stack([expected_labels(m) for m in masks])
+    for _ in range(2):
+        got = np.asarray(fn(jnp.asarray(masks)))
+        bad = np.flatnonzero((got != want).any(axis=(1, 2)))
+        assert bad.size == 0, f"{bad.size} of {len(masks)} masks mislabelled: {bad[:5]}"
