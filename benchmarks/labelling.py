@@ -256,9 +256,9 @@ def main(argv=None):
              ("64x48,32x32" if args.smoke else args.sizes).split(",")]
     batches = [int(b) for b in ("2,8" if args.smoke else args.batches).split(",")]
     fns = pipelines([tuple(int(v) for v in r.split("x")) for r in args.roots.split(",") if r])
-    if args.pipelines:  # the references of the checks below stay
-        keep = tuple(args.pipelines.split(",")) + ("label before", "full before",
-                                                   "depth before", "otsu before")
+    if args.pipelines:  # and the "before" each kept family's check compares with
+        keep = tuple(args.pipelines.split(","))
+        keep += tuple(f"{name.split()[0]} before" for name in fns if name.startswith(keep))
         fns = {k: v for k, v in fns.items() if k.startswith(keep)}
     dark = jax.jit(jax.vmap(_dark))
     rng = np.random.default_rng(0)
