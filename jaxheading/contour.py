@@ -220,11 +220,10 @@ def _largest_component(mask, kernel: str | None = None):
     on ties; box as `_bounding_box`. With the kernel (`label_components`' `kernel`) from its
     roots and areas, the box from the 2x2 blocks; otherwise in XLA."""
     def run(interpret):
-        roots, areas, first = label_kernel.block_roots(mask, interpret)
+        roots, areas, bits, first = label_kernel.block_roots(mask, interpret)
         area = areas.max()
         best = jnp.min(jnp.where(areas == area, first, mask.size))  # ties: first pixel
         inside = (roots == best) & (area > 0)
-        bits = label_kernel.block_planes(mask)[0]
         return mask & _pixels(inside, mask.shape), area, _block_box(inside, bits, mask.shape)
 
     def xla():

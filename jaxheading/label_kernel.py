@@ -175,9 +175,9 @@ def _compress_kernel(bits_ref, _p, _a, parent_ref, area_ref, *, nb, node, block,
 
 @functools.partial(jax.jit, static_argnames=("interpret", "block", "warps"))
 def block_roots(mask, interpret: bool = False, block: int = BLOCK, warps: int = WARPS):
-    """(roots, areas, first), each (ceil(H/2), ceil(W/2)) int32, of a boolean (H, W) mask:
-    the raster index of the first pixel of each block's component (H * W: empty block),
-    each root block's component area in pixels (0 elsewhere), and `block_planes`' first.
+    """(roots, areas, bits, first), each (ceil(H/2), ceil(W/2)) int32, of a boolean (H, W)
+    mask: the raster index of the first pixel of each block's component (H * W: empty
+    block), each root block's component area in pixels (0 elsewhere), and `block_planes`.
     `interpret`: Pallas's interpreter (any backend) instead of the compiled kernel (GPU)."""
     h, w = mask.shape
     bits, first = block_planes(mask)
@@ -196,4 +196,4 @@ def block_roots(mask, interpret: bool = False, block: int = BLOCK, warps: int = 
                        input_output_aliases={1: 0, 2: 1})(
         bits.ravel(), parent, jnp.zeros(nb, jnp.float32))
     roots = lax.bitcast_convert_type(roots, jnp.int32)
-    return roots.reshape(bh, bw), areas.astype(jnp.int32).reshape(bh, bw), first
+    return roots.reshape(bh, bw), areas.astype(jnp.int32).reshape(bh, bw), bits, first

@@ -699,7 +699,7 @@ def test_kernel_areas_and_roots_across_programs():
 
     rng = np.random.default_rng(3)
     mask = rng.random((40, 60)) < 0.5
-    roots, areas, _ = jax.jit(lambda m: label_kernel.block_roots(m, True, block=64))(
+    roots, areas, *_ = jax.jit(lambda m: label_kernel.block_roots(m, True, block=64))(
         jnp.asarray(mask))
     roots, areas = np.asarray(roots), np.asarray(areas)
     want = expected_labels(mask)
