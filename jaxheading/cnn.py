@@ -74,6 +74,20 @@ class Architecture:
         return cls(**{**data, "widths": tuple(int(w) for w in data["widths"])})
 
 
+def max_pool(x):
+    """2x2 max-pool, stride 2, 'VALID' (an odd last row / column is dropped), on `(B, H,
+    W, C)`: the same values as `nnx.max_pool(x, (2, 2), strides=(2, 2))`.
+
+    Written as a reshape and a max so that its gradient is an elementwise mask that fuses
+    with the ReLU's: the windowed form differentiates through `select_and_scatter`, a
+    slow op on GPUs. At a tie the gradient is shared among the tied inputs instead of
+    going to the first; both are subgradients, and ties are rare off zero.
+    """
+    b, h, w, c = x.shape
+    x = x[:, : h // 2 * 2, : w // 2 * 2]
+    return x.reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
+
+
 class HeadingCNN(nnx.Module):
     """(B, size, size, 1) float in [0, 1] -> (B,) sx in [0, 1].
 
@@ -101,7 +115,7 @@ class HeadingCNN(nnx.Module):
         """(B,) float32, the head's output before the sigmoid: what says whether the net is
         sane (a NaN or inf logit has a sigmoid that may still look like a position)."""
         for conv in self.convs:
-            x = nnx.max_pool(nnx.relu(conv(x)), (2, 2), strides=(2, 2))
+            x = max_pool(nnx.relu(conv(x)))
         x = nnx.relu(self.dense(x.reshape(x.shape[0], -1)))
         x = self.dropout(x, deterministic=key is None, rngs=key)
         # the sigmoid and the losses in float32 whatever the compute dtype (a no-op at it)

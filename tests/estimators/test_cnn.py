@@ -388,3 +388,24 @@ def test_shards_round_trip_and_real_images_are_labelled_by_method_a(tmp_path, tu
     assert real["x"].shape == (2, 128, 128, 1) and not real["truth_ok"].any()
     for frame, label in zip(frames, real["label"], strict=True):
         assert float(label) == pytest.approx(float(paper_label(jnp.asarray(frame))), abs=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(2, 6, 8, 3), (1, 7, 5, 2)])
+def test_max_pool_equals_block_reduce_and_its_gradient_the_windowed_pool(shape):
+    from skimage.measure import block_reduce
+
+    from jaxheading.cnn import max_pool
+    x = jax.random.normal(jax.random.key(0), shape)  # no ties: one subgradient
+    b, h, w, c = shape
+    ref = block_reduce(np.asarray(x)[:, : h // 2 * 2, : w // 2 * 2], (1, 2, 2, 1), np.max)
+    np.testing.assert_array_equal(max_pool(x), ref)
+    np.testing.assert_array_equal(max_pool(x), nnx.max_pool(x, (2, 2), strides=(2, 2)))
+    weights = jax.random.normal(jax.random.key(1), (b, h // 2, w // 2, c))
+    ours = jax.grad(lambda x: (max_pool(x) * weights).sum())(x)
+    windowed = jax.grad(lambda x: (nnx.max_pool(x, (2, 2), strides=(2, 2)) * weights).sum())(x)
+    np.testing.assert_array_equal(ours, windowed)
+    # and the train step's gradient holds no select_and_scatter (slow on GPUs)
+    model = HeadingCNN(TINY, rngs=nnx.Rngs(0))
+    graphdef, params = nnx.split(model)
+    grad = jax.grad(lambda p: nnx.merge(graphdef, p)(jnp.zeros((2, 128, 128, 1))).sum())
+    assert "select_and_scatter" not in str(jax.make_jaxpr(grad)(params))

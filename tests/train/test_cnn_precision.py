@@ -88,7 +88,8 @@ def test_the_bf16_step_casts_only_at_the_layers_and_adds_no_transposes():
     kernels' gradients)."""
     f32, bf16 = _lowered("float32"), _lowered("bfloat16")
     n_params = len(weights_dict(HeadingCNN(ARCH, rngs=nnx.Rngs(0))))
-    casts = re.findall(r"stablehlo\.convert .*bf16", bf16)
+    # float casts only: a max-pool's gradient mask (i1 -> bf16) is no change of precision
+    casts = [c for c in re.findall(r"stablehlo\.convert .*bf16", bf16) if "xi1>" not in c]
     assert len(casts) == 2 * n_params + 3, "\n".join(casts)
     assert all("bf16" in line for line in re.findall(r"stablehlo\.convolution.*", bf16))
     assert bf16.count("stablehlo.transpose") == f32.count("stablehlo.transpose")

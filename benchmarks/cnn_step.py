@@ -1,0 +1,125 @@
+"""Before/after of the CNN's fixed-batch training step on one device, and where it spends.
+
+    python -m benchmarks.cnn_step [--smoke] [--batch 256] [--min-time 1]
+
+Rows, each `train.cnn_train.make_step` (the paper's MAPE loss, Adam) on random 128x128
+inputs already on the device, at float32 and at bfloat16 (`TrainSettings.precision`):
+
+  step P windowed   the max-pools as `nnx.max_pool` (a reduce_window, differentiated
+                    through select_and_scatter), as it was
+  step P            the max-pools as `jaxheading.cnn.max_pool` (a reshape and a max)
+  grad P            the loss and its gradient alone (no optimizer update)
+  forward P         the loss alone
+
+The windowed and reshaped steps must give the same loss (the forward pass is the same);
+their updated parameters differ only where a pool window holds a tie. Timing: median of
+repeated calls after one untimed warm-up, each ending in block_until_ready; inputs rotate
+over three batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from unittest import mock
+
+import jax
+import numpy as np
+from flax import nnx
+
+from benchmarks._timing import machine, progress, time_calls
+from jaxheading import cnn
+from jaxheading.train import cnn_train
+from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step, mape
+
+
+def windowed_pool(x):
+    return nnx.max_pool(x, (2, 2), strides=(2, 2))
+
+
+def steps(batch: int) -> dict:
+    """name -> (jitted fn of (params, opt_state, x, y, w, key), the settings)."""
+    out = {}
+    for precision in ("float32", "bfloat16"):
+        settings = TrainSettings(batch=batch, precision=precision)
+        model = cnn.HeadingCNN(settings.arch, rngs=nnx.Rngs(0))
+        graphdef, _ = nnx.split(model)
+        optimizer = make_optimizer(settings)
+        short = "f32" if precision == "float32" else "bf16"
+        for name, pool in ((f"step {short} windowed", windowed_pool),
+                           (f"step {short}", cnn.max_pool)):
+            def traced(*args, pool=pool, graphdef=graphdef, optimizer=optimizer,
+                       settings=settings):
+                with mock.patch.object(cnn, "max_pool", pool):
+                    return make_step(graphdef, optimizer, settings)(*args)
+            out[name] = (traced, settings)
+        net = cnn_train._step_graphdef(graphdef, settings)
+
+        def loss(params, x, y, key, net=net):
+            return mape(y, nnx.merge(net, params)(x, key))
+
+        out[f"grad {short}"] = (
+            lambda p, s, x, y, w, key, loss=loss: jax.value_and_grad(loss)(p, x, y, key),
+            settings)
+        out[f"forward {short}"] = (lambda p, s, x, y, w, key, loss=loss: loss(p, x, y, key),
+                                   settings)
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--smoke", action="store_true", help="batch 4, short timing (CPU)")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    batch = 4 if args.smoke else args.batch
+    min_time = 0.05 if args.smoke else args.min_time
+    env = machine()
+    progress(json.dumps(env))
+    settings = TrainSettings(batch=batch)
+    model = cnn.HeadingCNN(settings.arch, rngs=nnx.Rngs(0))
+    _, params = nnx.split(model)
+    opt_state = make_optimizer(settings).init(params)
+    rng, s = np.random.default_rng(5), settings.arch.size
+    sets = [jax.device_put((rng.random((batch, s, s, 1), np.float32),
+                            rng.uniform(0.05, 0.95, batch).astype(np.float32),
+                            np.ones(batch, np.float32))) for _ in range(3)]
+    key = jax.random.key(1)
+    rows, results = [], {}
+    for name, (fn, _) in steps(batch).items():
+        exe = jax.jit(fn).lower(params, opt_state, *sets[0], key).compile()
+        state = {"i": 0}
+
+        def call(exe=exe, state=state):
+            state["i"] += 1
+            return jax.block_until_ready(exe(params, opt_state, *sets[state["i"] % 3], key))
+
+        results[name] = jax.device_get(exe(params, opt_state, *sets[0], key))
+        call()
+        t = time_calls(call, min_time, 5)
+        rows.append({"name": name, "batch": batch, "median_s": t["median_s"], "reps": t["reps"],
+                     "images_per_s": batch / t["median_s"]})
+        progress(json.dumps(rows[-1]))
+    agree = {}
+    for short in ("f32", "bf16"):
+        before, after = results[f"step {short} windowed"], results[f"step {short}"]
+        diffs = [float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max())
+                 for a, b in zip(jax.tree.leaves(before[0]), jax.tree.leaves(after[0]),
+                                 strict=True)]
+        agree[short] = {"same_loss": bool(before[2] == after[2]),
+                        "max_param_diff": max(diffs)}
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"machine": env, "rows": rows, "agreement": agree}, f, indent=1)
+    print(f"\n{env['jax_device_kind']}, jax {env['jax']}, {env['date_utc']} UTC, "
+          f"batch {batch}\n")
+    print("| row | images/s | ms per step |\n|---|---:|---:|")
+    for r in rows:
+        print(f"| {r['name']} | {r['images_per_s']:,.0f} | {1e3 * r['median_s']:.3f} |")
+    print("\nwindowed vs reshaped pool: " + json.dumps(agree))
+
+
+if __name__ == "__main__":
+    main()
+
