@@ -9,6 +9,9 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  was) and Otsu's threshold
   otsu after     the same with `jaxheading.contour._histogram`: one row of bins per image
                  row, then summed (the same counts, ~H times fewer updates per address)
+  otsu dot       the same with `jaxheading.contour._histogram_dot`: the counts as a
+                 one-hot (16 high nibbles) x (16 low nibbles) matrix product, no atomics
+  otsu dot rows  that product per image row, then summed
   label before   `label_components` as it was (every pixel scatters to its root every
                  round, background to a sentinel, then path compression to convergence),
                  on the frames' dark masks
@@ -22,7 +25,8 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
   full before    `contour_heading(mode="paper")` with the histogram, labelling and areas as
                  they were
   full xla       `contour_heading(mode="paper")` with the XLA labelling and areas
-  full kernel    `contour_heading(mode="paper")` with the kernel's (the GPU default)
+  full kernel    `contour_heading(mode="paper")` with the kernel's
+  full kernel dot  and with the histogram as a matrix product
   depth before   method a (`depth_heading`) with its K-means cluster sizes counted by one
                  scatter-add per pixel into K bins, as it was
   depth after    method a as it is (sizes by comparison and sum)
@@ -162,6 +166,11 @@ def pipelines(roots=()):
             lambda x: contour._otsu_from_hist(histogram_before(grey_levels(x)))[0])), "rgb"),
         "otsu after": (jax.jit(jax.vmap(
             lambda x: contour._otsu_from_levels(grey_levels(x))[0])), "rgb"),
+        "otsu dot": (jax.jit(jax.vmap(
+            lambda x: contour._otsu_from_hist(contour._histogram_dot(grey_levels(x)))[0])),
+            "rgb"),
+        "otsu dot rows": (jax.jit(jax.vmap(lambda x: contour._otsu_from_hist(
+            contour._histogram_dot(grey_levels(x), per_row=True))[0])), "rgb"),
         "label before": (jax.jit(jax.vmap(label_before)), "mask"),
     }
     for jumps in (1, 2, 4):
@@ -184,14 +193,16 @@ def pipelines(roots=()):
     out["depth before"] = (jax.jit(depth_before), "rgb")
     out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
     out["full before"] = (jax.jit(full_before), "rgb")
-    def full(kernel):
+    def full(kernel, histogram=contour._histogram):
         def fn(x):
-            with mock.patch.object(label_kernel, "LABEL_KERNEL", kernel):
+            with mock.patch.object(label_kernel, "LABEL_KERNEL", kernel), \
+                    mock.patch.object(contour, "_histogram", histogram):
                 return contour.contour_heading(PAPER, x)
         return jax.jit(fn)
 
     out["full xla"] = (full("xla"), "rgb")
     out["full kernel"] = (full("pallas"), "rgb")
+    out["full kernel dot"] = (full("pallas", contour._histogram_dot), "rgb")
     return out
 
 
@@ -307,7 +318,7 @@ def main(argv=None):
                     same[name] = bool(np.array_equal(np.where(m, r, h * w),
                                                      results["label before"]))
             fb = results["full before"]
-            for name in [n for n in ("full xla", "full kernel") if n in results]:
+            for name in [n for n in results if n.startswith("full ") and n != "full before"]:
                 same[name] = all(np.array_equal(getattr(results[name], f), getattr(fb, f))
                                  for f in ("sx", "sy", "box", "area", "mask", "threshold"))
             if "depth after" in results:
@@ -320,8 +331,8 @@ def main(argv=None):
                                         - np.asarray(getattr(db, f), np.float64)).max())
                         for f in ("sx", "sy", "mask", "centres")}
                     same["depth_mask_pixels_differing"] = int((da.mask != db.mask).sum())
-            if "otsu after" in results:
-                same["otsu"] = bool(np.array_equal(results["otsu after"], results["otsu before"]))
+            for name in [n for n in results if n.startswith("otsu ") and n != "otsu before"]:
+                same[name] = bool(np.array_equal(results[name], results["otsu before"]))
             rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})
             progress(json.dumps(rows[-1]))
             del sets, masks, compiled

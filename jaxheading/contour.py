@@ -81,6 +81,24 @@ def _histogram(levels):
     return jnp.zeros((h, 256), jnp.int32).at[rows, levels].add(1).sum(0)
 
 
+def _histogram_dot(levels, per_row: bool = False):
+    """The same 256 counts as one matrix product: level = 16 * high nibble + low nibble,
+    so counts[hi, lo] = onehot(hi)^T @ onehot(lo), a (16, P) x (P, 16) product.
+
+    Made for a GPU, where it runs on the matrix units with no atomics at all. The one-hots
+    are 0/1 in bfloat16 and the sums float32, exact up to 2^24 > `_MAX_PIXELS`. `per_row`
+    keeps one 16x16 product per image row and sums them (more, smaller products).
+    """
+    nibble = jnp.arange(16, dtype=jnp.int32)
+    hi = ((levels[..., None] >> 4) == nibble).astype(jnp.bfloat16)
+    lo = ((levels[..., None] & 15) == nibble).astype(jnp.bfloat16)
+    spec = "hwi,hwj->hij" if per_row else "hwi,hwj->ij"
+    counts = jnp.einsum(spec, hi, lo, preferred_element_type=jnp.float32)
+    if per_row:
+        counts = counts.sum(0)
+    return counts.reshape(256).astype(jnp.int32)
+
+
 def _otsu_from_hist(hist):
     """(threshold, has_two_levels) of a 256-bin histogram; equals skimage's threshold_otsu.
 

@@ -18,9 +18,10 @@ import skimage.data
 from skimage.filters import threshold_otsu
 
 import jaxheading
-from jaxheading import ContourParams, contour_heading, label_components, moore_boundary
+from jaxheading import ContourParams, contour, contour_heading, label_components, moore_boundary
 from jaxheading import label_kernel as label_kernel_module
 from jaxheading._image import grey_levels
+from jaxheading.runtime.conventions import MAX_PIXELS
 
 EIGHT = np.ones((3, 3), dtype=int)  # scipy structuring element for 8-connectivity
 PAPER = ContourParams(mode="paper")  # the method as the paper states it: what the refs do
@@ -151,6 +152,27 @@ def test_otsu_float_equals_uint8(name):
 def test_otsu_single_level_returns_that_level():
     im = np.full((12, 9), 93, np.uint8)
     assert int(otsu_jit(im)) == int(threshold_otsu(im)) == 93
+
+
+@pytest.mark.parametrize("kind", ["uniform", "dark", "one level", "one row"])
+@pytest.mark.parametrize("per_row", [False, True])
+def test_both_histograms_equal_numpy_bincount(kind, per_row):
+    rng = np.random.default_rng(7)
+    levels = {"uniform": rng.integers(0, 256, (48, 64)),
+              "dark": np.minimum(rng.geometric(0.3, (48, 64)) - 1, 255),  # a few hot bins
+              "one level": np.full((48, 64), 255),
+              "one row": rng.integers(0, 256, (1, 640))}[kind]
+    expected = np.bincount(levels.ravel(), minlength=256)
+    levels = jnp.asarray(levels, jnp.int32)
+    np.testing.assert_array_equal(contour._histogram(levels), expected)
+    np.testing.assert_array_equal(contour._histogram_dot(levels, per_row), expected)
+
+
+def test_the_matrix_histogram_stays_exact_at_the_pixel_limit():
+    # Every pixel in one bin, as many as method b takes: the float32 sum is exact to 2^24.
+    side = int(np.sqrt(MAX_PIXELS))
+    counts = jax.jit(contour._histogram_dot)(jnp.full((side, side), 17, jnp.int32))
+    assert int(counts[17]) == side * side and int(counts.sum()) == side * side
 
 
 # --------------------------------------------------------------------------- grey conversion
@@ -731,7 +753,6 @@ def test_kernel_largest_region_equals_xla():
 
 def test_kernel_largest_component_equals_xla_on_random_masks():
     """Region, area and box (the kernel's from 2x2 blocks) on odd-sized random masks."""
-    from jaxheading import contour
 
     masks = jnp.asarray(np.random.default_rng(8).random((24, 21, 33)) < 0.45)
     got, want = (jax.jit(jax.vmap(lambda m, k=k: contour._largest_component(m, k)))(masks)
