@@ -142,6 +142,52 @@ def _airlight(image, dark, fraction: float):
     return image.reshape(-1, c)[top].max(0)
 
 
+def _kth_largest(key, k):
+    """The k-th largest (1-based) of the uint32 array `key`, in 8 rounds of 4 bits.
+
+    Each round fixes the next 4 bits: among the keys that share the bits fixed so far, it
+    counts for each of the 16 values of the next 4 bits the keys at or above it, and keeps
+    the largest value whose count still reaches the rank left. No sort and no scatter:
+    every round is one comparison-and-sum over the keys.
+    """
+    prefix, known, rest = jnp.uint32(0), jnp.uint32(0), jnp.int32(k)
+    nibbles = jnp.arange(16, dtype=jnp.uint32)
+    for shift in range(28, -4, -4):
+        same = (key & known) == prefix
+        nibble = (key >> shift) & 15
+        at_least = ((nibble[..., None] >= nibbles) & same[..., None]).sum(
+            tuple(range(key.ndim)), dtype=jnp.int32)  # (16,), non-increasing
+        best = (at_least >= rest).sum() - 1  # >= 0: at_least[0] counts every candidate
+        rest -= jnp.where(best < 15, at_least[jnp.minimum(best + 1, 15)], 0)
+        prefix |= best.astype(jnp.uint32) << shift
+        known |= jnp.uint32(15) << shift
+    return prefix
+
+
+def _airlight_select(image, dark, fraction: float):
+    """`_airlight` without a sort: the same pixels, so the same l, bit for bit.
+
+    lax.top_k takes the n_top largest dark-channel values, ties to the lower raster index.
+    Here: the n_top-th largest value v (`_kth_largest` on the float bits, which order as
+    the values do for dark >= 0), every pixel above v, and the first m = n_top - #(> v)
+    pixels equal to v in raster order: whole rows of ties up to the row holding the m-th,
+    then that row's first ones.
+    """
+    h, w, c = image.shape
+    n_top = max(1, int(round(fraction * h * w)))
+    key = lax.bitcast_convert_type(jnp.where(dark == 0, 0.0, dark), jnp.uint32)  # no -0.0
+    v = _kth_largest(key, n_top)
+    above, tie = key > v, key == v
+    m = n_top - above.sum(dtype=jnp.int32)  # >= 1
+    per_row = tie.sum(1, dtype=jnp.int32)
+    before = jnp.cumsum(per_row) - per_row  # ties in the rows above
+    row = jnp.argmax(before + per_row >= m)  # the row holding the m-th tie
+    rows = jnp.arange(h)[:, None]
+    in_row = jnp.cumsum(tie[row], dtype=jnp.int32) <= m - before[row]
+    chosen = above | (tie & ((rows < row) | ((rows == row) & in_row[None, :])))
+    return jnp.where(chosen[..., None], image, -jnp.inf).max((0, 1))
+
+
 def _depth_core(params: DepthParams, image) -> DepthResult:
     image, finite = finite_image(image)
     image = as_float(image)  # (H, W, C)

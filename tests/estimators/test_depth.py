@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 
-from jaxheading import DepthParams, depth_heading
+from jaxheading import DepthParams, depth, depth_heading
 from jaxheading.depth import dark_channel, grey_closing, kmeans_1d
 
 depth_jit = jax.jit(depth_heading)
@@ -329,3 +329,32 @@ def test_bad_image_raises():
         depth_heading(DepthParams(), np.zeros((20, 20, 2), np.uint8))
     with pytest.raises(TypeError, match="uint8"):
         depth_heading(DepthParams(), np.zeros((20, 20, 3), np.int16))
+
+
+def _airlight_reference(img, dark, fraction):
+    """The n_top largest dark-channel pixels, ties to the lower raster index, by a sort."""
+    h, w, c = img.shape
+    top = np.argsort(-dark.ravel(), kind="stable")[: max(1, int(round(fraction * h * w)))]
+    return img.reshape(-1, c)[top].max(0)
+
+
+@pytest.mark.parametrize("kind", ["random", "three levels", "black", "float", "one flat channel"])
+def test_both_airlights_equal_a_stable_sort_even_with_ties(kind):
+    # Few distinct dark values put many ties at the n_top-th; the raster rule then decides.
+    rng = np.random.default_rng(3)
+    img = {"random": lambda: rng.integers(0, 256, (37, 53, 3)).astype(np.uint8),
+           "three levels": lambda: (rng.integers(0, 3, (37, 53, 3)) * 120).astype(np.uint8),
+           "black": lambda: np.zeros((37, 53, 3), np.uint8),
+           "float": lambda: rng.random((37, 53, 3)).astype(np.float32),
+           "one flat channel": lambda: np.dstack([rng.integers(0, 256, (37, 53)),
+                                                  np.full((37, 53), 200),
+                                                  rng.integers(0, 256, (37, 53))]
+                                                 ).astype(np.uint8)}[kind]()
+    x = jnp.asarray(img, jnp.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
+    for patch in (1, 3):
+        dark = dark_channel(x, patch)
+        for fraction in (0.001, 0.05, 0.3, 1.0):
+            want = _airlight_reference(np.asarray(x), np.asarray(dark), fraction)
+            for fn in (depth._airlight, depth._airlight_select):
+                got = jax.jit(fn, static_argnums=2)(x, dark, fraction)
+                np.testing.assert_array_equal(got, want, err_msg=f"{fn.__name__} {fraction}")

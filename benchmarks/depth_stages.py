@@ -1,0 +1,137 @@
+"""Where method a spends, stage by stage, and the before/after of its airlight.
+
+    python -m benchmarks.depth_stages [--smoke] [--size 640x480] [--batch 2048]
+
+Each row is a prefix of `jaxheading.depth.depth_heading` (default params) on uint8 RGB
+tunnel frames already on the device, ending in a per-image sum so that nothing but the
+prefix is computed; a stage's cost is its row's time less the row before:
+
+  dark          the dark channel (min over RGB, patch x patch min filter)
+  + airlight    and the airlight by lax.top_k
+  + depth       and the transmission's second dark channel, eq. 1 and eq. 2
+  + closing     and the grey closing
+  + kmeans      and the K-means (the whole method but the centroid)
+  full topk     `depth_heading` with the airlight by lax.top_k (`_airlight`)
+  full select   `depth_heading` with the airlight by `_airlight_select` (no sort)
+  airlight topk / airlight select   the airlight alone, on the dark channels
+
+The two full rows must give identical outputs. Timing: median of repeated calls after one
+untimed warm-up, each ending in block_until_ready; inputs rotate over three batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from unittest import mock
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks._timing import machine, progress, time_calls
+from benchmarks.estimators import tunnel_frames
+from jaxheading import depth
+from jaxheading._image import as_float
+
+P = depth.DepthParams()
+
+
+def _prefix(stop: str):
+    """Method a up to and including `stop`, then a sum (per image)."""
+    def fn(image):
+        x = as_float(image)
+        dark = depth.dark_channel(x, P.patch)
+        if stop == "dark":
+            return dark.sum()
+        light = jnp.maximum(depth._airlight(x, dark, P.airlight_fraction), 1e-3)
+        if stop == "airlight":
+            return light.sum()
+        t = jnp.clip(1.0 - P.omega * depth.dark_channel(x / light, P.patch), P.t_min, 1.0)
+        d = -jnp.log(t) / P.scattering
+        if stop == "depth":
+            return d.sum()
+        closed = depth.grey_closing(d, P.closing_size)
+        if stop == "closing":
+            return closed.sum()
+        centres, labels = depth.kmeans_1d(closed, P.k, P.iterations)
+        return centres.sum() + labels.sum()
+    return jax.vmap(fn)
+
+
+def pipelines() -> dict:
+    """name -> (fn, input kind 'rgb' or 'dark')."""
+    out = {f"{'+ ' if s != 'dark' else ''}{s}": (_prefix(s), "rgb")
+           for s in ("dark", "airlight", "depth", "closing", "kmeans")}
+
+    def full_select(x):
+        with mock.patch.object(depth, "_airlight", depth._airlight_select):
+            return depth.depth_heading(P, x)
+
+    out["full topk"] = (lambda x: depth.depth_heading(P, x), "rgb")
+    out["full select"] = (full_select, "rgb")
+    for name, fn in (("topk", depth._airlight), ("select", depth._airlight_select)):
+        out[f"airlight {name}"] = (
+            jax.vmap(lambda x, d, fn=fn: fn(x, d, P.airlight_fraction)), "dark")
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes (CPU check)")
+    parser.add_argument("--size", default="640x480")
+    parser.add_argument("--batch", type=int, default=2048)
+    parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    w, h = (64, 48) if args.smoke else tuple(int(v) for v in args.size.split("x"))
+    batch, min_time = (4, 0.05) if args.smoke else (args.batch, args.min_time)
+    env = machine()
+    progress(json.dumps(env))
+    base = tunnel_frames(8 if args.smoke else 64, h, w, seed=1)
+    pool = np.ascontiguousarray(np.concatenate([base, base[:, :, ::-1]]))
+    rng = np.random.default_rng(0)
+    rgb = [jax.device_put(pool[rng.integers(0, len(pool), batch)]) for _ in range(3)]
+    dark_of = jax.jit(jax.vmap(lambda x: (as_float(x), depth.dark_channel(as_float(x),
+                                                                           P.patch))))
+    inputs = {"rgb": [(x,) for x in rgb], "dark": [dark_of(x) for x in rgb]}
+    rows, results = [], {}
+    for name, (fn, kind) in pipelines().items():
+        progress(f"{name}: compiling")
+        args_ = inputs[kind]
+        exe = jax.jit(fn).lower(*args_[0]).compile()
+        state = {"i": 0}
+
+        def call(exe=exe, args_=args_, state=state):
+            state["i"] += 1
+            return jax.block_until_ready(exe(*args_[state["i"] % 3]))
+
+        results[name] = jax.device_get(exe(*args_[0]))
+        call()
+        t = time_calls(call, min_time, 5)
+        rows.append({"name": name, "size": f"{w}x{h}", "batch": batch,
+                     "median_s": t["median_s"], "reps": t["reps"],
+                     "images_per_s": batch / t["median_s"]})
+        progress(json.dumps(rows[-1]))
+    same = {"full": all(np.array_equal(a, b) for a, b in zip(
+                jax.tree.leaves(results["full topk"]), jax.tree.leaves(results["full select"]),
+                strict=True)),
+            "airlight": bool(np.array_equal(results["airlight topk"],
+                                            results["airlight select"]))}
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"machine": env, "rows": rows, "identical": same}, f, indent=1)
+    print(f"\n{env['jax_device_kind']}, jax {env['jax']}, {env['date_utc']} UTC, "
+          f"{w}x{h}, batch {batch}\n")
+    print("| row | images/s | us per image | stage, us per image |\n|---|---:|---:|---:|")
+    last = 0.0
+    for r in rows:
+        us = 1e6 * r["median_s"] / batch
+        stage = f"{us - last:.2f}" if r["name"].startswith(("dark", "+ ")) else ""
+        last = us if stage else last
+        print(f"| {r['name']} | {r['images_per_s']:,.0f} | {us:.2f} | {stage} |")
+    print("\nidentical: " + json.dumps(same))
+
+
+if __name__ == "__main__":
+    main()
