@@ -75,3 +75,64 @@ def print_machine_header(title: str, env: dict) -> None:
     print(f"- date (UTC): {env['date_utc']}")
     cpu = env["cpu_model"] or env["processor"]
     print(f"- machine: {cpu} ({env['processor']}), {env['cpu_count']} CPUs, {env['platform']}")
+
+
+def kernel_profile(call, calls: int, out_dir, top: int = 12) -> list[dict]:
+    """Device time by kernel over `calls` calls of `call`, from a JAX profiler trace.
+
+    Runs the calls under `jax.profiler.trace` (its Perfetto JSON is kept in `out_dir`), then
+    sums the durations of the events on the device's streams (kernel names are XLA's
+    fusion and custom-call names) and returns the `top` largest with their share of the
+    total. On a CPU the trace holds host events only: the list is then of those.
+    """
+    import gzip
+    import json
+    from collections import defaultdict
+    from pathlib import Path
+
+    import jax
+
+    out_dir = Path(out_dir)
+    with jax.profiler.trace(str(out_dir), create_perfetto_trace=True):
+        for _ in range(calls):
+            call()
+    path = max(out_dir.rglob("perfetto_trace.json.gz"), key=lambda p: p.stat().st_mtime)
+    with gzip.open(path, "rt") as f:
+        events = json.load(f)
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    names = {(e.get("pid"), e.get("tid")): e["args"].get("name", "")
+             for e in events if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    pids = {e.get("pid"): e["args"].get("name", "")
+            for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    on_device = [e for e in events if e.get("ph") == "X" and (
+        "stream" in names.get((e.get("pid"), e.get("tid")), "").lower()
+        or "/device:gpu" in pids.get(e.get("pid"), "").lower())]
+    chosen = on_device or [e for e in events if e.get("ph") == "X"]
+    total = defaultdict(float)
+    count = defaultdict(int)
+    for e in chosen:
+        total[e["name"]] += float(e.get("dur", 0.0))
+        count[e["name"]] += 1
+    whole = sum(total.values()) or 1.0
+    ranked = sorted(total, key=total.get, reverse=True)[:top]
+    return [{"kernel": k, "us_per_call": total[k] / calls, "share": total[k] / whole,
+             "launches_per_call": count[k] / calls, "device": bool(on_device)} for k in ranked]
+
+
+def profile_dir(out, name: str):
+    """Where `kernel_profile` keeps the trace of row `name`: beside `out`, else /tmp."""
+    import os
+    from pathlib import Path
+
+    base = Path(out).parent if out else Path(os.environ.get("OUT") or "/tmp")
+    return base / "profile" / name.replace(" ", "_")
+
+
+def print_profiles(rows: list[dict], key: str = "name") -> None:
+    """The kernel tables of the rows that were profiled, as Markdown."""
+    for r in rows:
+        if "kernels" in r:
+            print(f"\nkernels of {r[key]} (us per call, share, launches per call):\n")
+            for k in r["kernels"]:
+                print(f"- {k['us_per_call']:9.1f} {100 * k['share']:5.1f}% "
+                      f"x{k['launches_per_call']:.0f}  {k['kernel'][:110]}")

@@ -27,7 +27,14 @@ import jax
 import numpy as np
 from flax import nnx
 
-from benchmarks._timing import machine, progress, time_calls
+from benchmarks._timing import (
+    kernel_profile,
+    machine,
+    print_profiles,
+    profile_dir,
+    progress,
+    time_calls,
+)
 from jaxheading import cnn
 from jaxheading.train import cnn_train
 from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step, mape
@@ -72,6 +79,9 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--min-time", type=float, default=1.0)
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--profile", default="",
+                        help="comma-separated row names to profile by kernel (traces in "
+                             "OUT/profile or /tmp/profile)")
     args = parser.parse_args(argv)
     batch = 4 if args.smoke else args.batch
     min_time = 0.05 if args.smoke else args.min_time
@@ -100,6 +110,8 @@ def main(argv=None):
         t = time_calls(call, min_time, 5)
         rows.append({"name": name, "batch": batch, "median_s": t["median_s"], "reps": t["reps"],
                      "images_per_s": batch / t["median_s"]})
+        if name in args.profile.split(","):
+            rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
     agree = {}
     for short in ("f32", "bf16"):
@@ -118,6 +130,7 @@ def main(argv=None):
     for r in rows:
         print(f"| {r['name']} | {r['images_per_s']:,.0f} | {1e3 * r['median_s']:.3f} |")
     print("\nwindowed vs reshaped pool: " + json.dumps(agree))
+    print_profiles(rows)
 
 
 if __name__ == "__main__":

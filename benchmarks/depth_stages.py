@@ -29,7 +29,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._timing import machine, progress, time_calls
+from benchmarks._timing import (
+    kernel_profile,
+    machine,
+    print_profiles,
+    profile_dir,
+    progress,
+    time_calls,
+)
 from benchmarks.estimators import tunnel_frames
 from jaxheading import depth
 from jaxheading._image import as_float
@@ -83,6 +90,9 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=2048)
     parser.add_argument("--min-time", type=float, default=1.0)
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--profile", default="",
+                        help="comma-separated row names to profile by kernel (traces in "
+                             "OUT/profile or /tmp/profile)")
     args = parser.parse_args(argv)
     w, h = (64, 48) if args.smoke else tuple(int(v) for v in args.size.split("x"))
     batch, min_time = (4, 0.05) if args.smoke else (args.batch, args.min_time)
@@ -112,6 +122,8 @@ def main(argv=None):
         rows.append({"name": name, "size": f"{w}x{h}", "batch": batch,
                      "median_s": t["median_s"], "reps": t["reps"],
                      "images_per_s": batch / t["median_s"]})
+        if name in args.profile.split(","):
+            rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
     same = {"full": all(np.array_equal(a, b) for a, b in zip(
                 jax.tree.leaves(results["full topk"]), jax.tree.leaves(results["full select"]),
@@ -131,6 +143,7 @@ def main(argv=None):
         last = us if stage else last
         print(f"| {r['name']} | {r['images_per_s']:,.0f} | {us:.2f} | {stage} |")
     print("\nidentical: " + json.dumps(same))
+    print_profiles(rows)
 
 
 if __name__ == "__main__":

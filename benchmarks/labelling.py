@@ -52,7 +52,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from benchmarks._timing import machine, progress, time_calls
+from benchmarks._timing import (
+    kernel_profile,
+    machine,
+    print_profiles,
+    profile_dir,
+    progress,
+    time_calls,
+)
 from benchmarks.estimators import tunnel_frames
 from jaxheading import contour, depth, label_kernel
 from jaxheading._image import grey_levels
@@ -262,6 +269,9 @@ def main(argv=None):
                         help="only the pipelines whose names start with one of these "
                              "comma-separated prefixes (and those the checks compare with)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--profile", default="",
+                        help="comma-separated row names to profile by kernel (traces in "
+                             "OUT/profile or /tmp/profile)")
     args = parser.parse_args(argv)
     sizes = [tuple(int(v) for v in s.split("x")) for s in
              ("64x48,32x32" if args.smoke else args.sizes).split(",")]
@@ -306,6 +316,8 @@ def main(argv=None):
                 row = {"size": f"{w}x{h}", "batch": batch, "pipeline": name,
                        "median_s": t["median_s"], "reps": t["reps"],
                        "images_per_s": batch / t["median_s"]}
+                if name in args.profile.split(","):
+                    row["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
                 rows.append(row)
                 progress(json.dumps(row))
             same = {}
@@ -357,6 +369,7 @@ def main(argv=None):
                   f"flights: {r['identical']}")
     print("\nimages/s; identical outputs: "
           + json.dumps([r for r in rows if "identical" in r]))
+    print_profiles(rows, "pipeline")
 
 
 if __name__ == "__main__":
