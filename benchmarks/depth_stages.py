@@ -1,4 +1,4 @@
-"""Where method a spends, stage by stage, and the before/after of its airlight.
+"""Where method a spends, stage by stage, and the before/after of its K-means labels.
 
     python -m benchmarks.depth_stages [--smoke] [--size 640x480] [--batch 2048]
 
@@ -11,11 +11,10 @@ prefix is computed; a stage's cost is its row's time less the row before:
   + depth       and the transmission's second dark channel, eq. 1 and eq. 2
   + closing     and the grey closing
   + kmeans      and the K-means (the whole method but the centroid)
-  full topk     `depth_heading` with the airlight by lax.top_k (`_airlight`)
-  full select   `depth_heading` with the airlight by `_airlight_select` (no sort)
-  airlight topk / airlight select   the airlight alone, on the dark channels
+  full argmin   `depth_heading` with the K-means labels by an argmin (as it was)
+  full          `depth_heading` as it is: the labels by `_nearest`, fused into the sums
 
-The two full rows must give identical outputs. Timing: median of repeated calls after one
+The full rows must give identical outputs. Timing: median of repeated calls after one
 untimed warm-up, each ending in block_until_ready; inputs rotate over three batches.
 """
 
@@ -67,19 +66,17 @@ def _prefix(stop: str):
 
 
 def pipelines() -> dict:
-    """name -> (fn, input kind 'rgb' or 'dark')."""
+    """name -> (fn, input kind 'rgb')."""
     out = {f"{'+ ' if s != 'dark' else ''}{s}": (_prefix(s), "rgb")
            for s in ("dark", "airlight", "depth", "closing", "kmeans")}
 
-    def full_select(x):
-        with mock.patch.object(depth, "_airlight", depth._airlight_select):
+    def full_argmin(x):  # the K-means labels by an argmin, as it was
+        nearest = lambda v, c: jnp.argmin(jnp.abs(v[:, None] - c[None, :]), axis=1)
+        with mock.patch.object(depth, "_nearest", nearest):
             return depth.depth_heading(P, x)
 
-    out["full topk"] = (lambda x: depth.depth_heading(P, x), "rgb")
-    out["full select"] = (full_select, "rgb")
-    for name, fn in (("topk", depth._airlight), ("select", depth._airlight_select)):
-        out[f"airlight {name}"] = (
-            jax.vmap(lambda x, d, fn=fn: fn(x, d, P.airlight_fraction)), "dark")
+    out["full argmin"] = (full_argmin, "rgb")
+    out["full"] = (lambda x: depth.depth_heading(P, x), "rgb")
     return out
 
 
@@ -89,6 +86,9 @@ def main(argv=None):
     parser.add_argument("--size", default="640x480")
     parser.add_argument("--batch", type=int, default=2048)
     parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--rows", default="",
+                        help="only the rows whose names start with one of these "
+                             "comma-separated prefixes (the checks need their pairs)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     parser.add_argument("--profile", default="",
                         help="comma-separated row names to profile by kernel (traces in "
@@ -102,11 +102,11 @@ def main(argv=None):
     pool = np.ascontiguousarray(np.concatenate([base, base[:, :, ::-1]]))
     rng = np.random.default_rng(0)
     rgb = [jax.device_put(pool[rng.integers(0, len(pool), batch)]) for _ in range(3)]
-    dark_of = jax.jit(jax.vmap(lambda x: (as_float(x), depth.dark_channel(as_float(x),
-                                                                           P.patch))))
-    inputs = {"rgb": [(x,) for x in rgb], "dark": [dark_of(x) for x in rgb]}
+    inputs = {"rgb": [(x,) for x in rgb]}
     rows, results = [], {}
-    for name, (fn, kind) in pipelines().items():
+    chosen = {k: v for k, v in pipelines().items()
+              if not args.rows or k.startswith(tuple(args.rows.split(",")))}
+    for name, (fn, kind) in chosen.items():
         progress(f"{name}: compiling")
         args_ = inputs[kind]
         exe = jax.jit(fn).lower(*args_[0]).compile()
@@ -125,11 +125,10 @@ def main(argv=None):
         if name in args.profile.split(","):
             rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
-    same = {"full": all(np.array_equal(a, b) for a, b in zip(
-                jax.tree.leaves(results["full topk"]), jax.tree.leaves(results["full select"]),
-                strict=True)),
-            "airlight": bool(np.array_equal(results["airlight topk"],
-                                            results["airlight select"]))}
+    pairs = {"kmeans": ("full argmin", "full")}
+    same = {k: all(np.array_equal(a, b) for a, b in zip(
+                jax.tree.leaves(results[x]), jax.tree.leaves(results[y]), strict=True))
+            for k, (x, y) in pairs.items() if x in results and y in results}
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"machine": env, "rows": rows, "identical": same}, f, indent=1)

@@ -114,18 +114,30 @@ def kmeans_1d(values, k: int, iterations: int):
     lo, hi = values.min(), values.max()
     centres = lo + (hi - lo) * (jnp.arange(k, dtype=jnp.float32) + 0.5) / k
 
-    def assign(centres):
-        return jnp.argmin(jnp.abs(values[:, None] - centres[None, :]), axis=1)
-
     def step(centres, _):
-        onehot = jax.nn.one_hot(assign(centres), k, dtype=jnp.float32)
-        count = onehot.sum(0)
+        mine = _nearest(values, centres)[:, None] == jnp.arange(k)
+        count = mine.sum(0, dtype=jnp.float32)
         # a float32 sum, not a matmul: by default JAX may run a float32 matmul in TF32 on a GPU
-        total = (onehot * values[:, None]).sum(0)
+        total = jnp.where(mine, values[:, None], 0.0).sum(0)
         return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
 
     centres, _ = lax.scan(step, centres, None, length=iterations)
-    return centres, assign(centres).astype(jnp.int32)
+    return centres, _nearest(values, centres)
+
+
+def _nearest(values, centres):
+    """The index of each value's nearest centre, ties to the lower index: the argmin of
+    |v - c_j| over j, written as a chain of k elementwise selects so that XLA fuses it into
+    the sums that use it (an argmin is a reduction, and a reduction cannot feed another
+    inside one GPU fusion: the labels would go through memory every iteration)."""
+    best = jnp.abs(values - centres[0])
+    label = jnp.zeros(values.shape, jnp.int32)
+    for j in range(1, centres.shape[0]):
+        distance = jnp.abs(values - centres[j])
+        closer = distance < best
+        label = jnp.where(closer, j, label)
+        best = jnp.where(closer, distance, best)
+    return label
 
 
 def _cluster_sizes(labels, k: int):
@@ -140,52 +152,6 @@ def _airlight(image, dark, fraction: float):
     n_top = max(1, int(round(fraction * h * w)))
     _, top = lax.top_k(dark.ravel(), n_top)
     return image.reshape(-1, c)[top].max(0)
-
-
-def _kth_largest(key, k):
-    """The k-th largest (1-based) of the uint32 array `key`, in 8 rounds of 4 bits.
-
-    Each round fixes the next 4 bits: among the keys that share the bits fixed so far, it
-    counts for each of the 16 values of the next 4 bits the keys at or above it, and keeps
-    the largest value whose count still reaches the rank left. No sort and no scatter:
-    every round is one comparison-and-sum over the keys.
-    """
-    prefix, known, rest = jnp.uint32(0), jnp.uint32(0), jnp.int32(k)
-    nibbles = jnp.arange(16, dtype=jnp.uint32)
-    for shift in range(28, -4, -4):
-        same = (key & known) == prefix
-        nibble = (key >> shift) & 15
-        at_least = ((nibble[..., None] >= nibbles) & same[..., None]).sum(
-            tuple(range(key.ndim)), dtype=jnp.int32)  # (16,), non-increasing
-        best = (at_least >= rest).sum() - 1  # >= 0: at_least[0] counts every candidate
-        rest -= jnp.where(best < 15, at_least[jnp.minimum(best + 1, 15)], 0)
-        prefix |= best.astype(jnp.uint32) << shift
-        known |= jnp.uint32(15) << shift
-    return prefix
-
-
-def _airlight_select(image, dark, fraction: float):
-    """`_airlight` without a sort: the same pixels, so the same l, bit for bit.
-
-    lax.top_k takes the n_top largest dark-channel values, ties to the lower raster index.
-    Here: the n_top-th largest value v (`_kth_largest` on the float bits, which order as
-    the values do for dark >= 0), every pixel above v, and the first m = n_top - #(> v)
-    pixels equal to v in raster order: whole rows of ties up to the row holding the m-th,
-    then that row's first ones.
-    """
-    h, w, c = image.shape
-    n_top = max(1, int(round(fraction * h * w)))
-    key = lax.bitcast_convert_type(jnp.where(dark == 0, 0.0, dark), jnp.uint32)  # no -0.0
-    v = _kth_largest(key, n_top)
-    above, tie = key > v, key == v
-    m = n_top - above.sum(dtype=jnp.int32)  # >= 1
-    per_row = tie.sum(1, dtype=jnp.int32)
-    before = jnp.cumsum(per_row) - per_row  # ties in the rows above
-    row = jnp.argmax(before + per_row >= m)  # the row holding the m-th tie
-    rows = jnp.arange(h)[:, None]
-    in_row = jnp.cumsum(tie[row], dtype=jnp.int32) <= m - before[row]
-    chosen = above | (tie & ((rows < row) | ((rows == row) & in_row[None, :])))
-    return jnp.where(chosen[..., None], image, -jnp.inf).max((0, 1))
 
 
 def _depth_core(params: DepthParams, image) -> DepthResult:

@@ -339,7 +339,7 @@ def _airlight_reference(img, dark, fraction):
 
 
 @pytest.mark.parametrize("kind", ["random", "three levels", "black", "float", "one flat channel"])
-def test_both_airlights_equal_a_stable_sort_even_with_ties(kind):
+def test_the_airlight_equals_a_stable_sort_even_with_ties(kind):
     # Few distinct dark values put many ties at the n_top-th; the raster rule then decides.
     rng = np.random.default_rng(3)
     img = {"random": lambda: rng.integers(0, 256, (37, 53, 3)).astype(np.uint8),
@@ -355,6 +355,5 @@ def test_both_airlights_equal_a_stable_sort_even_with_ties(kind):
         dark = dark_channel(x, patch)
         for fraction in (0.001, 0.05, 0.3, 1.0):
             want = _airlight_reference(np.asarray(x), np.asarray(dark), fraction)
-            for fn in (depth._airlight, depth._airlight_select):
-                got = jax.jit(fn, static_argnums=2)(x, dark, fraction)
-                np.testing.assert_array_equal(got, want, err_msg=f"{fn.__name__} {fraction}")
+            got = jax.jit(depth._airlight, static_argnums=2)(x, dark, fraction)
+            np.testing.assert_array_equal(got, want, err_msg=f"fraction {fraction}")
