@@ -119,6 +119,15 @@ def kernel_profile(call, calls: int, out_dir, top: int = 12) -> list[dict]:
              "launches_per_call": count[k] / calls, "device": bool(on_device)} for k in ranked]
 
 
+def add_output_args(parser) -> None:
+    """--out (the rows as JSON) and --profile (rows to profile by kernel), for the scripts
+    that time named rows."""
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--profile", default="",
+                        help="comma-separated row names to profile by kernel (traces in "
+                             "OUT/profile or /tmp/profile)")
+
+
 def profile_dir(out, name: str):
     """Where `kernel_profile` keeps the trace of row `name`: beside `out`, else /tmp."""
     import os

@@ -28,6 +28,7 @@ import numpy as np
 from flax import nnx
 
 from benchmarks._timing import (
+    add_output_args,
     kernel_profile,
     machine,
     print_profiles,
@@ -78,10 +79,7 @@ def main(argv=None):
     parser.add_argument("--smoke", action="store_true", help="batch 4, short timing (CPU)")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--min-time", type=float, default=1.0)
-    parser.add_argument("--out", default=None, help="write the rows as JSON here")
-    parser.add_argument("--profile", default="",
-                        help="comma-separated row names to profile by kernel (traces in "
-                             "OUT/profile or /tmp/profile)")
+    add_output_args(parser)
     args = parser.parse_args(argv)
     batch = 4 if args.smoke else args.batch
     min_time = 0.05 if args.smoke else args.min_time

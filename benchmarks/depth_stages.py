@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks._timing import (
+    add_output_args,
     kernel_profile,
     machine,
     print_profiles,
@@ -89,10 +90,7 @@ def main(argv=None):
     parser.add_argument("--rows", default="",
                         help="only the rows whose names start with one of these "
                              "comma-separated prefixes (the checks need their pairs)")
-    parser.add_argument("--out", default=None, help="write the rows as JSON here")
-    parser.add_argument("--profile", default="",
-                        help="comma-separated row names to profile by kernel (traces in "
-                             "OUT/profile or /tmp/profile)")
+    add_output_args(parser)
     args = parser.parse_args(argv)
     w, h = (64, 48) if args.smoke else tuple(int(v) for v in args.size.split("x"))
     batch, min_time = (4, 0.05) if args.smoke else (args.batch, args.min_time)

@@ -53,6 +53,7 @@ import numpy as np
 from jax import lax
 
 from benchmarks._timing import (
+    add_output_args,
     kernel_profile,
     machine,
     print_profiles,
@@ -268,10 +269,7 @@ def main(argv=None):
     parser.add_argument("--pipelines", default="",
                         help="only the pipelines whose names start with one of these "
                              "comma-separated prefixes (and those the checks compare with)")
-    parser.add_argument("--out", default=None, help="write the rows as JSON here")
-    parser.add_argument("--profile", default="",
-                        help="comma-separated row names to profile by kernel (traces in "
-                             "OUT/profile or /tmp/profile)")
+    add_output_args(parser)
     args = parser.parse_args(argv)
     sizes = [tuple(int(v) for v in s.split("x")) for s in
              ("64x48,32x32" if args.smoke else args.sizes).split(",")]
