@@ -327,7 +327,7 @@ def main(argv=None):
                     m = np.asarray(masks[0])
                     same[name] = bool(np.array_equal(np.where(m, r, h * w),
                                                      results["label before"]))
-            fb = results["full before"]
+            fb = results.get("full before")
             for name in [n for n in results if n.startswith("full ") and n != "full before"]:
                 same[name] = all(np.array_equal(getattr(results[name], f), getattr(fb, f))
                                  for f in ("sx", "sy", "box", "area", "mask", "threshold"))
