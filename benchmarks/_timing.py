@@ -119,6 +119,20 @@ def kernel_profile(call, calls: int, out_dir, top: int = 12) -> list[dict]:
              "launches_per_call": count[k] / calls, "device": bool(on_device)} for k in ranked]
 
 
+def rotating_call(exe, arg_sets):
+    """A call of `exe` on the next of `arg_sets` (tuples of arguments) each time, ending in
+    block_until_ready: repeated calls then do not find their inputs in the L2 cache."""
+    state = {"i": 0}
+
+    def call():
+        state["i"] += 1
+        import jax
+
+        return jax.block_until_ready(exe(*arg_sets[state["i"] % len(arg_sets)]))
+
+    return call
+
+
 def add_output_args(parser) -> None:
     """--out (the rows as JSON) and --profile (rows to profile by kernel), for the scripts
     that time named rows."""

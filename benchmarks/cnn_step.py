@@ -34,6 +34,7 @@ from benchmarks._timing import (
     print_profiles,
     profile_dir,
     progress,
+    rotating_call,
     time_calls,
 )
 from jaxheading import cnn
@@ -97,11 +98,7 @@ def main(argv=None):
     rows, results = [], {}
     for name, (fn, _) in steps(batch).items():
         exe = jax.jit(fn).lower(params, opt_state, *sets[0], key).compile()
-        state = {"i": 0}
-
-        def call(exe=exe, state=state):
-            state["i"] += 1
-            return jax.block_until_ready(exe(params, opt_state, *sets[state["i"] % 3], key))
+        call = rotating_call(exe, [(params, opt_state, *xyw, key) for xyw in sets])
 
         results[name] = jax.device_get(exe(params, opt_state, *sets[0], key))
         call()

@@ -35,6 +35,7 @@ from benchmarks._timing import (
     print_profiles,
     profile_dir,
     progress,
+    rotating_call,
     time_calls,
 )
 from benchmarks.estimators import tunnel_frames
@@ -108,11 +109,7 @@ def main(argv=None):
         progress(f"{name}: compiling")
         args_ = inputs[kind]
         exe = jax.jit(fn).lower(*args_[0]).compile()
-        state = {"i": 0}
-
-        def call(exe=exe, args_=args_, state=state):
-            state["i"] += 1
-            return jax.block_until_ready(exe(*args_[state["i"] % 3]))
+        call = rotating_call(exe, args_)
 
         results[name] = jax.device_get(exe(*args_[0]))
         call()
