@@ -9,16 +9,13 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  was) and Otsu's threshold
   otsu after     the same with `jaxheading.contour._histogram`: one row of bins per image
                  row, then summed (the same counts, ~H times fewer updates per address)
-  otsu dot       the same with `jaxheading.contour._histogram_dot`: the counts as a
-                 one-hot (16 high nibbles) x (16 low nibbles) matrix product, no atomics
-  otsu dot rows  that product per image row, then summed
   label before   `label_components` as it was (every pixel scatters to its root every
                  round, background to a sentinel, then path compression to convergence),
                  on the frames' dark masks
   label pixels   the pixel-level union-find with only pixels that see a smaller label
                  scattering and `jumps` pointer jumps per round (jumps 1, 2, 4)
   label xla      `jaxheading.contour._label_xla`: the same over 2x2 blocks, 4x fewer
-                 nodes (jumps 1, 2 = the default, 4)
+                 nodes, all images of the batch in each round (jumps 1, 2 = the default, 4)
   label kernel   `jaxheading.contour.label_components` with the block union-find kernel of
                  `jaxheading.label_kernel` (compiled on a GPU, interpreted elsewhere)
   roots bB wW    (--roots) that kernel alone at B blocks per program and W warps
@@ -26,7 +23,6 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  they were
   full xla       `contour_heading(mode="paper")` with the XLA labelling and areas
   full kernel    `contour_heading(mode="paper")` with the kernel's
-  full kernel dot  and with the histogram as a matrix product
   depth before   method a (`depth_heading`) with its K-means cluster sizes counted by one
                  scatter-add per pixel into K bins, as it was
   depth after    method a as it is (sizes by comparison and sum)
@@ -59,6 +55,7 @@ from benchmarks._timing import (
     print_profiles,
     profile_dir,
     progress,
+    rotating_call,
     time_calls,
 )
 from benchmarks.estimators import tunnel_frames
@@ -174,11 +171,6 @@ def pipelines(roots=()):
             lambda x: contour._otsu_from_hist(histogram_before(grey_levels(x)))[0])), "rgb"),
         "otsu after": (jax.jit(jax.vmap(
             lambda x: contour._otsu_from_levels(grey_levels(x))[0])), "rgb"),
-        "otsu dot": (jax.jit(jax.vmap(
-            lambda x: contour._otsu_from_hist(contour._histogram_dot(grey_levels(x)))[0])),
-            "rgb"),
-        "otsu dot rows": (jax.jit(jax.vmap(lambda x: contour._otsu_from_hist(
-            contour._histogram_dot(grey_levels(x), per_row=True))[0])), "rgb"),
         "label before": (jax.jit(jax.vmap(label_before)), "mask"),
     }
     for jumps in (1, 2, 4):
@@ -201,16 +193,14 @@ def pipelines(roots=()):
     out["depth before"] = (jax.jit(depth_before), "rgb")
     out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
     out["full before"] = (jax.jit(full_before), "rgb")
-    def full(kernel, histogram=contour._histogram):
+    def full(kernel):
         def fn(x):
-            with mock.patch.object(label_kernel, "LABEL_KERNEL", kernel), \
-                    mock.patch.object(contour, "_histogram", histogram):
+            with mock.patch.object(label_kernel, "LABEL_KERNEL", kernel):
                 return contour.contour_heading(PAPER, x)
         return jax.jit(fn)
 
     out["full xla"] = (full("xla"), "rgb")
     out["full kernel"] = (full("pallas"), "rgb")
-    out["full kernel dot"] = (full("pallas", contour._histogram_dot), "rgb")
     return out
 
 
@@ -239,12 +229,7 @@ def loop_rows(batch: int, min_time: float) -> list:
     steps = batch * episode_steps(2.0, 20.0)
     row, outs = {"loop": "contour 160x120", "batch": batch}, {}
     for name, exe in exes.items():
-        state = {"i": 0}
-
-        def call(exe=exe, state=state):
-            state["i"] += 1
-            return jax.block_until_ready(exe(keys[state["i"] % len(keys)]))
-
+        call = rotating_call(exe, [(k,) for k in keys])
         outs[name] = jax.device_get(exe(keys[0]))
         call()
         row[name] = steps / time_calls(call, min_time, 3)["median_s"]
@@ -302,12 +287,7 @@ def main(argv=None):
             results = {}
             for name, exe in compiled.items():
                 inputs = arg[fns[name][1]]
-                state = {"i": 0}
-
-                def call(exe=exe, inputs=inputs, state=state):
-                    state["i"] += 1
-                    return jax.block_until_ready(exe(inputs[state["i"] % len(inputs)]))
-
+                call = rotating_call(exe, [(x,) for x in inputs])
                 results[name] = jax.device_get(exe(inputs[0]))
                 call()  # warm-up
                 t = time_calls(call, args.min_time, 5)

@@ -20,6 +20,8 @@ The outer Moore-neighbour boundary of the chosen region is traced on the host by
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -33,6 +35,7 @@ from jaxheading._image import (
     pixel_grid,
     split_batch,
 )
+from jaxheading._image import level_histogram as _histogram
 from jaxheading._kernels import dispatch
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
@@ -67,36 +70,6 @@ class ContourResult:
     box: jax.Array  # (4,) int32 inclusive pixel indices x0, y0, x1, y1
     area: jax.Array  # int32 pixels in the chosen region
     mask: jax.Array  # (H, W) bool, the chosen region
-
-
-def _histogram(levels):
-    """256-bin histogram of `(H, W)` grey levels, counted per image row and then summed.
-
-    One bin per level and row: a dark frame puts ~100k pixels into a few levels, and a
-    GPU applies atomic adds on one address one after another; split by rows, each address
-    gets at most W. On an H100 this made the histogram 9.7x faster at 640x480.
-    """
-    h = levels.shape[0]
-    rows = jnp.broadcast_to(jnp.arange(h)[:, None], levels.shape)
-    return jnp.zeros((h, 256), jnp.int32).at[rows, levels].add(1).sum(0)
-
-
-def _histogram_dot(levels, per_row: bool = False):
-    """The same 256 counts as one matrix product: level = 16 * high nibble + low nibble,
-    so counts[hi, lo] = onehot(hi)^T @ onehot(lo), a (16, P) x (P, 16) product.
-
-    Made for a GPU, where it runs on the matrix units with no atomics at all. The one-hots
-    are 0/1 in bfloat16 and the sums float32, exact up to 2^24 > `_MAX_PIXELS`. `per_row`
-    keeps one 16x16 product per image row and sums them (more, smaller products).
-    """
-    nibble = jnp.arange(16, dtype=jnp.int32)
-    hi = ((levels[..., None] >> 4) == nibble).astype(jnp.bfloat16)
-    lo = ((levels[..., None] & 15) == nibble).astype(jnp.bfloat16)
-    spec = "hwi,hwj->hij" if per_row else "hwi,hwj->ij"
-    counts = jnp.einsum(spec, hi, lo, preferred_element_type=jnp.float32)
-    if per_row:
-        counts = counts.sum(0)
-    return counts.reshape(256).astype(jnp.int32)
 
 
 def _otsu_from_hist(hist):
@@ -140,10 +113,11 @@ def otsu_threshold(image) -> jax.Array:
 
 
 def _shift(x, dy: int, dx: int, fill):
-    """x shifted so out[y, x] = x[y - dy, x - dx], with `fill` where that falls outside."""
-    h, w = x.shape
-    padded = jnp.pad(x, ((1, 1), (1, 1)), constant_values=fill)
-    return lax.dynamic_slice(padded, (1 - dy, 1 - dx), (h, w))
+    """x shifted so out[..., y, x] = x[..., y - dy, x - dx], with `fill` where that falls
+    outside (over the last two axes)."""
+    *lead, h, w = x.shape
+    padded = jnp.pad(x, [(0, 0)] * len(lead) + [(1, 1), (1, 1)], constant_values=fill)
+    return padded[..., 1 - dy: 1 - dy + h, 1 - dx: 1 - dx + w]
 
 
 def label_components(mask, jumps: int = 2, kernel: str | None = None) -> jax.Array:
@@ -169,7 +143,7 @@ def _kernel_choice(kernel):
 def _pixels(blocks, shape):
     """A per-2x2-block array at pixel resolution, cut to `shape`."""
     h, w = shape
-    return jnp.repeat(jnp.repeat(blocks, 2, axis=0), 2, axis=1)[:h, :w]
+    return jnp.repeat(jnp.repeat(blocks, 2, axis=-2), 2, axis=-1)[..., :h, :w]
 
 
 def _label_xla(mask, jumps: int = 2) -> jax.Array:
@@ -188,12 +162,33 @@ def _label_xla(mask, jumps: int = 2) -> jax.Array:
     fall and stay inside the component, so the fixed point is the component's first pixel.
     Only blocks with news scatter: a scatter from every node would pile thousands of
     atomic updates onto each root, which a GPU serialises.
+
+    Under vmap the rounds run on the whole batch at once (`_label_rounds`), until no image
+    has news: a round without news changes nothing, so the finished images need none of
+    the per-image selects that vmap would put around every round.
     """
-    h, w = mask.shape
+    return _label_rounds(jumps)(mask)
+
+
+@functools.cache
+def _label_rounds(jumps: int):
+    @jax.custom_batching.custom_vmap
+    def one(mask):
+        return _label_batch(mask[None], jumps)[0]
+
+    @one.def_vmap
+    def batched(axis_size, in_batched, mask):
+        return _label_batch(mask, jumps), True
+    return one
+
+
+def _label_batch(mask, jumps: int):
+    """`_label_xla` of a (B, H, W) mask, all images in each round."""
+    nimg, h, w = mask.shape
     n = h * w
-    m = jnp.pad(mask, ((0, h % 2), (0, w % 2)))
-    a, b, c, d = m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2]
-    bh, bw = a.shape
+    m = jnp.pad(mask, ((0, 0), (0, h % 2), (0, w % 2)))
+    a, b, c, d = (m[:, i::2, j::2] for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
+    bh, bw = a.shape[1:]
     nb = bh * bw
     first = label_kernel.block_planes(mask)[1]  # n: empty
     # Block (i, j) joins (i, j + 1), (i + 1, j), (i + 1, j + 1), (i + 1, j - 1) when:
@@ -216,21 +211,30 @@ def _label_xla(mask, jumps: int = 2) -> jax.Array:
             best = jnp.minimum(best, jnp.where(link, _shift(labels, dy, dx, n), n))
         return best
 
+    image = jnp.arange(nimg)[:, None]
+    background = jnp.full((nimg, 1), n, jnp.int32)
+
     def round_(state):
         parent, _ = state
-        labels = parent[:nb].reshape(bh, bw)
+        labels = parent[:, :nb].reshape(nimg, bh, bw)
         best = neighbour_min(labels)
         news = best < labels
-        hooked = parent.at[jnp.where(news, node_of(labels), nb + 1).ravel()].min(
-            best.ravel(), mode="drop")
-        hooked = jnp.minimum(hooked, jnp.append(best.ravel(), n))
+        best = best.reshape(nimg, nb)
+        # min with the own news first, then the scatter-min into that fresh array: the same
+        # values in either order, and the scatter need not copy `parent` to work in place
+        hooked = jnp.minimum(parent, jnp.concatenate([best, background], axis=1))
+        hooked = hooked.at[image, jnp.where(news, node_of(labels), nb + 1).reshape(nimg, nb)
+                           ].min(best, mode="drop")
         for _ in range(jumps):
-            hooked = hooked[node_of(hooked)]
-        return hooked, jnp.any(hooked != parent)
+            hooked = jnp.take_along_axis(hooked, node_of(hooked), axis=1)
+        # A round without news changes nothing (linked blocks then share one value, a
+        # member's, whose block points at it): news is the test, not hooked != parent,
+        # which would keep both alive and copy the parents every round.
+        return hooked, jnp.any(news)
 
-    parent = jnp.append(first.ravel(), n)
+    parent = jnp.concatenate([first.reshape(nimg, nb), background], axis=1)
     parent = lax.while_loop(lambda s: s[1], round_, (parent, True))[0]
-    return jnp.where(mask, _pixels(parent[:nb].reshape(bh, bw), mask.shape), n)
+    return jnp.where(mask, _pixels(parent[:, :nb].reshape(nimg, bh, bw), (h, w)), n)
 
 
 def _largest_component(mask, kernel: str | None = None):

@@ -20,7 +20,7 @@ ever written is a member of the node's set, so a stale read in the merge yields 
 ancestor, never a wrong set, and each union loop ends (its larger value falls every round).
 
 No pass count depends on the image: two kernels, each block's loops as long as its chains.
-`JAXHEADING_LABEL_KERNEL` (`jaxheading._kernels.KERNELS`; "xla" by default, for now)
+`JAXHEADING_LABEL_KERNEL` (`jaxheading._kernels.KERNELS`; "xla" by default, as measured)
 picks it or the XLA twin in `jaxheading.contour`; tests run it in Pallas's interpreter,
 where the atomics of a program go lane by lane (`_atomic_min`, `_atomic_add`).
 """
@@ -39,8 +39,9 @@ from jaxheading._kernels import kernel_setting
 
 __all__ = ["LABEL_KERNEL", "BLOCK", "WARPS", "block_planes", "block_roots"]
 
-# "xla" by default until the compiled kernel has been measured against XLA on a GPU
-# (BENCHMARKS.md, "Labelling as block union-find"); "auto" or "pallas" opt in
+# "xla" by default: compiled on an H100 the kernel is 8x slower than the XLA rounds, its
+# merge pass 86% of the time (BENCHMARKS.md, "Labelling as block union-find"); "auto" or
+# "pallas" opt in
 LABEL_KERNEL = kernel_setting("JAXHEADING_LABEL_KERNEL", "xla")
 BLOCK, WARPS = 1024, 4  # blocks per program and its warps
 _INT_MAX = jnp.iinfo(jnp.int32).max
@@ -54,13 +55,13 @@ _EARLIER = (((0, -1), 1 | 4, 2 | 8),  # left: my left column, its right column
 
 
 def block_planes(mask):
-    """(bits, first) of a boolean (H, W) mask, each (ceil(H/2), ceil(W/2)) int32: the 2x2
+    """(bits, first) of a boolean (..., H, W) mask, each (..., ceil(H/2), ceil(W/2)) int32: the 2x2
     block's pixels as bits (above), and the raster index of its first foreground pixel
     (H * W for an empty block)."""
-    h, w = mask.shape
-    m = jnp.pad(mask, ((0, h % 2), (0, w % 2)))
-    a, b, c, d = m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2]
-    bh, bw = a.shape
+    *lead, h, w = mask.shape
+    m = jnp.pad(mask, [(0, 0)] * len(lead) + [(0, h % 2), (0, w % 2)])
+    a, b, c, d = (m[..., i::2, j::2] for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
+    bh, bw = a.shape[-2:]
     top = 2 * w * jnp.arange(bh, dtype=jnp.int32)[:, None] + 2 * jnp.arange(bw, dtype=jnp.int32)
     first = jnp.select([a, b, c, d], [top, top + 1, top + w, top + w + 1], h * w)
     bits = a.astype(jnp.int32) | b << 1 | c << 2 | d << 3

@@ -21,7 +21,6 @@ import jaxheading
 from jaxheading import ContourParams, contour, contour_heading, label_components, moore_boundary
 from jaxheading import label_kernel as label_kernel_module
 from jaxheading._image import grey_levels
-from jaxheading.runtime.conventions import MAX_PIXELS
 
 EIGHT = np.ones((3, 3), dtype=int)  # scipy structuring element for 8-connectivity
 PAPER = ContourParams(mode="paper")  # the method as the paper states it: what the refs do
@@ -155,24 +154,14 @@ def test_otsu_single_level_returns_that_level():
 
 
 @pytest.mark.parametrize("kind", ["uniform", "dark", "one level", "one row"])
-@pytest.mark.parametrize("per_row", [False, True])
-def test_both_histograms_equal_numpy_bincount(kind, per_row):
+def test_the_histogram_equals_numpy_bincount(kind):
     rng = np.random.default_rng(7)
     levels = {"uniform": rng.integers(0, 256, (48, 64)),
               "dark": np.minimum(rng.geometric(0.3, (48, 64)) - 1, 255),  # a few hot bins
               "one level": np.full((48, 64), 255),
               "one row": rng.integers(0, 256, (1, 640))}[kind]
     expected = np.bincount(levels.ravel(), minlength=256)
-    levels = jnp.asarray(levels, jnp.int32)
-    np.testing.assert_array_equal(contour._histogram(levels), expected)
-    np.testing.assert_array_equal(contour._histogram_dot(levels, per_row), expected)
-
-
-def test_the_matrix_histogram_stays_exact_at_the_pixel_limit():
-    # Every pixel in one bin, as many as method b takes: the float32 sum is exact to 2^24.
-    side = int(np.sqrt(MAX_PIXELS))
-    counts = jax.jit(contour._histogram_dot)(jnp.full((side, side), 17, jnp.int32))
-    assert int(counts[17]) == side * side and int(counts.sum()) == side * side
+    np.testing.assert_array_equal(contour._histogram(jnp.asarray(levels, jnp.int32)), expected)
 
 
 # --------------------------------------------------------------------------- grey conversion
@@ -334,6 +323,23 @@ def test_labels_many_tiny_components():
 @pytest.mark.parametrize("fill", [False, True])
 def test_labels_trivial_masks(fill):
     assert_labels(np.full((9, 11), fill))
+
+
+def test_labels_of_a_batch_whose_images_need_different_round_counts():
+    """Under vmap all images run the rounds until the slowest has settled (`_label_rounds`):
+    an empty, a full and a random mask finish long before a spiral and a serpentine. Each
+    must still get scipy's labels, in a flat and in a nested batch."""
+    rng = np.random.default_rng(11)
+    spiral = square_spiral(63)
+    h, w = spiral.shape
+    masks = np.stack([np.zeros((h, w), bool), spiral, rng.random((h, w)) < 0.5,
+                      serpentine(h, w), np.ones((h, w), bool), diagonal_spiral(32)[:h, :w]])
+    want = np.stack([expected_labels(m) for m in masks])
+    flat = np.asarray(jax.jit(jax.vmap(label_components))(jnp.asarray(masks)))
+    nested = np.asarray(jax.jit(jax.vmap(jax.vmap(label_components)))(
+        jnp.asarray(masks).reshape(2, 3, h, w)))
+    np.testing.assert_array_equal(flat, want)
+    np.testing.assert_array_equal(nested.reshape(want.shape), want)
 
 
 # --------------------------------------------------------------------------- largest box
