@@ -7,12 +7,15 @@ tunnel frames already on the device, ending in a per-image sum so that nothing b
 prefix is computed; a stage's cost is its row's time less the row before:
 
   dark          the dark channel (min over RGB, patch x patch min filter)
-  + airlight    and the airlight by lax.top_k
+  + airlight    and the airlight as method a finds it in uint8 frames: from a histogram
+                of the dark channel's 256 levels (`depth._airlight_levels`)
   + depth       and the transmission's second dark channel, eq. 1 and eq. 2
   + closing     and the grey closing
   + kmeans      and the K-means (the whole method but the centroid)
   full argmin   `depth_heading` with the K-means labels by an argmin (as it was)
-  full          `depth_heading` as it is: the labels by `_nearest`, fused into the sums
+  full topk     `depth_heading` with the airlight by lax.top_k (as it was)
+  full          `depth_heading` as it is: the labels by `_nearest`, fused into the sums,
+                and the airlight from the histogram
 
 The full rows must give identical outputs. Timing: median of repeated calls after one
 untimed warm-up, each ending in block_until_ready; inputs rotate over three batches.
@@ -52,7 +55,7 @@ def _prefix(stop: str):
         dark = depth.dark_channel(x, P.patch)
         if stop == "dark":
             return dark.sum()
-        light = jnp.maximum(depth._airlight(x, dark, P.airlight_fraction), 1e-3)
+        light = jnp.maximum(depth._airlight(x, dark, P.airlight_fraction, True), 1e-3)
         if stop == "airlight":
             return light.sum()
         t = jnp.clip(1.0 - P.omega * depth.dark_channel(x / light, P.patch), P.t_min, 1.0)
@@ -77,7 +80,14 @@ def pipelines() -> dict:
         with mock.patch.object(depth, "_nearest", nearest):
             return depth.depth_heading(P, x)
 
+    def full_topk(x):  # the airlight by lax.top_k, as it was
+        airlight = lambda image, dark, fraction, quantised: topk_airlight(image, dark, fraction)
+        with mock.patch.object(depth, "_airlight", airlight):
+            return depth.depth_heading(P, x)
+
+    topk_airlight = depth._airlight
     out["full argmin"] = (full_argmin, "rgb")
+    out["full topk"] = (full_topk, "rgb")
     out["full"] = (lambda x: depth.depth_heading(P, x), "rgb")
     return out
 
@@ -120,7 +130,7 @@ def main(argv=None):
         if name in args.profile.split(","):
             rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
-    pairs = {"kmeans": ("full argmin", "full")}
+    pairs = {"kmeans": ("full argmin", "full"), "airlight": ("full topk", "full")}
     same = {k: all(np.array_equal(a, b) for a, b in zip(
                 jax.tree.leaves(results[x]), jax.tree.leaves(results[y]), strict=True))
             for k, (x, y) in pairs.items() if x in results and y in results}

@@ -26,6 +26,7 @@ from jaxheading import rate as _rate
 from jaxheading._image import (
     as_float,
     finite_image,
+    level_histogram,
     map_images,
     pixel_grid,
     split_batch,
@@ -146,20 +147,59 @@ def _cluster_sizes(labels, k: int):
     return (labels[:, None] == jnp.arange(k, dtype=labels.dtype)).sum(0, dtype=jnp.int32)
 
 
-def _airlight(image, dark, fraction: float):
-    """l per channel: the brightest value among the top `fraction` dark-channel pixels."""
+def _airlight(image, dark, fraction: float, quantised: bool = False):
+    """l per channel: the brightest value among the top `fraction` dark-channel pixels,
+    lax.top_k's choice of them (the n_top largest, ties to the lower raster index).
+
+    `quantised`: the image came as uint8, so the dark channel holds the 256 values u / 255;
+    then on a GPU `_airlight_levels` finds the same pixels without a sort. On a CPU top_k
+    stays: its sort is cheap there, and XLA's CPU scatter makes the histogram 6x slower
+    (14 against 2.5 ms per 640x480 frame on 2 cores)."""
     h, w, c = image.shape
     n_top = max(1, int(round(fraction * h * w)))
-    _, top = lax.top_k(dark.ravel(), n_top)
-    return image.reshape(-1, c)[top].max(0)
+
+    def by_sort():
+        _, top = lax.top_k(dark.ravel(), n_top)
+        return image.reshape(-1, c)[top].max(0)
+
+    if not quantised:
+        return by_sort()
+    levels = lambda: _airlight_levels(image, jnp.round(dark * 255.0).astype(jnp.int32), n_top)
+    return lax.platform_dependent(cuda=levels, default=by_sort)
+
+
+def _airlight_levels(image, levels, n_top: int):
+    """`_airlight` from integer dark-channel levels 0..255: the level t of the n_top-th
+    largest pixel from a 256-bin histogram; every pixel above t; then the ties at t in
+    raster order, whole rows by their counts and the one row where the count runs out by
+    ranks. top_k of k = 0.1% of a frame is a sort on a GPU (19 of method a's 73 us per
+    640x480 frame on an H100); this is a histogram and two reductions."""
+    h, w, _ = image.shape
+    hist = level_histogram(levels)
+    at_least = jnp.cumsum(hist[::-1])[::-1]  # pixels at level >= t
+    t = jnp.max(jnp.where(at_least >= n_top, jnp.arange(256), 0))
+    wanted = n_top - (at_least[t] - hist[t])  # ties at t to take, >= 1
+    tie = levels == t
+    per_row = tie.sum(1, dtype=jnp.int32)
+    before = jnp.cumsum(per_row) - per_row  # ties in the rows above
+    whole = before + per_row <= wanted
+    last = jnp.argmin(whole)  # the first row not taken whole (0 when all are)
+    row_tie = tie[last]
+    rank = jnp.cumsum(row_tie) - row_tie
+    left = jnp.where(whole[last], 0, wanted - before[last])
+    masked_max = lambda values, take: jnp.max(
+        jnp.where(take[..., None], values, -jnp.inf), axis=tuple(range(take.ndim)))
+    return jnp.maximum(masked_max(image, (levels > t) | (tie & whole[:, None])),
+                       masked_max(image[last], row_tie & (rank < left)))
 
 
 def _depth_core(params: DepthParams, image) -> DepthResult:
     image, finite = finite_image(image)
+    quantised = image.dtype == jnp.uint8
     image = as_float(image)  # (H, W, C)
     h, w, _ = image.shape
     dark = dark_channel(image, params.patch)
-    light = jnp.maximum(_airlight(image, dark, params.airlight_fraction), 1e-3)
+    light = jnp.maximum(_airlight(image, dark, params.airlight_fraction, quantised), 1e-3)
     transmission = 1.0 - params.omega * dark_channel(image / light, params.patch)
     transmission = jnp.clip(transmission, params.t_min, 1.0)
     depth = -jnp.log(transmission) / params.scattering

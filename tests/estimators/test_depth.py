@@ -355,5 +355,10 @@ def test_the_airlight_equals_a_stable_sort_even_with_ties(kind):
         dark = dark_channel(x, patch)
         for fraction in (0.001, 0.05, 0.3, 1.0):
             want = _airlight_reference(np.asarray(x), np.asarray(dark), fraction)
-            got = jax.jit(depth._airlight, static_argnums=2)(x, dark, fraction)
+            got = jax.jit(depth._airlight, static_argnums=(2, 3))(x, dark, fraction)
             np.testing.assert_array_equal(got, want, err_msg=f"fraction {fraction}")
+            if img.dtype == np.uint8:  # and by the histogram, as a GPU takes uint8 frames
+                n_top = max(1, int(round(fraction * dark.size)))
+                levels = jnp.round(dark * 255.0).astype(jnp.int32)
+                got = jax.jit(depth._airlight_levels, static_argnums=2)(x, levels, n_top)
+                np.testing.assert_array_equal(got, want, err_msg=f"levels, {fraction}")
