@@ -5,14 +5,16 @@
 Rows, each `train.cnn_train.make_step` (the paper's MAPE loss, Adam) on random 128x128
 inputs already on the device, at float32 and at bfloat16 (`TrainSettings.precision`):
 
-  step P windowed   the max-pools as `nnx.max_pool` (a reduce_window, differentiated
-                    through select_and_scatter), as it was
-  step P            the max-pools as `jaxheading.cnn.max_pool` (a reshape and a max)
+  step P before     as it was: every convolution by `nnx.Conv` (cuDNN on a GPU), then
+                    ReLU, then pool
+  step P conv       the one-channel first convolution by `jaxheading.cnn.conv_valid` (a
+                    patch matmul)
+  step P            as it is (`jaxheading.cnn.conv_block`): also the pool before the ReLU
   grad P            the loss and its gradient alone (no optimizer update)
   forward P         the loss alone
 
-The windowed and reshaped steps must give the same loss (the forward pass is the same);
-their updated parameters differ only where a pool window holds a tie. Timing: median of
+"before" and the step as it is start from the same parameters and batch; their losses
+and updated parameters differ by rounding (another summation order). Timing: median of
 repeated calls after one untimed warm-up, each ending in block_until_ready; inputs rotate
 over three batches.
 """
@@ -41,9 +43,9 @@ from jaxheading import cnn
 from jaxheading.train import cnn_train
 from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step, mape
 
-
-def windowed_pool(x):
-    return nnx.max_pool(x, (2, 2), strides=(2, 2))
+VARIANTS = {" before": lambda conv, x: cnn.max_pool(nnx.relu(conv(x))),
+            " conv": lambda conv, x: cnn.max_pool(nnx.relu(cnn.conv_valid(conv, x))),
+            "": cnn.conv_block}
 
 
 def steps(batch: int) -> dict:
@@ -55,13 +57,12 @@ def steps(batch: int) -> dict:
         graphdef, _ = nnx.split(model)
         optimizer = make_optimizer(settings)
         short = "f32" if precision == "float32" else "bf16"
-        for name, pool in ((f"step {short} windowed", windowed_pool),
-                           (f"step {short}", cnn.max_pool)):
-            def traced(*args, pool=pool, graphdef=graphdef, optimizer=optimizer,
+        for suffix, block in VARIANTS.items():
+            def traced(*args, block=block, graphdef=graphdef, optimizer=optimizer,
                        settings=settings):
-                with mock.patch.object(cnn, "max_pool", pool):
+                with mock.patch.object(cnn, "conv_block", block):
                     return make_step(graphdef, optimizer, settings)(*args)
-            out[name] = (traced, settings)
+            out[f"step {short}{suffix}"] = (traced, settings)
         net = cnn_train._step_graphdef(graphdef, settings)
 
         def loss(params, x, y, key, net=net):
@@ -110,11 +111,11 @@ def main(argv=None):
         progress(json.dumps(rows[-1]))
     agree = {}
     for short in ("f32", "bf16"):
-        before, after = results[f"step {short} windowed"], results[f"step {short}"]
+        before, after = results[f"step {short} before"], results[f"step {short}"]
         diffs = [float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max())
                  for a, b in zip(jax.tree.leaves(before[0]), jax.tree.leaves(after[0]),
                                  strict=True)]
-        agree[short] = {"same_loss": bool(before[2] == after[2]),
+        agree[short] = {"loss_diff": float(abs(before[2] - after[2])),
                         "max_param_diff": max(diffs)}
     if args.out:
         with open(args.out, "w") as f:
@@ -124,7 +125,7 @@ def main(argv=None):
     print("| row | images/s | ms per step |\n|---|---:|---:|")
     for r in rows:
         print(f"| {r['name']} | {r['images_per_s']:,.0f} | {1e3 * r['median_s']:.3f} |")
-    print("\nwindowed vs reshaped pool: " + json.dumps(agree))
+    print("\nbefore vs as it is: " + json.dumps(agree))
     print_profiles(rows)
 
 

@@ -88,6 +88,36 @@ def max_pool(x):
     return x.reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
 
 
+def conv_valid(conv: nnx.Conv, x):
+    """`conv(x)` for the network's 'VALID', stride-1 convolutions on `(B, H, W, C)`.
+
+    A one-channel input (the first layer) goes as its k*k-wide patches times the (k*k, F)
+    kernel: cuDNN runs a one-channel input on a generic kernel without the matrix units
+    (on an H100 it was the bfloat16 step's largest kernel, 19% of the step), while a
+    matmul uses them; the step went 1.18x faster (BENCHMARKS.md). Same dtypes as flax:
+    inputs, kernel and bias in `conv.dtype`, else their common type.
+    """
+    if conv.in_features != 1:
+        return conv(x)
+    kh, kw = conv.kernel_size
+    oh, ow = x.shape[1] - kh + 1, x.shape[2] - kw + 1
+    patches = jnp.stack([x[:, i: i + oh, j: j + ow, 0] for i in range(kh) for j in range(kw)],
+                        axis=-1)
+    kernel, bias = conv.kernel[...], conv.bias[...]
+    dtype = conv.dtype or jnp.result_type(x, kernel)
+    y = jnp.matmul(patches.astype(dtype), kernel.reshape(kh * kw, -1).astype(dtype),
+                   precision=conv.precision)
+    return y + bias.astype(dtype)
+
+
+def conv_block(conv: nnx.Conv, x):
+    """One feature block: the convolution, its 2x2 max-pool, then the ReLU. The paper's
+    order is ReLU then pool; both give the same values and the same gradient (the ReLU is
+    monotone, and its gradient is 0 wherever the window's maximum is <= 0), but this way
+    the ReLU and its gradient run on a quarter of the elements."""
+    return nnx.relu(max_pool(conv_valid(conv, x)))
+
+
 class HeadingCNN(nnx.Module):
     """(B, size, size, 1) float in [0, 1] -> (B,) sx in [0, 1].
 
@@ -115,7 +145,7 @@ class HeadingCNN(nnx.Module):
         """(B,) float32, the head's output before the sigmoid: what says whether the net is
         sane (a NaN or inf logit has a sigmoid that may still look like a position)."""
         for conv in self.convs:
-            x = max_pool(nnx.relu(conv(x)))
+            x = conv_block(conv, x)
         x = nnx.relu(self.dense(x.reshape(x.shape[0], -1)))
         x = self.dropout(x, deterministic=key is None, rngs=key)
         # the sigmoid and the losses in float32 whatever the compute dtype (a no-op at it)

@@ -409,3 +409,52 @@ def test_max_pool_equals_block_reduce_and_its_gradient_the_windowed_pool(shape):
     graphdef, params = nnx.split(model)
     grad = jax.grad(lambda p: nnx.merge(graphdef, p)(jnp.zeros((2, 128, 128, 1))).sum())
     assert "select_and_scatter" not in str(jax.make_jaxpr(grad)(params))
+
+
+@pytest.mark.parametrize("dtype", [None, jnp.bfloat16])
+@pytest.mark.parametrize("cin", [1, 3])
+def test_conv_valid_equals_flax_and_scipy(dtype, cin):
+    """The one-channel patch matmul (and the flax path beside it) against nnx.Conv and
+    scipy's correlate, values and weight gradients, in float32 and in bfloat16."""
+    from scipy.signal import correlate
+
+    from jaxheading.cnn import conv_valid
+    conv = nnx.Conv(cin, 4, (3, 3), padding="VALID", dtype=dtype, rngs=nnx.Rngs(2))
+    conv.bias[...] = jax.random.normal(jax.random.key(3), (4,))
+    x = jax.random.uniform(jax.random.key(4), (2, 9, 7, cin))
+    ours, flax = conv_valid(conv, x), conv(x)
+    assert ours.dtype == flax.dtype == (dtype or jnp.float32)
+    tol = dict(rtol=1e-2, atol=1e-2) if dtype else dict(rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ours, np.float32), np.asarray(flax, np.float32),
+                               **tol)
+    k, bias = np.asarray(conv.kernel[...], np.float64), np.asarray(conv.bias[...], np.float64)
+    ref = np.stack([[sum(correlate(np.asarray(x[n, ..., c], np.float64), k[..., c, f],
+                                   mode="valid") for c in range(cin)) + bias[f]
+                     for f in range(4)] for n in range(2)]).transpose(0, 2, 3, 1)
+    np.testing.assert_allclose(np.asarray(ours, np.float32), ref, **tol)
+    graphdef, params = nnx.split(conv)
+    grads = [jax.grad(lambda p, f=f: (f(nnx.merge(graphdef, p), x).astype(jnp.float32)
+                                      ** 2).sum())(params)
+             for f in (conv_valid, lambda c, x: c(x))]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1]), strict=True):
+        np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32),
+                                   rtol=5e-2 if dtype else 1e-4, atol=5e-2 if dtype else 1e-4)
+
+
+def test_pool_then_relu_equals_the_papers_relu_then_pool_values_and_gradient():
+    """`conv_block` pools before the ReLU: the same outputs and weight gradients as ReLU
+    then pool, with a third of the pre-activations negative and windows that are all."""
+    from jaxheading.cnn import conv_block, conv_valid, max_pool
+    conv = nnx.Conv(1, 8, (3, 3), padding="VALID", rngs=nnx.Rngs(5))
+    conv.bias[...] = jnp.linspace(-0.6, 0.2, 8)
+    x = jax.random.uniform(jax.random.key(6), (3, 21, 17, 1))
+    papers = lambda c, x: max_pool(nnx.relu(conv_valid(c, x)))
+    pre = conv_valid(conv, x)
+    assert 0.2 < float((pre < 0).mean()) < 0.8
+    np.testing.assert_array_equal(conv_block(conv, x), papers(conv, x))
+    graphdef, params = nnx.split(conv)
+    weights = jax.random.normal(jax.random.key(7), papers(conv, x).shape)
+    grads = [jax.grad(lambda p, f=f: (f(nnx.merge(graphdef, p), x) * weights).sum())(params)
+             for f in (conv_block, papers)]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
