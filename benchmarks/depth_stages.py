@@ -7,15 +7,19 @@ tunnel frames already on the device, ending in a per-image sum so that nothing b
 prefix is computed; a stage's cost is its row's time less the row before:
 
   dark          the dark channel (min over RGB, patch x patch min filter)
-  + airlight    and the airlight as method a finds it in uint8 frames: from a histogram
-                of the dark channel's 256 levels (`depth._airlight_levels`)
+  + airlight    and the airlight as method a finds it in uint8 frames: from the uint8
+                dark channel's levels, by counts, and the maxima on the uint8 frame
+                (`depth._airlight_levels`)
   + depth       and the transmission's second dark channel, eq. 1 and eq. 2
   + closing     and the grey closing
   + kmeans      and the K-means (the whole method but the centroid)
   full argmin   `depth_heading` with the K-means labels by an argmin (as it was)
-  full topk     `depth_heading` with the airlight by lax.top_k (as it was)
+  full topk     `depth_heading` with the airlight by lax.top_k (as on 2026-12-21)
+  full histogram  with the airlight from a scattered 256-bin histogram of the dark
+                channel's levels, and masked maxima over (H, W, 3) of the float frame
+                (as on 2026-12-22)
   full          `depth_heading` as it is: the labels by `_nearest`, fused into the sums,
-                and the airlight from the histogram
+                and the airlight by counts
 
 The full rows must give identical outputs. Timing: median of repeated calls after one
 untimed warm-up, each ending in block_until_ready; inputs rotate over three batches.
@@ -30,6 +34,7 @@ from unittest import mock
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from benchmarks._timing import (
     add_output_args,
@@ -43,9 +48,43 @@ from benchmarks._timing import (
 )
 from benchmarks.estimators import tunnel_frames
 from jaxheading import depth
-from jaxheading._image import as_float
+from jaxheading._image import as_float, level_histogram
 
 P = depth.DepthParams()
+
+
+def _float_frame(frame, fraction):
+    h, w, _ = frame.shape
+    return as_float(frame), max(1, int(round(fraction * h * w)))
+
+
+def airlight_topk(frame, dark, fraction):
+    """The airlight by lax.top_k, maxima of the float frame (as on 2026-12-21)."""
+    x, n_top = _float_frame(frame, fraction)
+    return x.reshape(-1, x.shape[-1])[lax.top_k(dark.ravel(), n_top)[1]].max(0)
+
+
+def airlight_histogram(frame, dark, fraction):
+    """The airlight from a scattered 256-bin histogram of the dark channel's levels, and
+    masked maxima over (H, W, 3) of the float frame (as on 2026-12-22)."""
+    x, n_top = _float_frame(frame, fraction)
+    levels = jnp.round(dark * 255.0).astype(jnp.int32)
+    hist = level_histogram(levels)
+    at_least = jnp.cumsum(hist[::-1])[::-1]
+    t = jnp.max(jnp.where(at_least >= n_top, jnp.arange(256), 0))
+    wanted = n_top - (at_least[t] - hist[t])
+    tie = levels == t
+    per_row = tie.sum(1, dtype=jnp.int32)
+    before = jnp.cumsum(per_row) - per_row
+    whole = before + per_row <= wanted
+    last = jnp.argmin(whole)
+    row_tie = tie[last]
+    rank = jnp.cumsum(row_tie) - row_tie
+    left = jnp.where(whole[last], 0, wanted - before[last])
+    masked_max = lambda values, take: jnp.max(
+        jnp.where(take[..., None], values, -jnp.inf), axis=tuple(range(take.ndim)))
+    return jnp.maximum(masked_max(x, (levels > t) | (tie & whole[:, None])),
+                       masked_max(x[last], row_tie & (rank < left)))
 
 
 def _prefix(stop: str):
@@ -55,7 +94,7 @@ def _prefix(stop: str):
         dark = depth.dark_channel(x, P.patch)
         if stop == "dark":
             return dark.sum()
-        light = jnp.maximum(depth._airlight(x, dark, P.airlight_fraction, True), 1e-3)
+        light = jnp.maximum(depth._airlight(image, dark, P.airlight_fraction), 1e-3)
         if stop == "airlight":
             return light.sum()
         t = jnp.clip(1.0 - P.omega * depth.dark_channel(x / light, P.patch), P.t_min, 1.0)
@@ -80,14 +119,15 @@ def pipelines() -> dict:
         with mock.patch.object(depth, "_nearest", nearest):
             return depth.depth_heading(P, x)
 
-    def full_topk(x):  # the airlight by lax.top_k, as it was
-        airlight = lambda image, dark, fraction, quantised: topk_airlight(image, dark, fraction)
-        with mock.patch.object(depth, "_airlight", airlight):
-            return depth.depth_heading(P, x)
+    def with_airlight(airlight):
+        def fn(x):
+            with mock.patch.object(depth, "_airlight", airlight):
+                return depth.depth_heading(P, x)
+        return fn
 
-    topk_airlight = depth._airlight
     out["full argmin"] = (full_argmin, "rgb")
-    out["full topk"] = (full_topk, "rgb")
+    out["full topk"] = (with_airlight(airlight_topk), "rgb")
+    out["full histogram"] = (with_airlight(airlight_histogram), "rgb")
     out["full"] = (lambda x: depth.depth_heading(P, x), "rgb")
     return out
 
@@ -130,7 +170,8 @@ def main(argv=None):
         if name in args.profile.split(","):
             rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
-    pairs = {"kmeans": ("full argmin", "full"), "airlight": ("full topk", "full")}
+    pairs = {"kmeans": ("full argmin", "full"), "airlight": ("full topk", "full"),
+             "airlight counts": ("full histogram", "full")}
     same = {k: all(np.array_equal(a, b) for a, b in zip(
                 jax.tree.leaves(results[x]), jax.tree.leaves(results[y]), strict=True))
             for k, (x, y) in pairs.items() if x in results and y in results}

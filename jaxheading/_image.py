@@ -107,7 +107,7 @@ def pixel_grid(height: int, width: int):
 
 def level_histogram(levels):
     """256-bin histogram of `(H, W)` integer levels 0..255, counted per image row and then
-    summed (methods a and b).
+    summed (method b).
 
     One bin per level and row: a dark frame puts ~100k pixels into a few levels, and a
     GPU applies atomic adds on one address one after another; split by rows, each address

@@ -26,7 +26,6 @@ from jaxheading import rate as _rate
 from jaxheading._image import (
     as_float,
     finite_image,
-    level_histogram,
     map_images,
     pixel_grid,
     split_batch,
@@ -147,39 +146,47 @@ def _cluster_sizes(labels, k: int):
     return (labels[:, None] == jnp.arange(k, dtype=labels.dtype)).sum(0, dtype=jnp.int32)
 
 
-def _airlight(image, dark, fraction: float, quantised: bool = False):
-    """l per channel: the brightest value among the top `fraction` dark-channel pixels,
-    lax.top_k's choice of them (the n_top largest, ties to the lower raster index).
+def _airlight(frame, dark, fraction: float):
+    """l per channel, float32: the brightest value of each channel among the top `fraction`
+    pixels of the dark channel `dark` (float32 `(H, W)`), lax.top_k's choice of them (the
+    n_top largest, ties to the lower raster index).
 
-    `quantised`: the image came as uint8, so the dark channel holds the 256 values u / 255;
-    then on a GPU `_airlight_levels` finds the same pixels without a sort. On a CPU top_k
-    stays: its sort is cheap there, and XLA's CPU scatter makes the histogram 6x slower
-    (14 against 2.5 ms per 640x480 frame on 2 cores)."""
-    h, w, c = image.shape
+    `frame` is `(H, W, C)`, uint8 as it came or float in [0, 1]. A uint8 frame's dark
+    channel holds only the 256 values u / 255, so on a GPU `_airlight_levels` finds the
+    same pixels without a sort, and takes their maxima in uint8 (1 byte a value, not 4;
+    the conversion is monotone, so the max converts to the same float). On a CPU top_k
+    stays: its sort is cheap there (2.5 ms per 640x480 frame on 2 cores)."""
+    h, w, c = frame.shape
     n_top = max(1, int(round(fraction * h * w)))
 
     def by_sort():
         _, top = lax.top_k(dark.ravel(), n_top)
-        return image.reshape(-1, c)[top].max(0)
+        return frame.reshape(-1, c)[top].max(0)
 
-    if not quantised:
+    if frame.dtype != jnp.uint8:
         return by_sort()
-    levels = lambda: _airlight_levels(image, jnp.round(dark * 255.0).astype(jnp.int32), n_top)
-    return lax.platform_dependent(cuda=levels, default=by_sort)
+    levels = lambda: _airlight_levels(frame, jnp.round(dark * 255.0).astype(jnp.int32), n_top)
+    return as_float(lax.platform_dependent(cuda=levels, default=by_sort))
 
 
-def _airlight_levels(image, levels, n_top: int):
-    """`_airlight` from integer dark-channel levels 0..255: the level t of the n_top-th
-    largest pixel from a 256-bin histogram; every pixel above t; then the ties at t in
-    raster order, whole rows by their counts and the one row where the count runs out by
-    ranks. top_k of k = 0.1% of a frame is a sort on a GPU (19 of method a's 73 us per
-    640x480 frame on an H100); this is a histogram and two reductions."""
-    h, w, _ = image.shape
-    hist = level_histogram(levels)
-    at_least = jnp.cumsum(hist[::-1])[::-1]  # pixels at level >= t
-    t = jnp.max(jnp.where(at_least >= n_top, jnp.arange(256), 0))
-    wanted = n_top - (at_least[t] - hist[t])  # ties at t to take, >= 1
+def _airlight_levels(frame, levels, n_top: int):
+    """`_airlight`'s brightest values, in `frame`'s dtype, from integer dark-channel levels
+    0..255 `(H, W)`, with no sort and no scatter:
+    - the level t of the n_top-th largest pixel, bit by bit from the top: t is the largest
+      level with at least n_top pixels at or above it, and each of its 8 bits is one count;
+    - every pixel above t;
+    - then the ties at t in raster order: whole rows by their counts, and the one row where
+      the count runs out by ranks.
+    On a GPU each count is one fused reduction; a 256-bin histogram was a scatter whose
+    atomics on the few levels of a dark frame queue up (3 us of method a per 640x480 frame
+    on an H100, and the sort it replaced 19 us)."""
+    t = jnp.zeros((), jnp.int32)
+    for bit in (128, 64, 32, 16, 8, 4, 2, 1):
+        enough = (levels >= (t | bit)).sum(dtype=jnp.int32) >= n_top
+        t = jnp.where(enough, t | bit, t)
+    above = levels > t
     tie = levels == t
+    wanted = n_top - above.sum(dtype=jnp.int32)  # ties at t to take, >= 1
     per_row = tie.sum(1, dtype=jnp.int32)
     before = jnp.cumsum(per_row) - per_row  # ties in the rows above
     whole = before + per_row <= wanted
@@ -187,19 +194,30 @@ def _airlight_levels(image, levels, n_top: int):
     row_tie = tie[last]
     rank = jnp.cumsum(row_tie) - row_tie
     left = jnp.where(whole[last], 0, wanted - before[last])
-    masked_max = lambda values, take: jnp.max(
-        jnp.where(take[..., None], values, -jnp.inf), axis=tuple(range(take.ndim)))
-    return jnp.maximum(masked_max(image, (levels > t) | (tie & whole[:, None])),
-                       masked_max(image[last], row_tie & (rank < left)))
+    return jnp.maximum(_masked_max(frame, above | (tie & whole[:, None])),
+                       _masked_max(frame[last][None], (row_tie & (rank < left))[None]))
+
+
+def _masked_max(frame, take):
+    """Per channel, the max of `frame` `(H, W, C)` over the pixels where `take` `(H, W)`;
+    the dtype's lowest value where none. As one column reduction of the `(H, W * C)` view:
+    reducing the two major axes of `(H, W, C)` keeps only C outputs and runs slowly on a
+    GPU (7 us per 640x480 frame on an H100)."""
+    h, w, c = frame.shape
+    low = (-jnp.inf if jnp.issubdtype(frame.dtype, jnp.floating)
+           else jnp.iinfo(frame.dtype).min)
+    flat = jnp.where(jnp.repeat(take, c, axis=1), frame.reshape(h, w * c),
+                     jnp.array(low, frame.dtype))
+    return flat.max(0).reshape(w, c).max(0)
 
 
 def _depth_core(params: DepthParams, image) -> DepthResult:
-    image, finite = finite_image(image)
-    quantised = image.dtype == jnp.uint8
-    image = as_float(image)  # (H, W, C)
+    raw, finite = finite_image(image)
+    image = as_float(raw)  # (H, W, C)
     h, w, _ = image.shape
+    frame = raw.reshape(image.shape) if raw.dtype == jnp.uint8 else image  # uint8 as it came
     dark = dark_channel(image, params.patch)
-    light = jnp.maximum(_airlight(image, dark, params.airlight_fraction, quantised), 1e-3)
+    light = jnp.maximum(_airlight(frame, dark, params.airlight_fraction), 1e-3)
     transmission = 1.0 - params.omega * dark_channel(image / light, params.patch)
     transmission = jnp.clip(transmission, params.t_min, 1.0)
     depth = -jnp.log(transmission) / params.scattering

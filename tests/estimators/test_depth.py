@@ -13,6 +13,7 @@ import pytest
 import scipy.ndimage as ndi
 
 from jaxheading import DepthParams, depth, depth_heading
+from jaxheading._image import as_float
 from jaxheading.depth import dark_channel, grey_closing, kmeans_1d
 
 depth_jit = jax.jit(depth_heading)
@@ -139,7 +140,7 @@ def dcp_depth_reference(img, p: DepthParams):
     dark = ndi.minimum_filter(img.min(-1), size=p.patch)  # exact float32 values
     n_top = max(1, int(round(p.airlight_fraction * h * w)))
     # The n_top largest dark-channel pixels, ties to the lower raster index (lax.top_k's rule).
-    top = np.argsort(-dark.ravel(), kind="stable")[:n_top]
+    top = np.argsort(-dark.ravel().astype(np.float64), kind="stable")[:n_top]
     airlight = img.reshape(-1, c)[top].max(0)
     light = np.maximum(airlight.astype(np.float64), 1e-3)
     t = 1.0 - p.omega * ndi.minimum_filter((img / light).min(-1), size=p.patch)
@@ -334,7 +335,8 @@ def test_bad_image_raises():
 def _airlight_reference(img, dark, fraction):
     """The n_top largest dark-channel pixels, ties to the lower raster index, by a sort."""
     h, w, c = img.shape
-    top = np.argsort(-dark.ravel(), kind="stable")[: max(1, int(round(fraction * h * w)))]
+    n_top = max(1, int(round(fraction * h * w)))
+    top = np.argsort(-dark.ravel().astype(np.float64), kind="stable")[:n_top]
     return img.reshape(-1, c)[top].max(0)
 
 
@@ -350,15 +352,17 @@ def test_the_airlight_equals_a_stable_sort_even_with_ties(kind):
                                                   np.full((37, 53), 200),
                                                   rng.integers(0, 256, (37, 53))]
                                                  ).astype(np.uint8)}[kind]()
-    x = jnp.asarray(img, jnp.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
+    x = as_float(jnp.asarray(img))
     for patch in (1, 3):
         dark = dark_channel(x, patch)
         for fraction in (0.001, 0.05, 0.3, 1.0):
             want = _airlight_reference(np.asarray(x), np.asarray(dark), fraction)
-            got = jax.jit(depth._airlight, static_argnums=(2, 3))(x, dark, fraction)
+            got = jax.jit(depth._airlight, static_argnums=2)(jnp.asarray(img), dark, fraction)
             np.testing.assert_array_equal(got, want, err_msg=f"fraction {fraction}")
-            if img.dtype == np.uint8:  # and by the histogram, as a GPU takes uint8 frames
+            if img.dtype == np.uint8:  # and by the levels, as a GPU takes uint8 frames
                 n_top = max(1, int(round(fraction * dark.size)))
-                levels = jnp.round(dark * 255.0).astype(jnp.int32)
-                got = jax.jit(depth._airlight_levels, static_argnums=2)(x, levels, n_top)
-                np.testing.assert_array_equal(got, want, err_msg=f"levels, {fraction}")
+                levels = ndi.minimum_filter(img.min(-1), size=patch)
+                got = jax.jit(depth._airlight_levels, static_argnums=2)(img, levels, n_top)
+                np.testing.assert_array_equal(got, _airlight_reference(img, levels, fraction))
+                assert got.dtype == np.uint8  # and the same as the float frame's, converted:
+                np.testing.assert_array_equal(as_float(got), want, err_msg=f"levels {fraction}")
