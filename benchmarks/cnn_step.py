@@ -10,6 +10,10 @@ inputs already on the device, at float32 and at bfloat16 (`TrainSettings.precisi
   step P conv       the one-channel first convolution by `jaxheading.cnn.conv_valid` (a
                     patch matmul)
   step P            as it is (`jaxheading.cnn.conv_block`): also the pool before the ReLU
+  step P threaded   as it is, each call's parameters and optimizer state fed to the next,
+                    as the training loop does
+  step P donated    that, with the parameters and optimizer state donated to the step
+                    (`jax.jit(donate_argnums=(0, 1))`: updated in place)
   grad P            the loss and its gradient alone (no optimizer update)
   forward P         the loss alone
 
@@ -26,6 +30,7 @@ import json
 from unittest import mock
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -48,6 +53,20 @@ VARIANTS = {" before": lambda conv, x: cnn.max_pool(nnx.relu(conv(x))),
             "": cnn.conv_block}
 
 
+def threaded_call(exe, params, opt_state, arg_sets):
+    """A training loop's call of `exe`: each step's parameters and optimizer state feed the
+    next; the other arguments rotate over `arg_sets`; it ends in block_until_ready."""
+    state = {"i": 0, "params": params, "opt_state": opt_state}
+
+    def call():
+        state["i"] += 1
+        state["params"], state["opt_state"], loss = exe(
+            state["params"], state["opt_state"], *arg_sets[state["i"] % len(arg_sets)])
+        return jax.block_until_ready(loss)
+
+    return call
+
+
 def steps(batch: int) -> dict:
     """name -> (jitted fn of (params, opt_state, x, y, w, key), the settings)."""
     out = {}
@@ -57,7 +76,8 @@ def steps(batch: int) -> dict:
         graphdef, _ = nnx.split(model)
         optimizer = make_optimizer(settings)
         short = "f32" if precision == "float32" else "bf16"
-        for suffix, block in VARIANTS.items():
+        for suffix, block in (VARIANTS | {" threaded": cnn.conv_block,
+                                          " donated": cnn.conv_block}).items():
             def traced(*args, block=block, graphdef=graphdef, optimizer=optimizer,
                        settings=settings):
                 with mock.patch.object(cnn, "conv_block", block):
@@ -98,10 +118,15 @@ def main(argv=None):
     key = jax.random.key(1)
     rows, results = [], {}
     for name, (fn, _) in steps(batch).items():
-        exe = jax.jit(fn).lower(params, opt_state, *sets[0], key).compile()
-        call = rotating_call(exe, [(params, opt_state, *xyw, key) for xyw in sets])
+        donate = (0, 1) if name.endswith("donated") else ()
+        exe = jax.jit(fn, donate_argnums=donate).lower(params, opt_state, *sets[0], key).compile()
+        fresh = lambda: jax.tree.map(jnp.copy, (params, opt_state))
+        if name.endswith(("threaded", "donated")):
+            call = threaded_call(exe, *fresh(), [(*xyw, key) for xyw in sets])
+        else:
+            call = rotating_call(exe, [(params, opt_state, *xyw, key) for xyw in sets])
 
-        results[name] = jax.device_get(exe(params, opt_state, *sets[0], key))
+        results[name] = jax.device_get(exe(*fresh(), *sets[0], key))
         call()
         t = time_calls(call, min_time, 5)
         rows.append({"name": name, "batch": batch, "median_s": t["median_s"], "reps": t["reps"],

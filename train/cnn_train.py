@@ -211,7 +211,8 @@ def _step_graphdef(graphdef, settings: TrainSettings):
     return build(jnp.dtype(settings.precision))
 
 
-def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=None):
+def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=None,
+              donate: bool = False):
     """The jitted train step; give it `replicate`d params and optimizer state.
 
     Pool mode: step(params, opt_state, x, y, w, key) with x, y (target), w (weight) a batch;
@@ -219,12 +220,15 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
     Returns (params, opt_state, loss), the first two replicated like the inputs, so every
     step after the first hits the same compiled program. `graphdef` is the float32
     network's; `settings.precision` picks the compute dtype (params stay float32).
+    `donate`: the step updates the params and optimizer state in place, and the arrays
+    passed in are deleted; for a loop that keeps only what the step returns (`train`).
     """
     graphdef = _step_graphdef(graphdef, settings)
     mesh = mesh or _mesh()
     batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
     replicated = NamedSharding(mesh, PartitionSpec())
-    jit = lambda fn: jax.jit(fn, out_shardings=(replicated, replicated, replicated))
+    jit = lambda fn: jax.jit(fn, out_shardings=(replicated, replicated, replicated),
+                             donate_argnums=(0, 1) if donate else ())
 
     def loss_fn(params, x, y, w, key):
         model = nnx.merge(graphdef, params)
@@ -460,7 +464,10 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
                        for row in csv.DictReader(handle)]
         history = [h for h in history if h["epoch"] <= start]
 
-    step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh)
+    # donated: the loop keeps only what each step returns, so the update goes in place
+    # (BENCHMARKS.md, "a donated CNN step")
+    step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh,
+                     donate=True)
     batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
     if pool is not None:
         pool_y, pool_w = (np.asarray(a) for a in targets(settings, pool))

@@ -94,6 +94,25 @@ def test_tiny_training_lowers_the_loss_on_a_toy_set():
     assert step._cache_size() == 1  # one compile for every step
 
 
+def test_a_donated_step_equals_the_plain_one_and_takes_its_inputs():
+    # train() donates; a caller who keeps its arrays must not get them deleted by default
+    arch = Architecture(widths=(4, 8), dense=8)
+    settings = cnn_train.TrainSettings(arch=arch)
+    graphdef, params = nnx.split(HeadingCNN(arch, rngs=nnx.Rngs(0)))
+    optimizer = cnn_train.make_optimizer(settings)
+    x = jax.random.uniform(jax.random.key(1), (8, 128, 128, 1))
+    y = jax.random.uniform(jax.random.key(2), (8,), minval=0.2, maxval=0.8)
+    out = {}
+    for donate in (False, True):
+        state = jax.tree.map(jnp.copy, (params, optimizer.init(params)))
+        step = cnn_train.make_step(graphdef, optimizer, settings, donate=donate)
+        out[donate] = jax.device_get(step(*state, x, y, jnp.ones(8), jax.random.key(3)))
+        deleted = [leaf.is_deleted() for leaf in jax.tree.leaves(state)]
+        assert all(deleted) if donate else not any(deleted)
+    for a, b in zip(jax.tree.leaves(out[False]), jax.tree.leaves(out[True]), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 # label (i) also trains in test_tiny_training_lowers_the_loss_on_a_toy_set (the default)
 @pytest.mark.parametrize("label", [pytest.param(label, marks=pytest.mark.slow)
                                    if label == "paper" else label for label in cnn_train.LABELS])
