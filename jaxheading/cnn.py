@@ -196,9 +196,10 @@ def _cnn_core(params: CnnParams, model: HeadingCNN, image) -> CnnResult:
     # pixel or logit is no estimate; then the centre and rate 0.
     valid = finite & (levels.max() > levels.min()) & jnp.isfinite(z)
     sx_unit = jnp.where(valid, nnx.sigmoid(jnp.where(valid, z, 0.0)), 0.5)
-    rate = _rate.centroid_to_yaw_rate(sx_unit, 1.0, params.beta, params.max_yaw_rate)
-    return CnnResult(sx=sx_unit * width, sx_unit=sx_unit,
-                     yaw_rate=jnp.where(valid, rate, 0.0), valid=valid)
+    rate, valid = _rate.gate(
+        _rate.centroid_to_yaw_rate(sx_unit, 1.0, params.beta, params.max_yaw_rate), valid,
+        params.max_yaw_rate)
+    return CnnResult(sx=sx_unit * width, sx_unit=sx_unit, yaw_rate=rate, valid=valid)
 
 
 def cnn_heading(params: CnnParams, model: HeadingCNN, image) -> CnnResult:

@@ -330,9 +330,11 @@ def _contour_core(params: ContourParams, image) -> ContourResult:
     sx = jnp.where(contrast, cx, w / 2.0).astype(jnp.float32)
     sy = jnp.where(contrast, cy, h / 2.0).astype(jnp.float32)
     alpha = w if params.alpha is None else params.alpha
-    rate = _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate)
+    rate, valid = _rate.gate(
+        _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate), contrast,
+        params.max_yaw_rate)
     return ContourResult(
-        sx=sx, sy=sy, yaw_rate=jnp.where(contrast, rate, 0.0), valid=contrast,
+        sx=sx, sy=sy, yaw_rate=rate, valid=valid,
         threshold=threshold, box=box, area=area, mask=region,
     )
 

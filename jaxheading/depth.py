@@ -232,9 +232,11 @@ def _depth_core(params: DepthParams, image) -> DepthResult:
     sx = jnp.where(contrast, (xs * mask).sum() / n, w / 2.0)
     sy = jnp.where(contrast, (ys * mask).sum() / n, h / 2.0)
     alpha = w if params.alpha is None else params.alpha
-    rate = _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate)
+    rate, valid = _rate.gate(
+        _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate), contrast,
+        params.max_yaw_rate)
     return DepthResult(
-        sx=sx, sy=sy, yaw_rate=jnp.where(contrast, rate, 0.0), valid=contrast, depth=depth,
+        sx=sx, sy=sy, yaw_rate=rate, valid=valid, depth=depth,
         closed=closed, mask=mask, centres=centres, airlight=light,
     )
 

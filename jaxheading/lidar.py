@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxheading import rate as _rate
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import conventions
@@ -130,9 +131,11 @@ def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
     # atan2 has no gradient at (0, 0): swap in (1, 0) before calling it, not after.
     heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))
     theta_geom = jnp.maximum(jnp.asarray(params.theta_geom, jnp.float32), 1e-12)
-    rate = jnp.clip(heading / theta_geom, -params.max_yaw_rate, params.max_yaw_rate)
+    rate, valid = _rate.gate(
+        jnp.clip(heading / theta_geom, -params.max_yaw_rate, params.max_yaw_rate), valid,
+        params.max_yaw_rate)
     return LidarResult(
-        sx=d[0], sy=d[1], yaw_rate=jnp.where(valid, rate, 0.0), valid=valid, heading=heading,
+        sx=d[0], sy=d[1], yaw_rate=rate, valid=valid, heading=heading,
         d_centre=d_c, d_left=d_l, d_right=d_r, n_beams=n_beams,
     )
 

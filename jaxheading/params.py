@@ -6,7 +6,9 @@ Each is a frozen dataclass registered as a pytree: traced settings (the gains, r
 sectors) are leaves you can `vmap` or `grad` over; static ones (sizes, modes, the median
 window) are part of the `jit` key. A Python value is checked against the schema when the
 params are made (ValueError naming the field); arrays and tracers pass unchecked, since
-under `jit`/`vmap` their values are not known and the estimators make divisors safe.
+under `jit`/`vmap` their values are not known: the estimators make divisors safe, and
+report valid=False with rate 0 where the gains give no finite command or the clip is not
+> 0 (`jaxheading.rate.gate`).
 """
 
 from __future__ import annotations

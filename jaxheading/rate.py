@@ -47,3 +47,14 @@ def centroid_to_yaw_rate(sx, alpha=IMAGE_WIDTH, beta=BETA_CONTOUR, max_yaw_rate=
     s = sx / jnp.maximum(jnp.asarray(alpha, jnp.float32), _TINY)
     rate = -(s - 0.5) / jnp.maximum(jnp.asarray(beta, jnp.float32), _TINY)
     return jnp.clip(rate, -max_yaw_rate, max_yaw_rate)
+
+
+def gate(rate, valid, max_yaw_rate=MAX_YAW_RATE):
+    """(yaw_rate, valid) as every estimator returns them: the rate where valid, else 0.
+
+    A rate that is not finite, or a clip that is not > 0, is no command either: gains given
+    as arrays (traced, vmapped) pass the schema unchecked, and a NaN beta or a negative
+    max_yaw_rate would otherwise come out as a valid NaN or a constant full turn.
+    """
+    valid = valid & jnp.isfinite(rate) & (jnp.asarray(max_yaw_rate) > 0)
+    return jnp.where(valid, rate, 0.0), valid

@@ -98,6 +98,11 @@ class SettingError(ValueError):
 # [lo, hi], architectures as dicts) or raises SettingError with what was expected.
 
 
+# The estimators compute in float32: a setting must be a float32 number, and a divisor
+# one that float32 does not flush to 0 (1e-300 would, and 1e300 would become inf).
+_FLOAT32_MAX, _FLOAT32_TINY = 3.4028234663852886e38, 1.1754943508222875e-38
+
+
 def _real(value) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise SettingError("a number")
@@ -105,8 +110,8 @@ def _real(value) -> float:
         value = float(value)
     except OverflowError:  # an integer of hundreds of digits
         raise SettingError("a finite number") from None
-    if not math.isfinite(value):
-        raise SettingError("a finite number")
+    if not abs(value) <= _FLOAT32_MAX:  # NaN too
+        raise SettingError("a finite number (within float32's range)")
     return value
 
 
@@ -114,6 +119,22 @@ def _positive(value) -> float:
     value = _real(value)
     if not value > 0:
         raise SettingError("a number > 0")
+    if value < _FLOAT32_TINY:
+        raise SettingError("a number >= 1.2e-38 (float32's least normal)")
+    return value
+
+
+def _below_one(value) -> float:
+    value = _positive(value)
+    if not value < 1:
+        raise SettingError("a number in (0, 1)")
+    return value
+
+
+def _yaw_rate(value) -> float:
+    value = _positive(value)
+    if not value <= LIMITS["yaw_rate"]:
+        raise SettingError(f"a number in (0, {LIMITS['yaw_rate']:.4g}] rad/s")
     return value
 
 
@@ -152,6 +173,10 @@ def _sector(value) -> list:
     lo, hi = _real(value[0]), _real(value[1])
     if not lo < hi:
         raise SettingError("[lo, hi] with lo < hi")
+    # beam angles are wrapped to [-pi, pi): an edge beyond would only look like it widens
+    # the sector (the slack takes pi written to 3 decimals)
+    if not (-math.pi - 1e-3 <= lo and hi <= math.pi + 1e-3):
+        raise SettingError("[lo, hi] within [-pi, pi]")
     return [lo, hi]
 
 
@@ -168,6 +193,9 @@ LIMITS = {
     "dense": 8192,  # dense units
     "kernel": 15,  # conv kernel side, px
     "cnn_params": 2**26,  # 67M weights = 256 MiB of float32; the default net has 7.4M
+    # max_yaw_rate, rad/s: two turns a second, 12x the paper's clip; a heading command past
+    # it is a typo, not a gain (the tuners search 0.1-1.5)
+    "yaw_rate": 4 * math.pi,
 }
 
 # The lateral laws of a flight's --avoid-walls, each with the FlightConfig field of its gain
@@ -308,7 +336,7 @@ class Setting:
 
 def _gain_rate() -> Setting:
     return Setting("max_yaw_rate", 1.0, "rad/s", "symmetric clip of the command (paper 2.3: "
-                   "[-1, 1])", _positive, search=Search(0.1, 1.5))
+                   "[-1, 1])", _yaw_rate, search=Search(0.1, 1.5))
 
 
 def _beta(default: float, span: str) -> Setting:
@@ -438,7 +466,7 @@ _DEPTH = Method(
         _beta(1.25, "+-0.4 rad/s"), _alpha(), _gain_rate(),
         Setting("omega", 0.95, "", "haze kept by the dark channel prior (He et al.)", _fraction),
         Setting("t_min", 0.1, "", "lower clip of the transmission: keeps -ln(T) finite",
-                _positive),
+                _below_one),
         Setting("scattering", 1.0, "1/m", "theta of eq. 2; scales D only", _positive),
         Setting("patch", 15, "px", "dark-channel min filter (odd)",
                 lambda v: _odd(v, LIMITS["window"]), static=True),

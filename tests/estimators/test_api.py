@@ -10,6 +10,7 @@ import pytest
 
 import jaxheading as jh
 from jaxheading import rate
+from jaxheading.params import default_params
 
 
 def _run(code: str) -> subprocess.CompletedProcess:
@@ -71,3 +72,41 @@ def test_params_are_pytrees_with_static_sizes():
     assert jh.DepthParams(patch=7) != jh.DepthParams()
     rebuilt = jax.tree.unflatten(tree, leaves)
     assert rebuilt == jh.DepthParams()
+
+
+def _one_reading(method):
+    """A reading each method turns into a clear, non-zero valid command."""
+    if method == "lidar":
+        angles = jh.lidar.beam_angles(360)
+        ranges = np.full(360, 3.0, np.float32)
+        ranges[200:240] = 9.0  # open on the left
+        return ranges, angles
+    img = np.full((48, 64, 3), 200, np.uint8)
+    img[:, 44:56] = 5  # a dark opening right of the centre
+    return (img,)
+
+
+def _estimate(method, params, reading):
+    if method == "cnn":
+        from flax import nnx
+
+        from jaxheading.cnn import Architecture, HeadingCNN
+        model = HeadingCNN(Architecture(widths=(2,), dense=4), rngs=nnx.Rngs(0))
+        return jh.cnn_heading(params, model, *reading)
+    return getattr(jh, f"{method}_heading")(params, *reading)
+
+
+@pytest.mark.parametrize("method", ["lidar", "depth", "contour", "cnn"])
+def test_gains_given_as_arrays_that_make_no_command_give_an_invalid_one(method):
+    # Arrays pass the schema unchecked (they may be traced); a NaN divisor or a clip that is
+    # not > 0 must then say invalid with rate 0, not a valid NaN or a constant full turn.
+    params = default_params(method)
+    divisor = "theta_geom" if method == "lidar" else "beta"
+    reading = _one_reading(method)
+    good = _estimate(method, params.replace(**{divisor: np.array(getattr(params, divisor))}),
+                     reading)
+    assert bool(good.valid) and float(good.yaw_rate) != 0.0
+    for bad in ({divisor: np.array(np.nan)}, {"max_yaw_rate": np.array(-1.0)},
+                {"max_yaw_rate": np.array(np.nan)}, {"max_yaw_rate": np.array(0.0)}):
+        out = _estimate(method, params.replace(**bad), reading)
+        assert not bool(out.valid) and float(out.yaw_rate) == 0.0, (bad, out.yaw_rate)

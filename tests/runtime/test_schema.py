@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+import jaxheading as jh
 from jaxheading import methods
 from jaxheading.app import cli
 from jaxheading.app.flags import settings_from_flags
@@ -211,3 +212,31 @@ def test_setting_checks_refuse_odd_types_with_a_setting_error():
     for bad in (10**400, float("inf"), True, "1.0", None, [1.0]):
         with pytest.raises(schema.SettingError):
             theta.check(bad)
+
+
+def test_settings_that_make_no_sane_command_are_refused():
+    # what an absurd value would do: 1e-300 becomes 0 in float32 (the divisor guard then
+    # turns every offset into a full turn), 1e300 becomes inf, a 1e300 rad/s clip clips
+    # nothing, a sector edge past pi covers no beam (angles wrap to [-pi, pi)), and a
+    # transmission floor >= 1 makes every depth map flat
+    lidar, depth = schema.METHODS["lidar"], schema.METHODS["depth"]
+    refused = {lidar.setting("theta_geom"): (1e-300, 1e300, 0.0, -1.0),
+               lidar.setting("max_yaw_rate"): (1e300, 13.0, 0.0),
+               lidar.setting("centre_sector"): ([-100.0, 100.0], [3.0, 3.2], [-3.2, 0.0]),
+               depth.setting("beta"): (1e-300, 1e39),
+               depth.setting("t_min"): (1.0, 5.0, 0.0)}
+    for setting, values in refused.items():
+        for value in values:
+            with pytest.raises(schema.SettingError):
+                setting.check(value)
+    kept = {lidar.setting("theta_geom"): (1e-30, 1e30), lidar.setting("max_yaw_rate"): (12.0,),
+            lidar.setting("centre_sector"): ([-math.pi, math.pi], [-3.1416, 3.1416]),
+            depth.setting("t_min"): (0.999,)}
+    for setting, values in kept.items():
+        for value in values:
+            assert setting.check(value) == value
+    # the same refusal reaches the params classes and the bundle checks (one schema)
+    with pytest.raises(ValueError, match="max_yaw_rate"):
+        jh.LidarParams(max_yaw_rate=1e300)
+    with pytest.raises(schema.SettingError, match="t_min"):
+        depth.check({**depth.defaults(), "t_min": 5.0})
