@@ -47,8 +47,8 @@ def _reader(bag: Path):
     if bag.is_dir() and not (bag / "metadata.yaml").is_file():
         raise ReplayError(f"{bag}: a folder without metadata.yaml is no ROS2 bag")
     # ROS2 bags before Iron carry no message definitions; sensor_msgs has not changed since.
-    reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-    try:
+    try:  # the constructor already refuses an unknown suffix (a .png): the same one line
+        reader = AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as err:  # rosbags raises its own errors, and some of Python's
         raise ReplayError(f"{bag}: not a readable ROS1 .bag or ROS2 bag "

@@ -32,7 +32,6 @@ the clip never takes a draw below its range.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import numbers
 import re
@@ -41,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxheading.runtime import jsonio
 from jaxheading.sim.tunnel import (
     LIMITS,
     MIRROR_CHANCE,
@@ -374,8 +374,8 @@ def is_family(text: str) -> bool:
     if path.suffix.lower() != ".json" or not path.is_file():
         return False
     try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        data = jsonio.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
         return False  # parse_tunnel gives the error
     return isinstance(data, dict) and "ranges" in data
 

@@ -21,7 +21,6 @@ samples, tangents, half-widths, floor heights, and the clutter shapes.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import numbers
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from jaxheading.runtime import jsonio
 from jaxheading.runtime.schema import RUN_LIMITS
 
 __all__ = [
@@ -188,11 +188,13 @@ def read_json_object(path: Path, where: str, of: str = "") -> dict:
     if not path.exists():
         raise ValueError(f"{where} {path} does not exist")
     try:
-        data = json.loads(path.read_text())
+        text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
         raise ValueError(f"{where} {path}: cannot read it ({err})") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{where} {path}: invalid JSON ({err})") from None
+    try:
+        data = jsonio.loads(text, constants=True)  # the fields' checks refuse NaN, inf
+    except ValueError as err:  # bad JSON, a duplicate key, too deep
+        raise ValueError(f"{where} {path}: invalid JSON ({err})"[:300]) from None
     if not isinstance(data, dict):
         raise ValueError(f"{where} {path}: expected a JSON object{of}, got a "
                          f"{type(data).__name__}")

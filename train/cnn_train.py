@@ -68,7 +68,9 @@ from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
 from jaxheading.runtime.schema import CNN_LABELS, CNN_PRECISIONS, PAPER
 from jaxheading.sim import families as _families
+from jaxheading.sim.tunnel import read_json_object
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
+from jaxheading.train.files import write_atomic
 
 __all__ = ["TrainSettings", "LABELS", "PRECISIONS", "mape", "soft_cross_entropy", "targets",
            "make_optimizer", "make_step", "mirror_half", "replicate", "evaluate", "train",
@@ -433,11 +435,11 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     saved = out / "settings.json"
     if saved.exists():  # a resume may only train for more (or fewer) epochs
         # (settings.json files from before `precision` existed trained at its default)
-        theirs = {"precision": TrainSettings.precision, **json.loads(saved.read_text()),
-                  "epochs": settings.epochs}
+        previous = read_json_object(saved, "the run's settings", " (as train-cnn writes)")
+        theirs = {"precision": TrainSettings.precision, **previous, "epochs": settings.epochs}
         if theirs != json.loads(json.dumps(mine)):
             raise ValueError(f"{out} holds a run with other settings; use another --out")
-    saved.write_text(json.dumps(mine, indent=1))
+    write_atomic(saved, json.dumps(mine, indent=1))  # a kill leaves the old file or the new
     def tick(kind):
         return (lambda n: progress(kind, n)) if progress else None
 

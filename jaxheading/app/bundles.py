@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import json
-
 from jaxheading.app.common import DATA, CliError, output_dir
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 
 
 def _export_settings(args) -> dict:
@@ -17,8 +15,8 @@ def _export_settings(args) -> dict:
         if not sep or not key.strip():
             raise ValueError(f"--set {item!r}: expected KEY=VALUE")
         try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
+            value = jsonio.loads(text)
+        except ValueError:
             value = text  # a bare word such as --set mode=paper
         settings[key.strip().replace("-", "_")] = value
     return settings

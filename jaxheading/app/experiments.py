@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from jaxheading.app.common import (
     seed,
 )
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 
 
 def _experiment_settings(args, defaults: dict) -> dict:
@@ -29,8 +28,8 @@ def _experiment_settings(args, defaults: dict) -> dict:
     if args.config:
         where = f"--config {args.config}"
         try:
-            settings = json.loads(Path(args.config).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            settings = jsonio.loads(Path(args.config).read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as err:
             raise CliError(where, f"cannot read it as JSON ({err})") from None
         if not isinstance(settings, dict):
             raise CliError(where, f"expected a JSON object of settings (a report's "

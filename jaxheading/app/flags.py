@@ -9,9 +9,8 @@ that do.
 from __future__ import annotations
 
 import argparse
-import json
 
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 
 __all__ = ["add_setting_flags", "settings_from_flags", "setting_type"]
 
@@ -21,8 +20,8 @@ def setting_type(setting: schema.Setting):
 
     def parse(text: str):
         try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
+            value = jsonio.loads(text)
+        except ValueError:  # not JSON, or not strict JSON (NaN, a duplicate key, too deep)
             value = text  # a bare word such as paper, or lo,hi for a sector
             try:
                 value = float(text)  # inf and nan, which JSON lacks, to be refused as such

@@ -167,11 +167,20 @@ def _evaluation_plan(args, bundle):
     from jaxheading.train.tune import TUNE_DEFAULTS
 
     prov = bundle.provenance or {}
+    where = f"{args.bundle}: provenance"
     tunnels = args.tunnels or prov.get("tunnels") or prov.get("tunnel") or \
         TUNE_DEFAULTS["tunnels"]
-    tuned_seed = prov.get("seed")
-    seed = args.seed if args.seed is not None else (
-        int(tuned_seed) + 1 if isinstance(tuned_seed, int) else 0)
+    if not isinstance(tunnels, str):  # free-form in a bundle: check what we act on
+        raise CliError(where, f"tunnels must be a tunnel or family name, got "
+                       f"{tunnels!r:.200}; pass --tunnels", DATA)
+    seed, tuned = args.seed, prov.get("seed")
+    if seed is None and tuned is not None:  # tune judged with its seed + 1
+        most = schema.RUN_LIMITS["seed"] - 1
+        if isinstance(tuned, bool) or not isinstance(tuned, int) or not 0 <= tuned <= most:
+            raise CliError(where, f"seed must be an integer in [0, {most}], got "
+                           f"{tuned!r:.200}; pass --seed", DATA)
+        seed = tuned + 1
+    seed = 0 if seed is None else seed
     return tunnels, seed
 
 

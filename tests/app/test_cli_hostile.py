@@ -29,6 +29,7 @@ TUNNELS = {  # tunnel JSON files: name -> content
     "text_length.json": '{"length": "30"}',
     "bool_clutter.json": '{"clutter": true}',
     "broken.json": '{"length": 3',
+    "twice.json": '{"length": 30, "length": 40}',
 }
 
 
@@ -49,6 +50,14 @@ def d(tmp_path_factory):
     (d / "folder.png").mkdir()
     (d / "file").write_text("x")
     (d / "config_list.json").write_text("[1, 2]")
+    (d / "config_deep.json").write_text("[" * 100000 + "]" * 100000)  # past the recursion limit
+    (d / "run_list").mkdir()  # a train-cnn --out whose settings.json is no object
+    (d / "run_list" / "settings.json").write_text("[1]")
+    for name, provenance in {"tunnels_list": {"tunnels": ["mixed"]},
+                             "seed_huge": {"tunnels": "straight", "seed": 10**30},
+                             "seed_negative": {"tunnels": "straight", "seed": -7}}.items():
+        write_bundle(d / f"bundle_{name}", "lidar", default_estimator("lidar"),
+                     provenance=provenance)
     for key, value in {"seed": "x", "episodes": 2.5, "estimator": [1], "tunnel": 5,
                        "method": ["lidar"], "duration": True, "out": 3}.items():
         (d / f"config_{key}.json").write_text(json.dumps({"command": "tune", key: value}))
@@ -72,7 +81,8 @@ CASES = [
     (["estimate", "contour", "@folder.png"], DATA, "folder.png: is a folder, not a file"),
     (["estimate", "contour", "@missing.png"], DATA, "missing.png: no such file"),
     (["estimate", "contour", "@wide.png"], DATA, "9000x16 px is too large (at most 8192"),
-    (["estimate", "lidar", "@long_scan.npz"], DATA, "70000 beams is too long"),
+    (["estimate", "lidar", "@long_scan.npz"], DATA,  # refused from the .npy header
+     "array ranges of shape (70000,) is too large (at most 65536 values)"),
     (["estimate", "cnn", "@random.bag", "--weights", "@corrupt.npz"], DATA,
      "corrupt.npz: cannot read CNN weights: not a valid .npz"),
     (["estimate", "cnn", "x.png", "--weights", "@empty"], DATA, "weights.npz: no such file"),
@@ -104,7 +114,8 @@ CASES = [
         "many_segments.json": "more than 5000 wall segments",
         "clutter.json": "clutter must be in [0, 200]",
         "text_length.json": "length must be a number", "bool_clutter.json": "clutter must be an",
-        "broken.json": "invalid JSON", "missing.json": "does not exist"}.items()],
+        "broken.json": "invalid JSON", "missing.json": "does not exist",
+        "twice.json": "duplicate key 'length'"}.items()],
     (["fly", "--tunnel", "@inf_width.json"], USAGE, "--tunnel: bad tunnel: width must be"),
     (["fly", "--tunnel", "random:-1"], USAGE, "integer seed in [0, 2**31 - 1]"),
     (["fly", "--tunnel", "random:x"], USAGE, "random:SEED"),
@@ -139,6 +150,7 @@ CASES = [
     (["sweep", "--method", "cnn"], USAGE, "method cnn needs --weights"),
     (["tune", "--config", "@config_list.json"], USAGE, "expected a JSON object of settings"),
     (["tune", "--config", "@missing.json"], USAGE, "cannot read it as JSON"),
+    (["tune", "--config", "@config_deep.json"], USAGE, "nested more than 32 deep"),
     (["tune", "--config", "@config_seed.json"], USAGE, "seed must be an integer in [0, "),
     (["tune", "--config", "@config_episodes.json"], USAGE, "episodes must be an integer"),
     (["tune", "--config", "@config_estimator.json"], USAGE, "estimator must be an object"),
@@ -159,6 +171,14 @@ CASES = [
     (["train-cnn", "--label", "centroid"], USAGE, "--label: invalid choice"),
     (["train-cnn", "--minutes", "0"], USAGE, "--minutes: "),
     (["train-cnn", "--gpu", "--paper"], USAGE, "not allowed with argument"),
+    (["train-cnn", "--out", "@run_list"], USAGE, "settings.json: expected a JSON object"),
+    # evaluate: a bundle's provenance is data, and checked before anything is built
+    (["evaluate", "@bundle_tunnels_list", "--no-paper"], DATA,
+     "provenance: tunnels must be a tunnel or family name, got ['mixed']"),
+    (["evaluate", "@bundle_seed_huge", "--no-paper"], DATA,
+     "provenance: seed must be an integer in [0, 2147483646]"),
+    (["evaluate", "@bundle_seed_negative", "--no-paper"], DATA,
+     "provenance: seed must be an integer in [0, 2147483646], got -7"),
     # replay: the bag is data
     (["replay", "@random.bag", "--bundle", "@lidar_bundle", "--out", "@new"], DATA,
      "random.bag: not a readable ROS1 .bag or ROS2 bag"),

@@ -194,6 +194,7 @@ def test_replay_camera(topic, bags, bundles, tmp_path):
 
 @pytest.mark.parametrize("what, message", [
     ("bag", "no such bag"),
+    ("png", "not a readable ROS1 .bag or ROS2 bag"),
     ("topic", "no topic /nope; the bag has /camera/image_raw (sensor_msgs/msg/Image)"),
     ("bundle", "no such bundle directory"),
     ("type", "topic /camera/image_raw carries sensor_msgs/msg/Image, expected "
@@ -203,6 +204,9 @@ def test_replay_errors_are_one_line(what, message, bags, bundles, tmp_path, caps
     bag, bundle, extra = bags["ros2"], bundles["lidar"], []
     if what == "bag":
         bag = tmp_path / "missing.bag"
+    elif what == "png":  # a file that exists, of a kind rosbags does not know
+        bag = tmp_path / "frame.png"
+        bag.write_bytes(b"\x89PNG\r\n\x1a\n")
     elif what == "topic":
         extra = ["--scan-topic", "/nope"]
     elif what == "bundle":
