@@ -269,7 +269,7 @@ def load_model(path, size: int = INPUT_SIZE) -> HeadingCNN:
             raise ValueError(f"{path}: a {bundle.method} bundle holds no CNN")
         return model_from_weights(bundle.weights["cnn"],
                                   Architecture.from_dict(bundle.estimator["arch"]))
-    import zipfile
+    from jaxheading.runtime.bundle import check_weights, read_npz
 
     arch = None
     if path.is_dir():
@@ -281,16 +281,16 @@ def load_model(path, size: int = INPUT_SIZE) -> HeadingCNN:
         path = path / "weights.npz"
     if not path.is_file():
         raise ValueError(f"{path}: no such file (a bundle, a train-cnn folder or a .npz)")
+    try:  # every array refused from its .npy header if too large, as a bundle's
+        weights = read_npz(path)
+    except (ValueError, OSError) as err:
+        raise ValueError(f"{path}: cannot read CNN weights: {err}") from None
     try:
-        with np.load(path, allow_pickle=False) as data:
-            weights = {k: data[k] for k in data.files}
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError) as err:
-        why = "pickled data" if "pickle" in str(err) else str(err).splitlines()[0][:200]
-        raise ValueError(f"{path}: cannot read CNN weights: not a valid .npz of arrays "
-                         f"({why})") from None
-    try:
-        return model_from_weights(weights, arch or _arch_from_shapes(weights, size))
+        arch = arch or _arch_from_shapes(weights, size)
     except (KeyError, IndexError) as err:
         raise ValueError(f"{path}: not HeadingCNN weights (no {err})") from None
     except ValueError as err:  # shapes that fit no architecture within the limits
         raise ValueError(f"{path}: {err}") from None
+    # the bundle's check: the keys and shapes of `arch`, finite real floats
+    check_weights("cnn", {"arch": arch.to_dict()}, {"cnn": weights}, str(path))
+    return model_from_weights(weights, arch)

@@ -7,13 +7,13 @@ prefixes the file name. NumPy and imageio only.
 from __future__ import annotations
 
 import csv
-import json
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from jaxheading.runtime import jsonio, ros
+from jaxheading.runtime.bundle import read_npz
 from jaxheading.runtime.schema import RUN_LIMITS
 
 __all__ = ["InputError", "load_image", "load_scan"]
@@ -80,17 +80,25 @@ def _check_readable(path: Path) -> None:
 
 
 def _scan_from_mapping(data) -> dict:
-    """ranges + angles, or LaserScan fields, from a dict-like object."""
+    """ranges + angles, or LaserScan fields, from a dict-like object; the arrays and numbers
+    pass the runtime's checks (`ros.beam_array`, `ros.real_number`): no bools, complex
+    numbers or text, ranges and angles (N,) alike."""
     keys = set(data.keys())
     if "ranges" not in keys:
         raise InputError(f"scan needs 'ranges'; found keys {sorted(keys)}")
-    ranges = np.asarray(data["ranges"], dtype=np.float32).ravel()
+    beams = np.size(data["ranges"])
+    if beams == 0:
+        raise InputError("scan has no beams")
+    if beams > RUN_LIMITS["scan_beams"]:
+        raise InputError(f"scan of {beams} beams is too long (at most "
+                         f"{RUN_LIMITS['scan_beams']})")
+    ranges = ros.beam_array(data["ranges"], "ranges")
     scan = {}
     if "angles" in keys:
-        angles = np.asarray(data["angles"], dtype=np.float32).ravel()
+        angles = ros.beam_array(data["angles"], "angles")
     elif {"angle_min", "angle_increment"} <= keys:
-        angle_min = float(np.asarray(data["angle_min"]))
-        increment = float(np.asarray(data["angle_increment"]))
+        angle_min = ros.real_number(data["angle_min"], "angle_min")
+        increment = ros.real_number(data["angle_increment"], "angle_increment")
         if increment == 0:
             raise InputError("angle_increment is 0")
         angles = (angle_min + increment * np.arange(ranges.size)).astype(np.float32)
@@ -99,12 +107,7 @@ def _scan_from_mapping(data) -> dict:
                          f"(LaserScan fields); found keys {sorted(keys)}")
     for key in ("range_min", "range_max"):
         if key in keys:
-            scan[key] = float(np.asarray(data[key]))
-    if ranges.size == 0:
-        raise InputError("scan has no beams")
-    if ranges.size > RUN_LIMITS["scan_beams"]:
-        raise InputError(f"scan of {ranges.size} beams is too long (at most "
-                         f"{RUN_LIMITS['scan_beams']})")
+            scan[key] = ros.real_number(data[key], key)
     if angles.shape != ranges.shape:
         raise InputError(f"{angles.size} angles for {ranges.size} ranges")
     if not np.all(np.isfinite(angles)):
@@ -154,20 +157,22 @@ def load_scan(path) -> dict:
         raise InputError(f"not a scan file (.npz, .csv, .json), suffix {suffix or 'none'!r}")
     _check_readable(path)
     try:
-        if suffix == ".npz":
-            with np.load(path, allow_pickle=False) as data:
-                return _scan_from_mapping({k: data[k] for k in data.files})
+        if suffix == ".npz":  # only the scan's members, each refused from its header
+            beams = RUN_LIMITS["scan_beams"]  # if longer than a scan may be
+            return _scan_from_mapping(read_npz(path, {
+                "ranges": beams, "angles": beams, "angle_min": 1, "angle_increment": 1,
+                "range_min": 1, "range_max": 1}))
         if suffix == ".csv":
             return _read_csv(path)
-        data = json.loads(path.read_text())
+        data = jsonio.loads(path.read_text(), constants=True)  # Infinity: no return
         if not isinstance(data, dict):
             raise InputError("JSON scan must be an object")
-        if isinstance(data.get("ranges"), list):
-            data["ranges"] = [np.nan if v is None else float(v) for v in data["ranges"]]
+        for key in ("ranges", "angles"):  # "inf" for no return, null for an error
+            if isinstance(data.get(key), list):
+                data[key] = [np.nan if v is None else float(v) if isinstance(v, str) else
+                             ros.real_number(v, key) for v in data[key]]
         return _scan_from_mapping(data)
     except InputError:
         raise
-    except (zipfile.BadZipFile, EOFError):
-        raise InputError("cannot read scan: not a valid .npz (corrupt or truncated)") from None
     except (ValueError, OSError, TypeError, KeyError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read scan: {err}".splitlines()[0][:300]) from None

@@ -37,7 +37,7 @@ import numpy as np
 from jaxheading import rate as _rate
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
-from jaxheading.runtime import conventions
+from jaxheading.runtime import conventions, ros
 
 __all__ = ["LidarParams", "LidarResult", "lidar_heading", "lidar_heading_laserscan"]
 
@@ -145,13 +145,17 @@ def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
 
     Args:
       params: `LidarParams` (paper presets by default).
-      ranges: `(..., N)` float ranges in metres; leading dims are a batch.
-      angles: `(N,)` or `(..., N)` body-frame CCW beam angles in radians.
+      ranges: `(..., N)` float ranges in metres (integers are cast to float32; bools and
+        complex numbers raise TypeError, as in the runtime); leading dims are a batch.
+      angles: `(N,)` or `(..., N)` body-frame CCW beam angles in radians, likewise.
     Returns:
       `LidarResult` whose fields carry the leading batch dims of `ranges`.
     """
     ranges = jnp.asarray(ranges)
     angles = jnp.asarray(angles)
+    for name, values in (("ranges", ranges), ("angles", angles)):
+        if not jnp.issubdtype(values.dtype, jnp.floating):  # bfloat16 is a float here
+            ros.check_numbers(values.dtype, name)  # the runtime's rule: no bools, no complex
     if not jnp.issubdtype(ranges.dtype, jnp.floating):
         ranges = ranges.astype(jnp.float32)
     if ranges.ndim < 1 or ranges.shape[-1] < 1:

@@ -25,7 +25,8 @@ Every failure is a `BundleError` (a ValueError) naming the file and key at fault
 unknown schema version, a missing or unknown key, an unknown method, a wrong type or
 value, a weight file whose sha256 differs from the manifest (a flipped byte), arrays
 missing, extra or of the wrong shape (against the manifest, and for the CNN against
-`estimator.arch`). A file that cannot be read (permissions, I/O) is a BundleError too.
+`estimator.arch`), CNN weights that are not finite real floats. A file that cannot be
+read (permissions, I/O) is a BundleError too.
 
 Replacing a bundle. The manifest is the pointer to a version: `write_bundle` onto an
 existing bundle writes the new weight files under names the current manifest does not use
@@ -69,11 +70,12 @@ import stat
 import struct
 import uuid
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 
 try:
     import fcntl  # serialises writers of one bundle; POSIX only
@@ -82,8 +84,8 @@ except ImportError:  # pragma: no cover
 
 __all__ = ["SCHEMA_VERSION", "METHODS", "ESTIMATOR_KEYS", "Bundle", "BundleError",
            "default_estimator", "cnn_weight_shapes", "check_estimator", "check_weights",
-           "read_bundle", "write_bundle", "MAX_MANIFEST_BYTES", "MAX_DEPTH", "MAX_ARRAYS",
-           "MAX_ARRAY_BYTES", "MAX_BUNDLE_BYTES"]
+           "read_bundle", "read_npz", "write_bundle", "MAX_MANIFEST_BYTES", "MAX_DEPTH",
+           "MAX_ARRAYS", "MAX_ARRAY_BYTES", "MAX_BUNDLE_BYTES"]
 
 SCHEMA_VERSION = 1
 METHODS = schema.method_names()
@@ -100,7 +102,7 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed zip timestamps: the same arrays, the 
 
 # Limits on what read_bundle accepts (write_bundle refuses to write more):
 MAX_MANIFEST_BYTES = 1 << 20  # manifest.json's size, checked before it is parsed
-MAX_DEPTH = 32  # nesting of lists and objects in manifest.json (provenance is free-form)
+MAX_DEPTH = jsonio.MAX_DEPTH  # nesting of lists and objects (provenance is free-form)
 MAX_ARRAYS = 1024  # arrays in all the weight sets together
 MAX_ARRAY_BYTES = 1 << 28  # one array's data (256 MiB; the paper's CNN is 30 MB in all)
 MAX_BUNDLE_BYTES = 1 << 30  # all the weight files together (1 GiB)
@@ -225,7 +227,7 @@ def check_weights(method: str, estimator: dict, weights: dict, where: str = "wei
     """Raise BundleError unless `weights` ({name: {key: array}}) suits the method.
 
     The CNN needs the set "cnn" holding exactly `cnn_weight_shapes(estimator["arch"])`,
-    as floats. Other sets (and any set for the other methods) are carried as they are.
+    as finite floats. Other sets (and any set for the other methods) are carried as they are.
     """
     if method != "cnn":
         return
@@ -244,8 +246,13 @@ def check_weights(method: str, estimator: dict, weights: dict, where: str = "wei
             raise BundleError(f"{where}: weights 'cnn': {key} has shape {tuple(array.shape)}, "
                               f"estimator.arch needs {shape}")
         if array.dtype.kind != "f":
-            raise BundleError(f"{where}: weights 'cnn': {key} has dtype {array.dtype}, "
-                              f"expected float")
+            raise BundleError(f"{where}: weights 'cnn': {key} has dtype {array.dtype}, not "
+                              f"real floating point")
+        with np.errstate(over="ignore"):  # the network runs in float32: 1e300 is inf
+            finite = np.isfinite(array.astype(np.float32)).all()
+        if not finite:
+            raise BundleError(f"{where}: weights 'cnn': {key} holds NaN or inf (in float32); "
+                              f"the weights are not finite")
 
 
 def _write_npz(handle, arrays: dict[str, np.ndarray]) -> None:
@@ -366,7 +373,7 @@ def write_bundle(path, method: str, estimator: dict, weights: dict | None = None
                       "arrays": {k: list(a.shape) for k, a in arrays.items()}}
                for name, arrays in weights.items()}
     size = len(_dumps({**manifest, "weights": longest}).encode())
-    if size > MAX_MANIFEST_BYTES or not _depth_ok(manifest, MAX_DEPTH):
+    if size > MAX_MANIFEST_BYTES or not jsonio.depth_ok(manifest, MAX_DEPTH):
         raise BundleError(f"{where}: the manifest would be {size} bytes or nested deeper "
                           f"than MAX_DEPTH ({MAX_DEPTH}); at most MAX_MANIFEST_BYTES "
                           f"({MAX_MANIFEST_BYTES}) are read")
@@ -493,25 +500,6 @@ def _read_file(file: Path, missing: str, limit: int, limit_name: str) -> bytes:
     return data
 
 
-def _unique_keys(pairs: list) -> dict:
-    keys = [k for k, _ in pairs]
-    if len(set(keys)) != len(keys):
-        raise ValueError(f"duplicate key {next(k for k in keys if keys.count(k) > 1)!r}")
-    return dict(pairs)
-
-
-def _no_constant(name: str):
-    raise ValueError(f"{name} is not JSON")
-
-
-def _depth_ok(value, depth: int) -> bool:
-    """False if `value` nests lists and objects more than `depth` deep."""
-    if not isinstance(value, (dict, list)):
-        return True
-    items = value.values() if isinstance(value, dict) else value
-    return depth > 0 and all(_depth_ok(v, depth - 1) for v in items)
-
-
 def _parse_manifest(raw: bytes, where: str) -> dict:
     """The manifest as a dict: UTF-8, strict JSON, no duplicate keys, MAX_DEPTH deep."""
     try:
@@ -519,15 +507,12 @@ def _parse_manifest(raw: bytes, where: str) -> dict:
     except UnicodeDecodeError as err:
         raise BundleError(f"{where}: not UTF-8 ({err.reason} at byte {err.start})") from None
     try:
-        manifest = json.loads(text, object_pairs_hook=_unique_keys, parse_constant=_no_constant)
-    except RecursionError:
-        raise BundleError(f"{where}: nested more than {MAX_DEPTH} deep (MAX_DEPTH)") from None
-    except ValueError as err:  # bad JSON, an integer of over 4300 digits, a duplicate key
-        raise BundleError(f"{where}: not valid JSON ({err})"[:300]) from None
+        manifest = jsonio.loads(text, MAX_DEPTH)
+    except ValueError as err:  # bad JSON, a big integer, a duplicate key, NaN, too deep
+        what = f"{err} (MAX_DEPTH)" if "nested" in str(err) else f"not valid JSON ({err})"
+        raise BundleError(f"{where}: {what}"[:300]) from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{where}: must be a JSON object, got {type(manifest).__name__}")
-    if not _depth_ok(manifest, MAX_DEPTH):
-        raise BundleError(f"{where}: nested more than {MAX_DEPTH} deep (MAX_DEPTH)")
     return manifest
 
 
@@ -623,33 +608,101 @@ def _check_members(file: Path, archive: zipfile.ZipFile, name: str,
     return {expected[info.filename]: info for info in infos}
 
 
+def _npy_header(member, key: str) -> tuple[tuple, bool, np.dtype]:
+    """(shape, Fortran order, dtype) from the .npy header at the start of `member`, before
+    any of its data: BundleError unless it is a 1.0 or 2.0 header of a numeric dtype (never
+    a pickle). The message names the array; the caller names the file."""
+    fmt = np.lib.format
+    version = fmt.read_magic(member)  # numpy's ValueError for a bad magic or header
+    if version not in ((1, 0), (2, 0)):
+        raise BundleError(f"array {key}: .npy format {version} (reads 1.0, 2.0)")
+    read_header = fmt.read_array_header_1_0 if version == (1, 0) else \
+        fmt.read_array_header_2_0
+    shape, fortran, dtype = read_header(member, max_header_size=_NPY_HEADER_MAX)
+    if dtype.hasobject:
+        raise BundleError(f"cannot load without pickle (array {key} holds Python objects); "
+                          f"only numeric arrays are read")
+    if dtype.kind not in "biuf":
+        raise BundleError(f"array {key} has dtype {dtype}; only numeric arrays (bools, "
+                          f"integers, real floats) are read"[:300])
+    return shape, fortran, dtype
+
+
+def _npy_data(member, key: str, shape: tuple, fortran: bool, dtype: np.dtype) -> np.ndarray:
+    """The array whose header `_npy_header` read from `member`."""
+    size = math.prod(shape) * dtype.itemsize
+    data = member.read(size)
+    if len(data) != size:
+        raise BundleError(f"array {key} is truncated: {len(data)} of {size} bytes")
+    array = np.frombuffer(data, dtype=dtype, count=math.prod(shape))
+    return array.reshape(shape, order="F" if fortran else "C").copy()
+
+
 def _read_array(file: Path, archive: zipfile.ZipFile, info: zipfile.ZipInfo, key: str,
                 shape: tuple, where: str) -> np.ndarray:
     """One member's array; its .npy header is checked against `shape` before the data."""
-    fmt = np.lib.format
     with archive.open(info) as member:
-        version = fmt.read_magic(member)
-        if version not in ((1, 0), (2, 0)):
-            raise BundleError(f"{file}: array {key}: .npy format {version} (reads 1.0, 2.0)")
-        read_header = fmt.read_array_header_1_0 if version == (1, 0) else \
-            fmt.read_array_header_2_0
-        header_shape, fortran, dtype = read_header(member, max_header_size=_NPY_HEADER_MAX)
+        try:
+            header_shape, fortran, dtype = _npy_header(member, key)
+        except BundleError as err:
+            raise BundleError(f"{file}: {err}") from None
         if header_shape != shape:
             raise BundleError(f"{file}: array {key} has shape {header_shape}, {where} "
                               f"says {shape}"[:300])
-        if dtype.hasobject:
-            raise BundleError(f"{file}: cannot load without pickle (array {key} holds "
-                              f"Python objects); only numeric arrays are read")
-        if dtype.kind not in "biuf":
-            raise BundleError(f"{file}: array {key} has dtype {dtype}; only numeric arrays "
-                              f"are read"[:300])
         size = math.prod(shape) * dtype.itemsize
         if info.file_size != member.tell() + size:
             raise BundleError(f"{file}: array {key} is {info.file_size} bytes in the zip; its "
                               f"header and data take {member.tell() + size}")
-        data = member.read(size)
-    array = np.frombuffer(data, dtype=dtype, count=math.prod(shape))
-    return array.reshape(shape, order="F" if fortran else "C").copy()
+        return _npy_data(member, key, shape, fortran, dtype)
+
+
+def read_npz(path, max_elements: dict[str, int] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of a loose .npz file (`np.savez` or `np.savez_compressed`), never pickles.
+
+    Each member's .npy header is read before its data, and the data only if the header
+    gives a numeric dtype, at most `max_elements[key]` elements and `MAX_ARRAY_BYTES`
+    bytes: a small compressed file that claims a huge array is refused before anything is
+    allocated. Members whose key is not in `max_elements` are never read; None reads every
+    member, at most `MAX_ARRAYS` of them and `MAX_BUNDLE_BYTES` in all. Raises BundleError
+    (a ValueError) whose message leaves naming the file to the caller; OSError as `open`.
+    """
+    try:
+        archive = zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        with open(path, "rb") as handle:
+            head = handle.read(6)
+        why = ("a single .npy array; np.savez writes a .npz" if head == b"\x93NUMPY" else
+               "pickled data" if head[:1] == b"\x80" else "not a zip file")
+        raise BundleError(f"not a valid .npz ({why})") from None
+    with archive:
+        members = {info.filename.removesuffix(".npy"): info for info in archive.infolist()}
+        if max_elements is not None:
+            members = {k: v for k, v in members.items() if k in max_elements}
+        if len(members) > MAX_ARRAYS:
+            raise BundleError(f"{len(members)} arrays, more than MAX_ARRAYS ({MAX_ARRAYS})")
+        arrays, total = {}, 0
+        for key, info in members.items():
+            try:
+                with archive.open(info) as member:
+                    shape, fortran, dtype = _npy_header(member, key)
+                    count, size = math.prod(shape), math.prod(shape) * dtype.itemsize
+                    if max_elements is not None and count > max_elements[key]:
+                        raise BundleError(f"array {key} of shape {shape} is too large (at "
+                                          f"most {max_elements[key]} values)")
+                    if size > min(MAX_ARRAY_BYTES, MAX_BUNDLE_BYTES - total):
+                        raise BundleError(f"array {key} of shape {shape} is too large: "
+                                          f"{size} bytes; the limits are MAX_ARRAY_BYTES "
+                                          f"({MAX_ARRAY_BYTES}) each, MAX_BUNDLE_BYTES "
+                                          f"({MAX_BUNDLE_BYTES}) in all")
+                    arrays[key] = _npy_data(member, key, shape, fortran, dtype)
+                    total += size
+            except BundleError:
+                raise
+            except (ValueError, zipfile.BadZipFile, EOFError, zlib.error, NotImplementedError,
+                    RuntimeError) as err:  # a bad header; a corrupt or encrypted member
+                raise BundleError(f"not a valid .npz (array {key}: {type(err).__name__}: "
+                                  f"{' '.join(str(err).split())})"[:300]) from None
+    return arrays
 
 
 def _load_weight_set(file: Path, data: bytes, name: str, digest: str,

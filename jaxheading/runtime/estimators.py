@@ -70,6 +70,9 @@ def _check_image(image) -> np.ndarray:
         raise ValueError(f"image must be (H, W), (H, W, 1) or (H, W, 3); got {image.shape}")
     if image.shape[0] < 2 or image.shape[1] < 2:
         raise ValueError(f"image must be at least 2x2 pixels, got shape {image.shape}")
+    if image.dtype != np.uint8:  # as JAX takes it: float32, so 1e300 is inf (not finite)
+        with np.errstate(over="ignore"):
+            image = image.astype(_F32, copy=False)
     return image
 
 

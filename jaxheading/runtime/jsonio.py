@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 
-__all__ = ["MAX_DEPTH", "loads"]
+__all__ = ["MAX_DEPTH", "depth_ok", "loads"]
 
 MAX_DEPTH = 32  # nesting of lists and objects; a bundle's provenance is the deepest we write
 
@@ -25,12 +25,12 @@ def _no_constant(name: str):
     raise ValueError(f"{name} is not JSON")
 
 
-def _depth_ok(value, depth: int) -> bool:
+def depth_ok(value, depth: int = MAX_DEPTH) -> bool:
     """False if `value` nests lists and objects more than `depth` deep."""
     if not isinstance(value, (dict, list)):
         return True
     items = value.values() if isinstance(value, dict) else value
-    return depth > 0 and all(_depth_ok(v, depth - 1) for v in items)
+    return depth > 0 and all(depth_ok(v, depth - 1) for v in items)
 
 
 def loads(text: str | bytes, max_depth: int = MAX_DEPTH, constants: bool = False):
@@ -44,6 +44,6 @@ def loads(text: str | bytes, max_depth: int = MAX_DEPTH, constants: bool = False
                            parse_constant=float if constants else _no_constant)
     except RecursionError:
         raise ValueError(f"nested more than {max_depth} deep") from None
-    if not _depth_ok(value, max_depth):
+    if not depth_ok(value, max_depth):
         raise ValueError(f"nested more than {max_depth} deep")
     return value

@@ -26,7 +26,7 @@ import numpy as np
 from jaxheading.runtime.conventions import MAX_BEAMS, MAX_PIXELS
 
 __all__ = ["laserscan_arrays", "image_array", "compressed_image_array", "beam_array",
-           "real_number", "IMAGE_ENCODINGS", "MAX_BEAMS", "MAX_PIXELS"]
+           "check_numbers", "real_number", "IMAGE_ENCODINGS", "MAX_BEAMS", "MAX_PIXELS"]
 
 # encoding -> (channels, index of R, G, B in a pixel); None for grey
 IMAGE_ENCODINGS = {"rgb8": (3, (0, 1, 2)), "bgr8": (3, (2, 1, 0)), "mono8": (1, None),
@@ -63,6 +63,15 @@ def _count(msg, name: str, kind: str, default=_MISSING) -> int:
     return int(value)
 
 
+def check_numbers(dtype, name: str) -> None:
+    """TypeError unless `dtype` is an integer or float type. Bools, complex numbers, text
+    and objects are refused: a cast to float32 would turn them into readings without a word
+    (True as 1 m, the imaginary part dropped)."""
+    dtype = np.dtype(dtype)
+    if dtype.kind not in "iuf":
+        raise TypeError(f"{name} must be numbers, got dtype {dtype}")
+
+
 def beam_array(values, name: str) -> np.ndarray:
     """`(N,)` float32 of real numbers (NaN / inf kept), 1 <= N <= MAX_BEAMS.
 
@@ -73,8 +82,7 @@ def beam_array(values, name: str) -> np.ndarray:
         array = np.asarray(values)
     except (TypeError, ValueError) as err:  # a ragged list
         raise ValueError(f"{name} must be a flat sequence of numbers ({err})") from None
-    if array.dtype.kind not in "iuf":
-        raise TypeError(f"{name} must be numbers, got dtype {array.dtype}")
+    check_numbers(array.dtype, name)
     if array.ndim != 1 or not 1 <= array.size <= MAX_BEAMS:
         raise ValueError(f"{name} must be (N,) with 1 <= N <= {MAX_BEAMS}, got shape "
                          f"{array.shape}")
@@ -234,7 +242,11 @@ def _decode(data: bytes) -> np.ndarray:
 
 
 def compressed_image_array(msg) -> np.ndarray:
-    """`sensor_msgs/CompressedImage` (JPEG or PNG) -> RGB `(H, W, 3)` or grey `(H, W)` uint8."""
+    """`sensor_msgs/CompressedImage` (JPEG or PNG) -> RGB `(H, W, 3)` or grey `(H, W)` uint8.
+
+    The size is read from the PNG / JPEG header and checked against MAX_PIXELS before
+    decoding; data whose header gives no size (another format, a broken header) is refused
+    undecoded, with a ValueError."""
     kind = "CompressedImage"
     fmt = str(_field(msg, "format", kind, "")).lower()
     if "compresseddepth" in fmt:
@@ -242,8 +254,11 @@ def compressed_image_array(msg) -> np.ndarray:
     data = _as_bytes(_field(msg, "data", kind), kind).tobytes()
     if not data:
         raise ValueError("CompressedImage has no data")
-    size = _encoded_size(data)
-    if size is not None and size[0] * size[1] > MAX_PIXELS:
+    size = _encoded_size(data)  # before decoding: a 10 kB file may claim 10^9 pixels
+    if size is None:
+        raise ValueError(f"CompressedImage ({fmt or 'no format'}) is not a PNG or JPEG whose "
+                         f"header gives its size; only those are decoded"[:300])
+    if size[0] * size[1] > MAX_PIXELS:
         raise ValueError(f"CompressedImage of {size[1]}x{size[0]} px exceeds the "
                          f"{MAX_PIXELS} supported")
     image = _decode(data)

@@ -51,6 +51,8 @@ def d(tmp_path_factory):
     (d / "file").write_text("x")
     (d / "config_list.json").write_text("[1, 2]")
     (d / "config_deep.json").write_text("[" * 100000 + "]" * 100000)  # past the recursion limit
+    (d / "deep_scan.json").write_text('{"ranges": ' + "[" * 100000 + "]" * 100000
+                                      + ', "angles": [0]}')
     (d / "run_list").mkdir()  # a train-cnn --out whose settings.json is no object
     (d / "run_list" / "settings.json").write_text("[1]")
     for name, provenance in {"tunnels_list": {"tunnels": ["mixed"]},
@@ -78,6 +80,7 @@ CASES = [
     (["estimate", "lidar", "@corrupt.npz"], DATA, "corrupt.npz: cannot read scan: not a valid"),
     (["estimate", "lidar", "@header.csv"], DATA, "header.csv: CSV has a header but no rows"),
     (["estimate", "lidar", "@empty"], DATA, "not a scan file"),
+    (["estimate", "lidar", "@deep_scan.json"], DATA, "cannot read scan: nested more than 32"),
     (["estimate", "contour", "@folder.png"], DATA, "folder.png: is a folder, not a file"),
     (["estimate", "contour", "@missing.png"], DATA, "missing.png: no such file"),
     (["estimate", "contour", "@wide.png"], DATA, "9000x16 px is too large (at most 8192"),

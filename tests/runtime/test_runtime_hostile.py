@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import jaxheading as jh
-from jaxheading.cnn import Architecture, HeadingCNN, load_weights, weights_dict
+from jaxheading.cnn import Architecture, HeadingCNN, load_weights, preprocess, weights_dict
 from jaxheading.runtime import (
     HeadingRuntime,
     compressed_image_array,
@@ -306,20 +306,36 @@ def test_batch_one_bad_image_changes_nothing_else(method):
                                           np.delete(getattr(clean, field), 2, 0), err_msg=name)
 
 
+def _overflowing_weights(what: str) -> dict:
+    """Finite float32 weights whose logit is +inf, or NaN, on any image: every product
+    overflows alike, so no order of summation can change the result. inf: dense units of
+    3e38 times head weights of 2. NaN: the first convolution's bias of 3e38 makes the next
+    one's sums (kernel all 1) inf, then the dense units (kernel all 1) inf, and head
+    weights of +2 and -2 give inf - inf."""
+    weights = {**CNN_WEIGHTS, "head.kernel": np.full((ARCH.dense, 1), 2.0, np.float32)}
+    if what == "inf":
+        return {**weights, "dense.bias": np.full((ARCH.dense,), 3e38, np.float32)}
+    weights["head.kernel"][::2] = -2.0
+    return {**weights, "convs.0.bias": np.full_like(CNN_WEIGHTS["convs.0.bias"], 3e38),
+            "convs.1.kernel": np.ones_like(CNN_WEIGHTS["convs.1.kernel"]),
+            "dense.kernel": np.ones_like(CNN_WEIGHTS["dense.kernel"])}
+
+
 @pytest.mark.parametrize("what", ["NaN", "inf"])
-def test_cnn_non_finite_weights_are_invalid(what):
-    """NaN weights give a NaN logit; inf ones a logit whose sigmoid looks like a position
-    (0 or 1): both are no estimate."""
-    value = math.nan if what == "NaN" else math.inf
+def test_cnn_non_finite_logit_is_invalid(what):
+    """A NaN logit, or an inf one whose sigmoid looks like a position (0 or 1), is no
+    estimate. Non-finite weights are refused when loaded (test_hostile_payloads.py), so
+    here finite ones overflow float32."""
     image = _frame()
-    for key in ("head.bias", "dense.bias"):
-        weights = {**CNN_WEIGHTS, key: np.full_like(CNN_WEIGHTS[key], value)}
-        est = {**default_estimator("cnn"), "arch": ARCH.to_dict(), "size": ARCH.size}
-        got = HeadingRuntime("cnn", est, weights).step_image(image)
-        model = load_weights(HeadingCNN(ARCH, rngs=nnx.Rngs(0)), weights)
-        want = jh.cnn_heading(jh.CnnParams(size=ARCH.size), model, image)
-        assert (got.valid, got.yaw_rate, got.sx) == (False, 0.0, 32.0), key
-        assert (bool(want.valid), float(want.yaw_rate), float(want.sx)) == (False, 0.0, 32.0)
+    weights = _overflowing_weights(what)
+    est = {**default_estimator("cnn"), "arch": ARCH.to_dict(), "size": ARCH.size}
+    got = HeadingRuntime("cnn", est, weights).step_image(image)
+    model = load_weights(HeadingCNN(ARCH, rngs=nnx.Rngs(0)), weights)
+    want = jh.cnn_heading(jh.CnnParams(size=ARCH.size), model, image)
+    assert (got.valid, got.yaw_rate, got.sx) == (False, 0.0, 32.0)
+    assert (bool(want.valid), float(want.yaw_rate), float(want.sx)) == (False, 0.0, 32.0)
+    logit = float(model.logit(preprocess(image, ARCH.size)[None])[0])
+    assert np.isnan(logit) if what == "NaN" else logit == math.inf  # what the weights say
 
 
 def _bad_scans():
