@@ -21,6 +21,8 @@ import math
 import numbers
 from collections.abc import Callable
 
+from jaxheading.runtime import conventions
+
 __all__ = ["PAPER", "Trial", "SENSORS", "CONTOUR_MODES", "CNN_LABELS", "CNN_PRECISIONS",
            "FIELD_LAWS", "FIELD_LAW", "LIMITS", "RUN_LIMITS", "Search", "Setting", "Method",
            "METHODS", "SettingError", "cnn_parameters", "method", "method_names",
@@ -100,7 +102,7 @@ class SettingError(ValueError):
 
 # The estimators compute in float32: a setting must be a float32 number, and a divisor
 # one that float32 does not flush to 0 (1e-300 would, and 1e300 would become inf).
-_FLOAT32_MAX, _FLOAT32_TINY = 3.4028234663852886e38, 1.1754943508222875e-38
+_FLOAT32_MAX = 3.4028234663852886e38
 
 
 def _real(value) -> float:
@@ -119,7 +121,7 @@ def _positive(value) -> float:
     value = _real(value)
     if not value > 0:
         raise SettingError("a number > 0")
-    if value < _FLOAT32_TINY:
+    if value < conventions.FLT_MIN:
         raise SettingError("a number >= 1.2e-38 (float32's least normal)")
     return value
 
@@ -211,7 +213,8 @@ RUN_LIMITS = {
     "batch": 2**20,  # drones / episodes flown at once: ~0.2 MB each for lidar, 11 MB camera
     "duration": 14400.0,  # s per episode: the longest tunnel (5000 m) at 0.5 m/s + 30% is 13000
     "image_side": 8192,  # px of an input image (decoded RGB: 200 MB at 8192 x 8192)
-    "scan_beams": 65536,  # beams of an input scan: the RPLidar A2 gives 360, dense 2D lidars ~3000
+    # beams of an input scan: the RPLidar A2 gives 360, dense 2D lidars ~3000
+    "scan_beams": conventions.MAX_BEAMS,
 }
 
 ARCH_DEFAULT = {"widths": [32, 64], "dense": 128, "kernel": 3, "dropout": 0.5, "size": 128}
