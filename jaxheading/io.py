@@ -99,8 +99,10 @@ def _scan_from_mapping(data) -> dict:
     elif {"angle_min", "angle_increment"} <= keys:
         angle_min = ros.real_number(data["angle_min"], "angle_min")
         increment = ros.real_number(data["angle_increment"], "angle_increment")
-        if increment == 0:
-            raise InputError("angle_increment is 0")
+        try:
+            ros.check_sweep(angle_min, increment, ranges.size)
+        except ValueError as err:
+            raise InputError(str(err)) from None
         angles = (angle_min + increment * np.arange(ranges.size)).astype(np.float32)
     else:
         raise InputError("scan needs 'angles', or 'angle_min' and 'angle_increment' "

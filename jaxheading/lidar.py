@@ -179,8 +179,9 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
     """`lidar_heading` from `sensor_msgs/LaserScan` fields.
 
     The beam angles are angle_min + i * angle_increment (CCW, REP-103: a clockwise RPLidar
-    must be converted by its adapter first); a non-finite angle_min or increment leaves
-    every beam without a direction, so valid=False (the NumPy adapter raises instead).
+    must be converted by its adapter first). Given as Python numbers they must make a 2D
+    lidar's sweep, as the NumPy adapter requires (`ros.check_sweep`: ValueError otherwise);
+    traced ones that are not finite leave every beam without a direction, so valid=False.
     `range_min`/`range_max`, when given, replace the params' limits, as the message's own
     limits describe its sensor, under `conventions.scan_limits`: a limit that is not finite
     and in [0, 1e4] m is ignored, and a pair that is not min < max gives way to the params'.
@@ -189,9 +190,9 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
     ranges = jnp.asarray(ranges)
     if ranges.ndim < 1:
         raise ValueError(f"ranges must be (..., N), got shape {ranges.shape}")
-    if isinstance(angle_increment, (int, float)) and angle_increment == 0:
-        raise ValueError("angle_increment must be non-zero")
     n = ranges.shape[-1]
+    if all(isinstance(v, (int, float)) for v in (angle_min, angle_increment)):
+        ros.check_sweep(angle_min, angle_increment, n)  # the runtime's rule; traced: unchecked
     angles = angle_min + angle_increment * jnp.arange(n, dtype=jnp.float32)
     if range_min is not None or range_max is not None:
         lo, hi = conventions.scan_limits(range_min, range_max, params.range_min,

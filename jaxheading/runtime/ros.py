@@ -26,7 +26,8 @@ import numpy as np
 from jaxheading.runtime.conventions import MAX_BEAMS, MAX_PIXELS
 
 __all__ = ["laserscan_arrays", "image_array", "compressed_image_array", "beam_array",
-           "check_numbers", "real_number", "IMAGE_ENCODINGS", "MAX_BEAMS", "MAX_PIXELS"]
+           "check_numbers", "check_sweep", "real_number", "IMAGE_ENCODINGS", "MAX_BEAMS",
+           "MAX_PIXELS"]
 
 # encoding -> (channels, index of R, G, B in a pixel); None for grey
 IMAGE_ENCODINGS = {"rgb8": (3, (0, 1, 2)), "bgr8": (3, (2, 1, 0)), "mono8": (1, None),
@@ -95,6 +96,21 @@ def _wrap(angles: np.ndarray) -> np.ndarray:
     return angles - 2.0 * math.pi * np.floor((angles + math.pi) / (2.0 * math.pi))
 
 
+def check_sweep(angle_min: float, increment: float, beams: int, kind: str = "scan") -> None:
+    """ValueError unless angle_min + i * increment, i < beams, is a 2D lidar's sweep: finite,
+    a non-zero increment, a start within one turn of 0 and at most one turn in all (its
+    last beam may repeat its first). Past that the angles wrap onto beams they are not:
+    a 100 rad increment scatters the ranges round the circle and still looked valid."""
+    if not (math.isfinite(angle_min) and math.isfinite(increment)) or increment == 0:
+        raise ValueError(f"{kind} angle_min {angle_min} and angle_increment {increment} "
+                         f"must be finite, the increment non-zero")
+    turn = 2 * math.pi
+    if abs(angle_min) > turn + 1e-6 or abs(increment) * (beams - 1) > turn + abs(increment):
+        raise ValueError(f"{kind} angle_min {angle_min:g} and angle_increment {increment:g} "
+                         f"over {beams} beams are no 2D lidar's sweep: it starts within "
+                         f"+-2 pi and spans at most one turn")
+
+
 def laserscan_arrays(msg, clockwise: bool = False) -> dict:
     """`sensor_msgs/LaserScan` fields as arrays, angles in REP-103.
 
@@ -110,17 +126,13 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
        "intensities": (N,) float32 or None}
     Raises:
       TypeError for an ill-typed field, ValueError for a missing one, no or more than
-      MAX_BEAMS ranges, a non-finite angle_min / angle_increment or a zero increment.
+      MAX_BEAMS ranges, or angles that are no sweep (`check_sweep`).
     """
     kind = "LaserScan"
     ranges = beam_array(_field(msg, "ranges", kind), f"{kind} ranges")
     angle_min = real_number(_field(msg, "angle_min", kind), f"{kind} angle_min")
     increment = real_number(_field(msg, "angle_increment", kind), f"{kind} angle_increment")
-    if not (math.isfinite(angle_min) and math.isfinite(increment)) or increment == 0:
-        raise ValueError(f"LaserScan angle_min {angle_min} and angle_increment {increment} "
-                         f"must be finite, the increment non-zero")
-    # A huge angle_min or increment makes meaningless but finite angles, or inf / NaN ones
-    # (those beams are then excluded): the warnings say nothing the estimator does not handle.
+    check_sweep(angle_min, increment, ranges.size, kind)
     with np.errstate(over="ignore", invalid="ignore"):
         angles = angle_min + increment * np.arange(ranges.size, dtype=np.float64)
         if clockwise:

@@ -407,3 +407,44 @@ def test_weights_npz_bomb_is_refused_from_its_header(layout, tmp_path):
     assert isinstance(err, ValueError) and str(file) in str(err)
     assert "array dense.kernel of shape (16384, 8192) is too large" in str(err)
     assert "MAX_ARRAY_BYTES" in str(err)
+
+
+# ------------------------------------------------------------------ sweeps that are no sweep
+
+SWEEP_BEAMS = 360
+
+
+@pytest.mark.parametrize("angle_min, increment", [
+    (-math.pi, 100.0),  # wraps each beam onto a direction it is not
+    (-math.pi, 1e17),
+    (1e17, 2 * math.pi / SWEEP_BEAMS),  # float64 has no room left for the increments
+    (-math.pi, 2 * 2 * math.pi / SWEEP_BEAMS),  # two turns
+])
+def test_angles_that_are_no_lidar_sweep_are_refused_everywhere(angle_min, increment, tmp_path):
+    ranges = np.full(SWEEP_BEAMS, 3.0, np.float32)
+    msg = {"ranges": ranges, "angle_min": angle_min, "angle_increment": increment,
+           "range_min": 0.15, "range_max": 12.0}
+    runtime = HeadingRuntime("lidar", default_estimator("lidar"))
+    with pytest.raises(ValueError, match="no 2D lidar's sweep"):
+        runtime.step_laserscan(msg)
+    with pytest.raises(ValueError, match="no 2D lidar's sweep"):
+        jh.lidar_heading_laserscan(jh.LidarParams(), ranges, angle_min, increment)
+    np.savez(tmp_path / "s.npz", ranges=ranges, angle_min=angle_min, angle_increment=increment)
+    with pytest.raises(io.InputError, match="no 2D lidar's sweep"):
+        io.load_scan(tmp_path / "s.npz")
+
+
+@pytest.mark.parametrize("beams, angle_min, increment", [
+    (360, -math.pi, 2 * math.pi / 360),  # the RPLidar A2, [-pi, pi)
+    (361, -math.pi, 2 * math.pi / 360),  # both ends of the turn
+    (360, 0.0, 2 * math.pi / 360),  # a [0, 2 pi) driver
+    (360, math.pi, -2 * math.pi / 360),  # clockwise from pi
+    (270, -3 * math.pi / 4, math.radians(1.0)),  # a 270 degree scanner
+])
+def test_real_sweeps_still_pass(beams, angle_min, increment):
+    ranges = np.full(beams, 3.0, np.float32)
+    msg = {"ranges": ranges, "angle_min": angle_min, "angle_increment": increment,
+           "range_min": 0.15, "range_max": 12.0}
+    out = HeadingRuntime("lidar", default_estimator("lidar")).step_laserscan(msg)
+    assert math.isfinite(out.yaw_rate)
+    jh.lidar_heading_laserscan(jh.LidarParams(), ranges, angle_min, increment)
