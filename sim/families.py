@@ -374,7 +374,7 @@ def is_family(text: str) -> bool:
     if path.suffix.lower() != ".json" or not path.is_file():
         return False
     try:
-        data = jsonio.loads(path.read_text())
+        data = jsonio.loads(path.read_text(), constants=True)  # load_family names a NaN
     except (OSError, UnicodeDecodeError, ValueError):
         return False  # parse_tunnel gives the error
     return isinstance(data, dict) and "ranges" in data
