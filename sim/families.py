@@ -51,7 +51,7 @@ from jaxheading.sim.tunnel import (
 )
 
 __all__ = ["Family", "Draw", "draw", "seeds", "FAMILIES", "fixed_family", "load_family",
-           "is_family", "parse_member", "random_family",
+           "is_family", "parse_member", "random_family", "family_from_dict",
            "family_to_dict", "curvature_of", "TUNNEL_KEYS", "SENSOR_FIELDS", "BEND_MARGIN"]
 
 TUNNEL_KEYS = ("width", "height", "s_amplitude", "s_wavelength", "inclination", "clutter",
@@ -350,15 +350,23 @@ def load_family(text: str) -> Family:
         raise ValueError(f"bad tunnel family {text!r}: use one of {sorted(FAMILIES)} or a "
                          f".json file")
     path = Path(text)
-    data = read_json_object(path, "bad tunnel family file")
+    return family_from_dict(read_json_object(path, "bad tunnel family file"), path.stem,
+                            f"bad tunnel family file {text}")
+
+
+def family_from_dict(data: dict, name: str, where: str = "bad tunnel family") -> Family:
+    """The Family of a dict written like `family_to_dict` (a family file, or the family a
+    report's provenance records); "name" defaults to `name`, the seeds to the presets'.
+    ValueError starting `where` for unknown or missing keys, as Family for bad values."""
     known = ["generator", "heldout_seeds", "mirror", "name", "ranges", "train_seeds"]
-    unknown = sorted(set(data) - set(known))
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: must be an object with keys {known}")
+    unknown = sorted(set(data) - set(known), key=str)
     if unknown:
-        raise ValueError(f"bad tunnel family file {text}: unknown keys {unknown}; known: "
-                         f"{known}")
+        raise ValueError(f"{where}: unknown keys {unknown}; known: {known}"[:300])
     if "ranges" not in data:
-        raise ValueError(f"bad tunnel family file {text}: it has no \"ranges\"")
-    return Family(data.get("name", path.stem), data["ranges"],
+        raise ValueError(f"{where}: it has no \"ranges\"")
+    return Family(data.get("name", name), data["ranges"],
                   data.get("train_seeds", _TRAIN), data.get("heldout_seeds", _HELDOUT),
                   data.get("generator", "ranges"), data.get("mirror", Family.mirror))
 

@@ -18,6 +18,7 @@ shapes stay fixed.
 from __future__ import annotations
 
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -36,11 +37,13 @@ from jaxheading.sim.controller import Command, ControllerParams, control, euler_
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan_scene
 from jaxheading.sim.metrics import locate
 from jaxheading.sim.rays import EXACT
+from jaxheading.sim.tunnel import LIMITS as TUNNEL_LIMITS
 from jaxheading.sim.tunnel import MAV_RADIUS
 
 __all__ = ["FlightConfig", "Metrics", "Trace", "FlightState", "rollout", "fly", "fly_chunked",
            "init_state", "advance", "finish", "timing", "tunnel_duration", "FINISH_MARGIN",
-           "camera_params", "broadcast_params", "field_gain_of"]
+           "camera_params", "broadcast_params", "field_gain_of", "check_start",
+           "flown_duration", "MAX_VX"]
 
 FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
 
@@ -54,6 +57,20 @@ FINISH_MARGIN = 1.0  # m before the open end counts as through the tunnel
 SIDE_BEAMS_FROM = math.radians(30)  # side beams are 30-150 deg off the nose: nearer the axis
 #                                     they see the far tunnel, which says nothing of the offset
 FIELD_MAX_SPEED = 0.3  # m/s sideways at most, 60% of the paper's vd,x: the heading loop leads
+MAX_VX = 10.0  # m/s forward, 20x the paper's 0.5: a 10 Hz lidar would move 1 m per scan
+
+# FlightConfig's numbers as plain Python values: field -> (lowest, highest, lowest allowed).
+# The tunnel limits bound what fits any tunnel; `rollout`, `fly` and `fly_chunked` check the
+# start against the tunnels they are given (`check_start`).
+_RANGES = {
+    "duration": (0.0, RUN_LIMITS["duration"], False),  # s; flown in whole sensor ticks
+    "vx": (0.0, MAX_VX, True),  # m/s: 0 hovers
+    "altitude": (0.0, TUNNEL_LIMITS["height"], False),  # m above the floor
+    "start_s": (0.0, TUNNEL_LIMITS["length"], True),  # m along the centreline
+    "start_spread": (0.0, TUNNEL_LIMITS["length"], True),  # m
+    "max_offset": (0.0, TUNNEL_LIMITS["width"] / 2, True),  # m either side of the centreline
+    "max_yaw": (0.0, math.pi, True),  # rad either side of the tangent
+}
 
 
 def tunnel_duration(world, vx: float = PAPER.vx) -> float:
@@ -64,10 +81,15 @@ def tunnel_duration(world, vx: float = PAPER.vx) -> float:
 @pytree_dataclass
 class FlightConfig:
     """Everything about an episode but the estimator's params. Sizes and the method are
-    static; the estimator's own settings (median window, contour mode) are in its params."""
+    static; the estimator's own settings (median window, contour mode) are in its params.
+
+    Every number given as a Python number must be finite and in its range (`_RANGES`,
+    `yaw_sign` 1 or -1, the gains > 0), else a ValueError naming the field; `fly`,
+    `fly_chunked` and `rollout` also refuse a start past the finish of their tunnels
+    (`check_start`)."""
 
     method: str = static_field("lidar")
-    duration: float = static_field(70.0)  # s
+    duration: float = static_field(70.0)  # s, flown in whole sensor ticks (rounded up)
     trace: bool = static_field(False)  # also return per-tick traces for plots
     remat: bool = static_field(False)  # recompute each tick in the backward pass (grad)
     surrogate: bool = static_field(False)  # camera methods: soft-centroid gradient path
@@ -99,11 +121,49 @@ class FlightConfig:
         if self.field_law not in FIELD_LAWS:
             raise ValueError(f"field_law must be one of {', '.join(FIELD_LAWS)}, "
                              f"got {self.field_law!r}")
+        for name in ("field_gain", "centring_gain", "yaw_sign"):
+            if isinstance(getattr(self, name), (bool, str, bytes)):
+                raise ValueError(f"FlightConfig.{name} must be a number, got "
+                                 f"{getattr(self, name)!r}")
         check_positive("FlightConfig", field_gain=self.field_gain,
                        centring_gain=self.centring_gain)  # a negative gain pulls to the wall
-        limit = RUN_LIMITS["duration"]
-        if not (isinstance(self.duration, (int, float)) and 0 < self.duration <= limit):
-            raise ValueError(f"duration must be in (0, {limit:g}] s, got {self.duration!r}")
+        for name, (lo, hi, lo_ok) in _RANGES.items():
+            _check_number(name, getattr(self, name), lo, hi, lo_ok)
+        if _plain(self.yaw_sign) and self.yaw_sign not in (1, -1):
+            raise ValueError(f"FlightConfig.yaw_sign must be 1 or -1, got {self.yaw_sign!r}")
+        if not _plain(self.duration):  # static: a Python number, never traced
+            raise ValueError(f"FlightConfig.duration must be a number of seconds, got "
+                             f"{self.duration!r}")
+
+
+def _plain(value) -> bool:
+    """A plain Python (or NumPy scalar) number, not a bool; arrays and tracers are not."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _check_number(name: str, value, lo: float, hi: float, lo_ok: bool) -> None:
+    """ValueError unless a FlightConfig number is finite and in its range. Arrays and
+    tracers (the traced fields under jit or vmap) pass unchecked; bools and text do not."""
+    if isinstance(value, (bool, str, bytes)) or (_plain(value) and not (
+            math.isfinite(value) and (lo <= value if lo_ok else lo < value) and value <= hi)):
+        raise ValueError(f"FlightConfig.{name} must be a finite number in "
+                         f"{'[' if lo_ok else '('}{lo:g}, {hi:g}], got {value!r}")
+
+
+def check_start(world, config: FlightConfig, tunnel: Tunnel | None = None) -> None:
+    """ValueError unless every start (start_s + start_spread at most) lies before the finish
+    (FINISH_MARGIN short of the end) of `tunnel`, or of each tunnel of a stack (None: the
+    world's own): a start past it would count as through the tunnel at once. Traced
+    lengths or starts (under jit) go unchecked."""
+    length = world.meta.length if tunnel is None else tunnel.length
+    last = config.start_s + config.start_spread
+    if isinstance(length, jax.core.Tracer) or not _plain(last):
+        return
+    shortest = float(np.min(np.asarray(length)))
+    if not last < shortest - FINISH_MARGIN:
+        raise ValueError(f"FlightConfig.start_s + start_spread ({last:g} m) must lie before "
+                         f"the finish, {FINISH_MARGIN:g} m short of the end of the "
+                         f"{shortest:g} m tunnel")
 
 
 @pytree_dataclass
@@ -251,6 +311,12 @@ def timing(world, config: FlightConfig):
     return dt, steps_per_tick, n_ticks, steps_per_tick * dt, finish_s
 
 
+def flown_duration(world, config: FlightConfig) -> float:
+    """Seconds an episode of `config` flies: `duration` rounded up to whole sensor ticks."""
+    _, _, n_ticks, tick_dt, _ = timing(world, config)
+    return round(n_ticks * tick_dt, 9)  # 700 ticks of 0.1 s: 70.0, not 70.00000000000001
+
+
 def _own(world, tunnel: Tunnel | None) -> Tunnel:
     return tunnel_of(world) if tunnel is None else tunnel
 
@@ -377,6 +443,7 @@ def rollout(world, config: FlightConfig, params, key, tunnel: Tunnel | None = No
     """One drone's episode in `tunnel` (a `sim.bank.Tunnel`; None: the world's own):
     (Metrics, Trace or None). Pure; jit and vmap it (over tunnels too)."""
     _check_params(config, params)
+    check_start(world, config, tunnel)
     tunnel = _own(world, tunnel)
     n_ticks = timing(world, config)[2]
     state = init_state(world, config, key, tunnel)
@@ -394,6 +461,7 @@ def fly(world, config: FlightConfig, params, keys, tunnels: Tunnel | None = None
     `sim.bank.Tunnel`, one per drone; None: all in the world's own) carry a leading (N,)
     axis. Scalar settings are broadcast to every drone.
     """
+    check_start(world, config, tunnels)
     params = broadcast_params(params, keys.shape[0])
     axis = 0 if tunnels is not None else None
     return jax.vmap(lambda p, k, t: rollout(world, config, p, k, t),
@@ -405,6 +473,8 @@ def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
                 tunnel: Tunnel | None = None):
     """`fly` run as jitted chunks of `chunk_s` seconds, calling `progress(ticks)` after each.
     `tunnels` (stacked, one per drone) or `tunnel` (one for all) replace the world's own.
+    `chunk_s` must be a finite number > 0 (ValueError otherwise); one longer than the
+    flight flies it in one chunk.
 
     Same numbers as `fly` (per-tick keys are folded from the tick count); this is what the
     CLI uses to show a progress bar. Returns (Metrics, Trace or None) on the host.
@@ -414,12 +484,15 @@ def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
     from jaxheading.memory import check_fits
 
     _check_params(config, params)
+    if not (_plain(chunk_s) and 0 < chunk_s < math.inf):
+        raise ValueError(f"chunk_s must be a finite number of seconds > 0, got {chunk_s!r}")
+    if tunnels is not None and tunnel is not None:
+        raise ValueError("give tunnels (one per drone) or tunnel (one for all), not both")
+    check_start(world, config, tunnels if tunnels is not None else tunnel)
     n = keys.shape[0]
     params = broadcast_params(params, n)
     n_ticks = timing(world, config)[2]
     chunk = max(1, min(n_ticks, int(round(chunk_s * _sensor_hz(config)))))
-    if tunnels is not None and tunnel is not None:
-        raise ValueError("give tunnels (one per drone) or tunnel (one for all), not both")
     axis = 0 if tunnels is not None else None  # None: one tunnel shared by every drone
     tunnels = _own(world, tunnels if tunnels is not None else tunnel)
     init = jax.jit(jax.vmap(lambda k, t: init_state(world, config, k, t), in_axes=(0, axis)))

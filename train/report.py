@@ -12,11 +12,12 @@ from __future__ import annotations
 import csv
 import datetime
 import importlib.metadata
-import json
 import platform
 from pathlib import Path
 
 import numpy as np
+
+from jaxheading.runtime import jsonio
 
 __all__ = ["provenance", "write_json", "write_csv", "write_bundle", "plot_heatmaps",
            "plot_convergence", "before_after_table"]
@@ -44,9 +45,10 @@ def provenance(tunnels: dict, seed: int) -> dict:
 
 
 def write_json(path, data) -> Path:
+    """`data` as strict JSON (`runtime.jsonio.dumps`: NaN and inf as null, NumPy as Python)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=1, default=float))
+    path.write_text(jsonio.dumps(data, indent=1))
     return path
 
 

@@ -19,7 +19,7 @@ from jaxheading.app.common import (
     seed,
 )
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 
 
 def _bundle_flight(args):
@@ -109,7 +109,7 @@ def cmd_fly(args) -> int:
     from jaxheading.sim import plots, video
     from jaxheading.sim.bank import tunnel_of
     from jaxheading.sim.metrics import aggregate, per_drone
-    from jaxheading.sim.rollout import fly_chunked, timing
+    from jaxheading.sim.rollout import flown_duration, fly_chunked, timing
     from jaxheading.train.space import gains_of
     from jaxheading.train.sweep import episode_keys
 
@@ -128,9 +128,9 @@ def cmd_fly(args) -> int:
     drones = per_drone(metrics)
     gains = gains_of(params)
     if args.json:
-        print(json.dumps({"tunnel": args.tunnel_text, "method": args.method,
+        print(jsonio.dumps({"tunnel": args.tunnel_text, "method": args.method,
                           "drones": args.drones, "seed": args.seed,
-                          **gains, "duration": config.duration, **summary,
+                          **gains, "duration": flown_duration(world, config), **summary,
                           "per_drone": drones}))
     else:
         print(f"tunnel {args.tunnel_text}, method {args.method}, {args.drones} drones, "
@@ -161,9 +161,32 @@ def cmd_fly(args) -> int:
     return 0
 
 
+def _recorded_tunnels(prov: dict, where: str):
+    """The family (a `sim.families.Family`) or the tunnel (a `TunnelSpec`) that tune and
+    sweep record in a provenance beside its name ("family", "tunnel_spec"), or None: a
+    family file edited since, or a relative path read from another folder, must not
+    change what the bundle is judged on."""
+    from jaxheading.sim import families
+    from jaxheading.sim.tunnel import TunnelSpec
+
+    try:
+        if prov.get("tunnels") and "family" in prov:
+            return families.family_from_dict(prov["family"], str(prov["tunnels"]),
+                                             "family")
+        if prov.get("tunnel") and "tunnel_spec" in prov:
+            if not isinstance(prov["tunnel_spec"], dict):
+                raise ValueError("tunnel_spec must be an object of generator parameters")
+            return TunnelSpec.from_dict(prov["tunnel_spec"])
+    except (TypeError, ValueError) as err:  # free-form in a bundle: check what we act on
+        raise CliError(where, f"{err}; pass --tunnels"[:300], DATA) from None
+    return None
+
+
 def _evaluation_plan(args, bundle):
-    """(tunnels text, seed) for `evaluate`: the flags, else what the bundle's provenance
-    says it was tuned on and the seed its tune judged with (tune's seed + 1)."""
+    """(tunnels text, seed, recorded) for `evaluate`: the flags, else what the bundle's
+    provenance says it was tuned on, the family or tunnel it recorded (`_recorded_tunnels`,
+    None when --tunnels is given or none is recorded) and the seed its tune judged with
+    (tune's seed + 1)."""
     from jaxheading.train.tune import TUNE_DEFAULTS
 
     prov = bundle.provenance or {}
@@ -173,6 +196,7 @@ def _evaluation_plan(args, bundle):
     if not isinstance(tunnels, str):  # free-form in a bundle: check what we act on
         raise CliError(where, f"tunnels must be a tunnel or family name, got "
                        f"{tunnels!r:.200}; pass --tunnels", DATA)
+    recorded = None if args.tunnels else _recorded_tunnels(prov, where)
     seed, tuned = args.seed, prov.get("seed")
     if seed is None and tuned is not None:  # tune judged with its seed + 1
         most = schema.RUN_LIMITS["seed"] - 1
@@ -181,7 +205,7 @@ def _evaluation_plan(args, bundle):
                            f"{tuned!r:.200}; pass --seed", DATA)
         seed = tuned + 1
     seed = 0 if seed is None else seed
-    return tunnels, seed
+    return tunnels, seed, recorded
 
 
 def cmd_evaluate(args) -> int:
@@ -205,13 +229,14 @@ def cmd_evaluate(args) -> int:
         params, cnn, bundle = load_flight(args.bundle)
     except ValueError as err:
         raise CliError(None, err, DATA) from None
-    tunnels, seed = _evaluation_plan(args, bundle)
+    tunnels, seed, recorded = _evaluation_plan(args, bundle)
     try:
-        if families.is_family(tunnels):
-            family = families.load_family(tunnels)
+        if isinstance(recorded, families.Family) or (recorded is None and
+                                                      families.is_family(tunnels)):
+            family = recorded or families.load_family(tunnels)
             bank = make_bank(family, families.seeds(family, args.split, args.eval_tunnels))
         else:
-            family, bank = None, single_bank(parse_tunnel(tunnels))
+            bank = single_bank(recorded or parse_tunnel(tunnels))
     except ValueError as err:
         raise CliError("--tunnels", err) from None
     config = FlightConfig(method=bundle.method, duration=args.duration or bank.duration,
@@ -236,7 +261,7 @@ def cmd_evaluate(args) -> int:
               **{k: {"overall": v.overall, "bins": v.bins, "worst": v.worst()}
                  for k, v in named.items()}}
     if args.json:
-        print(json.dumps(record, default=float))
+        print(jsonio.dumps(record))  # strict: an open bin edge (inf) is null
     else:
         print(f"{bundle.method} bundle {args.bundle} on {where}:")
         print(comparison_table(named))
@@ -301,7 +326,8 @@ def add_parsers(sub) -> None:
     ev.add_argument("bundle", metavar="BUNDLE", help="an exported bundle folder")
     ev.add_argument("--tunnels", metavar="T",
                     help="a family (mixed, mjolkudd-like, mine790-like, a .json of ranges) or "
-                         "one tunnel; default: what the bundle was tuned on")
+                         "one tunnel; default: what the bundle was tuned on, as its "
+                         "provenance records it (not the file of that name now)")
     ev.add_argument("--split", choices=("heldout", "train"), default="heldout",
                     help="the family's seeds to fly (default heldout)")
     ev.add_argument("--eval-tunnels", type=at_most(4096), default=16, dest="eval_tunnels",

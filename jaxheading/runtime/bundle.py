@@ -288,23 +288,16 @@ class Bundle:
     path: Path | None = None
 
 
-def _json_safe(value):
-    """Provenance as strict JSON: NumPy scalars and arrays to Python, non-finite to null."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None  # JSON has no NaN or inf
-    if value is None or isinstance(value, (str, bool, int, float)):
-        return value
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    raise BundleError(f"provenance: {type(value).__name__} value {value!r} is not JSON")
+def _json_safe(provenance, where: str) -> dict:
+    """Provenance as strict JSON (`jsonio.plain`: NumPy to Python, non-finite to null),
+    nested at most as deep as the reader reads it inside the manifest."""
+    try:
+        return jsonio.plain(provenance, MAX_DEPTH - 1)
+    except (TypeError, ValueError) as err:
+        if "nested" in str(err):
+            raise BundleError(f"{where}: provenance is nested deeper than MAX_DEPTH "
+                              f"({MAX_DEPTH}) in the manifest, or contains itself") from None
+        raise BundleError(f"{where}: provenance: {err}"[:300]) from None
 
 
 def _check_provenance(provenance, where: str) -> dict:
@@ -321,14 +314,22 @@ def _check_provenance(provenance, where: str) -> dict:
     return provenance
 
 
-_NUMBER_LIST = re.compile(r"\[\s+([-+\d.eE,\s]+?)\s+\]")
-
-
 def _dumps(manifest: dict) -> str:
-    """Indented strict JSON with lists of numbers (shapes, sectors) kept on one line."""
-    text = json.dumps(manifest, indent=1, allow_nan=False)
-    return _NUMBER_LIST.sub(lambda m: "[" + ", ".join(
-        v.strip() for v in m.group(1).split(",")) + "]", text) + "\n"
+    """Indented strict JSON with lists of numbers (shapes, sectors) kept on one line; the
+    text of every string is json.dumps' own (never rewritten)."""
+    def dump(value, pad: str) -> str:
+        inner = pad + " "
+        if isinstance(value, dict) and value:
+            items = (f"{json.dumps(k)}: {dump(v, inner)}" for k, v in value.items())
+            return "{\n" + inner + (",\n" + inner).join(items) + "\n" + pad + "}"
+        numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value) \
+            if isinstance(value, list) else True
+        if isinstance(value, list) and not numbers:
+            return "[\n" + inner + (",\n" + inner).join(dump(v, inner) for v in value) + \
+                "\n" + pad + "]"
+        return json.dumps(value, allow_nan=False)  # a number list: "[1, 2]"
+
+    return dump(manifest, "") + "\n"
 
 
 def _jaxheading_version() -> str:
@@ -360,12 +361,18 @@ def write_bundle(path, method: str, estimator: dict, weights: dict | None = None
     path = Path(path)
     where = f"bundle {path}"
     estimator = check_estimator(method, estimator, where)
+    if not isinstance(weights or {}, dict):
+        raise BundleError(f"{where}: weights must be a {{name: {{key: array}}}} dict, got "
+                          f"{type(weights).__name__}")
+    if not isinstance(provenance or {}, dict):
+        raise BundleError(f"{where}: provenance must be a dict, got "
+                          f"{type(provenance).__name__}")
     weights = {name: _as_arrays(name, arrays, where) for name, arrays in (weights or {}).items()}
     check_weights(method, estimator, weights, where)
     _check_totals(weights, where)
     now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     provenance = {"created": now, "jaxheading_version": _jaxheading_version(),
-                  **_json_safe(dict(provenance or {}))}
+                  **_json_safe(dict(provenance or {}), where)}
     _check_provenance(provenance, where)
     manifest = {"schema_version": SCHEMA_VERSION, "method": method, "estimator": estimator,
                 "weights": {}, "provenance": provenance}
@@ -379,19 +386,24 @@ def write_bundle(path, method: str, estimator: dict, weights: dict | None = None
                           f"({MAX_MANIFEST_BYTES}) are read")
     if path.exists() and not _replaceable(path):
         raise BundleError(f"{where}: exists and is not a bundle; not overwriting it")
-    if path.is_dir():
-        _write_version(path, manifest, weights)
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    os.mkdir(tmp, 0o755)  # less the umask
     try:
-        _write_version(tmp, manifest, weights)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    _sync_directory(path.parent)
+        if path.is_dir():
+            _write_version(path, manifest, weights)
+            return path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+        os.mkdir(tmp, 0o755)  # less the umask
+        try:
+            _write_version(tmp, manifest, weights)
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _sync_directory(path.parent)
+    except OSError as err:  # a parent that is a file, no permission, a full disk
+        what = err.strerror or err
+        at = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
+        raise BundleError(f"{where}: cannot write: {what}{at}") from None
     return path
 
 

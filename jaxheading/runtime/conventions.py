@@ -33,6 +33,14 @@ def flush_subnormal(x, xp):
     return xp.where(xp.abs(x) < FLT_MIN, xp.zeros((), x.dtype), x)
 
 
+def _huge_as_inf(v):
+    """A Python int beyond float64 (10**400) as inf, untrusted like any inf, where the
+    conversion to float32 would raise OverflowError; anything else as it is."""
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2**1024:
+        return float("inf") if v > 0 else float("-inf")
+    return v
+
+
 def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
     """The (range_min, range_max) a scan is judged by, as float32 `xp` scalars.
 
@@ -44,7 +52,7 @@ def scan_limits(range_min, range_max, fallback_min, fallback_max, xp):
     or widen the limits but never turn them into nonsense (a negative range_max would make
     every return "open space" behind the MAV).
     """
-    f32 = lambda v: flush_subnormal(xp.asarray(v, xp.float32), xp)
+    f32 = lambda v: flush_subnormal(xp.asarray(_huge_as_inf(v), xp.float32), xp)
     lo_f, hi_f = f32(fallback_min), f32(fallback_max)
     lo = lo_f if range_min is None else f32(range_min)
     hi = hi_f if range_max is None else f32(range_max)

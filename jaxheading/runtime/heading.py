@@ -25,6 +25,7 @@ import numpy as np
 from jaxheading.runtime import conventions, ros, schema
 from jaxheading.runtime.bundle import (
     Bundle,
+    BundleError,
     _as_arrays,
     check_estimator,
     check_weights,
@@ -55,6 +56,9 @@ def _as_weight_sets(weights) -> dict:
     """{name: {key: array}}; a flat {key: array} dict is taken as the CNN's set "cnn"."""
     if not weights:
         return {}
+    if not isinstance(weights, dict):
+        raise BundleError(f"weights must be a {{name: {{key: array}}}} dict, got "
+                          f"{type(weights).__name__}")
     if all(isinstance(v, dict) for v in weights.values()):
         return {name: _as_arrays(name, arrays, "weights") for name, arrays in weights.items()}
     return {"cnn": _as_arrays("cnn", weights, "weights")}

@@ -54,7 +54,10 @@ def real_number(value, name: str) -> float:
         value = value[()]
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
-    return float(value)
+    try:
+        return float(value)
+    except OverflowError:  # an int beyond float64 (10**400): inf, untrusted like any inf
+        return math.inf if value > 0 else -math.inf
 
 
 def _count(msg, name: str, kind: str, default=_MISSING) -> int:
@@ -73,12 +76,41 @@ def check_numbers(dtype, name: str) -> None:
         raise TypeError(f"{name} must be numbers, got dtype {dtype}")
 
 
+def _length(values) -> int | None:
+    """len() of a sized sequence, read before it is converted (None: no len; an array's
+    size; a length beyond sys.maxsize counts as MAX_BEAMS + 1)."""
+    if isinstance(values, np.ndarray):
+        return values.size
+    if isinstance(values, (str, bytes)):
+        return None  # text: check_numbers refuses it
+    try:
+        return len(values)
+    except OverflowError:  # range(10**20)
+        return MAX_BEAMS + 1
+    except TypeError:  # no len (a generator, a 0-d array): np.asarray judges it
+        return None
+
+
+def _nested(item) -> bool:
+    """Whether a sequence's item is itself a sequence (np.asarray would make it a row)."""
+    if isinstance(item, np.ndarray):
+        return item.ndim > 0
+    return not isinstance(item, numbers.Number) and _length(item) is not None
+
+
 def beam_array(values, name: str) -> np.ndarray:
     """`(N,)` float32 of real numbers (NaN / inf kept), 1 <= N <= MAX_BEAMS.
 
     TypeError for non-numbers (strings, None entries, bools), ValueError for any other
-    shape. float64 beyond float32 becomes inf, as JAX's conversion makes it.
+    shape. float64 beyond float32 becomes inf, as JAX's conversion makes it. The length of
+    a sized sequence, and that its items are not sequences, are checked before anything is
+    converted: a `range(10**9)` is refused, not allocated.
     """
+    n = None if isinstance(values, np.ndarray) else _length(values)  # an array: no copy
+    if n is not None and not 1 <= n <= MAX_BEAMS:
+        raise ValueError(f"{name} must be (N,) with 1 <= N <= {MAX_BEAMS}, got {n} values")
+    if isinstance(values, (list, tuple)) and any(_nested(v) for v in values):
+        raise ValueError(f"{name} must be a flat sequence of numbers, not of sequences")
     try:
         array = np.asarray(values)
     except (TypeError, ValueError) as err:  # a ragged list
@@ -139,7 +171,7 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
             angles = -angles  # clockwise from +x -> counter-clockwise (REP-103)
         angles = _wrap(angles).astype(np.float32)
     intensities = _field(msg, "intensities", kind, None)
-    if intensities is not None and np.size(intensities) == 0:
+    if intensities is not None and _length(intensities) == 0:
         intensities = None  # the field is optional and often sent empty
     if intensities is not None:
         intensities = beam_array(intensities, f"{kind} intensities")

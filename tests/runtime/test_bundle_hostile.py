@@ -956,3 +956,56 @@ def test_fuzz_weight_file_bytes(fuzz_npz, data):
         blob[at:at + span] = data.draw(st.binary(max_size=8))
     _weights(bytes(blob))(path)
     _outcome(path)
+
+
+def test_the_writer_refuses_hostile_arguments_with_a_bundle_error(tmp_path):
+    """Before: a provenance that contains itself or nests 5000 deep raised RecursionError,
+    a key of 5000 digits a bare "Exceeds the limit" ValueError, weights=[1] AttributeError
+    and a parent that is a file FileExistsError."""
+    write = lambda path=tmp_path / "b", **kw: write_bundle(path, "lidar",
+                                                           default_estimator("lidar"), **kw)
+    itself = {"a": 1}
+    itself["me"] = itself
+    deep = []
+    for _ in range(5000):
+        deep = [deep]
+    for provenance in (itself, {"x": deep}, {"x": tuple(deep)}):
+        with pytest.raises(BundleError, match="nested deeper than MAX_DEPTH .* or contains "
+                                              "itself"):
+            write(provenance=provenance)
+    with pytest.raises(BundleError, match="provenance: a key of 16610 bits is over JSON's"):
+        write(provenance={10**5000: 1})
+    with pytest.raises(BundleError, match="provenance: an integer of .* bits is over"):
+        write(provenance={"n": -10**5000})
+    with pytest.raises(BundleError, match="provenance: object keys must be strings, got tuple"):
+        write(provenance={(1, 2): 1})
+    with pytest.raises(BundleError, match="provenance: object value .* is not JSON"):
+        write(provenance={"x": object()})
+    with pytest.raises(BundleError, match="weights must be a {name: {key: array}} dict, got "
+                                          "list"):
+        write(weights=[1])
+    with pytest.raises(BundleError, match="provenance must be a dict, got list"):
+        write(provenance=[1])
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(BundleError, match="cannot write: File exists|cannot write: Not a "
+                                          "directory"):
+        write(tmp_path / "file" / "b")
+    assert not (tmp_path / "b").exists()
+    with pytest.raises(BundleError, match="weights must be a"):
+        from jaxheading.runtime import HeadingRuntime
+
+        HeadingRuntime("lidar", default_estimator("lidar"), weights=[1])
+
+
+def test_provenance_strings_are_stored_as_given(tmp_path):
+    """Before: the one-line number lists of `_dumps` also rewrote strings that looked like
+    them: "[ 1, 2 ]" was stored as "[1, 2]", "x = [ -1 ,  2e5 ]" as "x = [-1, 2e5]"."""
+    given = {"note": "[ 1, 2 ]", "cmd": "x = [ -1 ,  2e5 ]", "lines": "[\n  3\n ]",
+             "list": [" [ 4 ] ", 5], "numbers": [1, -2.5, 3e-07], "nested": [[1, 2], []],
+             "int key": {7: "[  8 ]"}, "created": "2024-01-01T00:00:00+00:00",
+             "jaxheading_version": "0"}
+    path = write_bundle(tmp_path / "b", "lidar", default_estimator("lidar"), provenance=given)
+    text = (path / "manifest.json").read_text()
+    provenance = read_bundle(path).provenance
+    assert provenance == {**given, "int key": {"7": "[  8 ]"}}
+    assert '"numbers": [1, -2.5, 3e-07]' in text  # number lists still on one line

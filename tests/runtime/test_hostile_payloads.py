@@ -448,3 +448,25 @@ def test_real_sweeps_still_pass(beams, angle_min, increment):
     out = HeadingRuntime("lidar", default_estimator("lidar")).step_laserscan(msg)
     assert math.isfinite(out.yaw_rate)
     jh.lidar_heading_laserscan(jh.LidarParams(), ranges, angle_min, increment)
+
+
+def test_written_json_is_strict():
+    """`jsonio.dumps`, the writer of every JSON file and record: NaN and inf as null (an
+    open bin edge), NumPy as Python; never text that `jsonio.loads` refuses."""
+    from pathlib import Path
+
+    from jaxheading.runtime import jsonio
+
+    value = {"bins": [{"curvature_min": 0.2, "curvature_max": float("inf")}],
+             "nan": np.float32("nan"), "array": np.array([1.5, -np.inf]), "n": np.int64(3),
+             "flag": np.bool_(True), "tuple": (1, 2), "path": Path("a/b")}
+    text = jsonio.dumps(value, indent=1)
+    assert jsonio.loads(text) == {"bins": [{"curvature_min": 0.2, "curvature_max": None}],
+                                  "nan": None, "array": [1.5, None], "n": 3, "flag": True,
+                                  "tuple": [1, 2], "path": "a/b"}
+    itself = []
+    itself.append(itself)
+    with pytest.raises(ValueError, match="nested deeper than 32"):
+        jsonio.dumps(itself)
+    with pytest.raises(TypeError, match="set value"):
+        jsonio.dumps({"x": {1}})

@@ -830,3 +830,53 @@ def test_fuzz_image_messages(msg, method):
         assert out.yaw_rate == 0.0
     if np.all(image == image.flat[0]):
         assert not out.valid
+
+
+@pytest.mark.parametrize("limits", [(0.15, 10**400), (10**400, 12.0), (-10**400, 10**400),
+                                    (0.15, -10**400)])
+def test_limits_beyond_float64_fall_back_like_any_untrusted_limit(limits):
+    """Before: step_scan(r, a, 10**400) and a LaserScan's range_max=10**400 raised
+    OverflowError; lidar_heading_laserscan too. A Python int beyond float64 is inf."""
+    ranges, angles = _scan()
+    lidar = RUNTIMES["lidar"]
+    want = lidar.step_scan(ranges, angles)
+    assert lidar.step_scan(ranges, angles, *limits) == want
+    got = lidar.step_laserscan(_msg(ranges, *limits))
+    assert (got.valid, got.yaw_rate) == (want.valid, want.yaw_rate)
+    with np.errstate(over="ignore"):
+        eager = jh.lidar_heading_laserscan(jh.LidarParams(median_window=5), ranges,
+                                           -math.pi, INCREMENT, *limits)
+    assert abs(float(eager.yaw_rate) - want.yaw_rate) <= 1e-5
+
+
+def test_huge_angles_are_no_sweep_not_an_overflow():
+    ranges, _ = _scan()
+    for field in ("angle_min", "angle_increment"):
+        with pytest.raises(ValueError, match="must be finite"):
+            RUNTIMES["lidar"].step_laserscan({**_msg(ranges), field: 10**400})
+
+
+def test_long_sequences_are_refused_before_they_are_converted():
+    """Before: the 65,536-beam check came after np.asarray: range(10**12) raised
+    MemoryError, and a 10**8-item sequence took 800 MB before it was refused."""
+    import tracemalloc
+
+    lidar, ranges = RUNTIMES["lidar"], _scan()[0]
+    huge = {"ranges": range(10**12), "intensities": range(10**20),
+            "nested": [range(10**8)], "angles": range(MAX_BEAMS + 1)}
+    tracemalloc.start()
+    try:
+        for what, value in huge.items():
+            scan = {"ranges": value} if what in ("ranges", "nested") else \
+                {what: value, "ranges": ranges}
+            with pytest.raises(ValueError, match=r"ranges|intensities|angles"):
+                if what == "angles":
+                    lidar.step_scan(ranges, value)
+                else:
+                    lidar.step_laserscan({**_msg(ranges), **scan})
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20
+    assert lidar.step_laserscan({**_msg(list(ranges)), "intensities": []}).valid  # still fine
+    assert lidar.step_scan(tuple(ranges), range(len(ranges))) is not None

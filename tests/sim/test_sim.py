@@ -438,3 +438,64 @@ def test_pursuit_target_is_the_centreline_point_ahead_projected_by_hand(offset, 
         0.0 if left > 0 else camera.width)
     assert bool(valid)
     assert float(x) == pytest.approx(float(np.clip(want, 0, camera.width)), abs=1e-3)
+
+
+@pytest.mark.parametrize("field, bad", [
+    ("duration", True), ("duration", float("nan")), ("duration", 14401.0),
+    ("vx", -1.0), ("vx", float("nan")), ("vx", float("inf")), ("vx", 11.0), ("vx", True),
+    ("altitude", 0.0), ("altitude", float("nan")), ("altitude", 25.0),
+    ("start_s", -1.0), ("start_s", float("nan")), ("start_s", 6000.0),
+    ("start_spread", -0.5), ("start_spread", float("inf")),
+    ("max_offset", float("nan")), ("max_offset", -0.1), ("max_offset", 11.0),
+    ("max_yaw", float("nan")), ("max_yaw", -0.1), ("max_yaw", 4.0),
+    ("yaw_sign", 0.5), ("yaw_sign", float("nan")), ("yaw_sign", "1"),
+])
+def test_flight_config_refuses_numbers_out_of_range(field, bad):
+    """Before: start_s=1000 gave success at t=0.01 s, a NaN speed or offset gave NaN metrics
+    that did not count as a crash, vx=-1 flew backwards and duration=True flew 1 s."""
+    with pytest.raises(ValueError, match=rf"FlightConfig\.{field} must be"):
+        FlightConfig(**{field: bad})
+
+
+def test_flight_config_keeps_sensible_numbers_and_traced_ones():
+    FlightConfig(vx=0.0, max_offset=0.0, max_yaw=0.0, yaw_sign=-1, start_s=0.0,
+                 duration=np.float64(3.0), altitude=np.float32(1.5))
+    FlightConfig(vx=jnp.float32(0.5), max_offset=jnp.ones(4))  # arrays pass: traced fields
+    config = FlightConfig()
+    assert jax.tree.unflatten(jax.tree.structure(config), jax.tree.leaves(config)) == config
+
+
+def test_a_start_past_the_finish_is_refused_before_anything_compiles(straight, monkeypatch):
+    """start_s beyond the 40 m straight tunnel was clipped to its end: success at once."""
+    from jaxheading.sim import rollout as ro
+
+    monkeypatch.setattr(ro.jax, "jit", lambda *a, **k: pytest.fail("compiled"))
+    keys = jax.random.split(jax.random.key(0), 2)
+    length = float(straight.meta.length)
+    for config in (FlightConfig(start_s=1000.0),
+                   FlightConfig(start_s=length - 2.0, start_spread=1.5)):
+        for flight in (ro.fly_chunked, ro.fly):
+            with pytest.raises(ValueError, match="start_s \\+ start_spread .* must lie before "
+                                                 "the finish"):
+                flight(straight, config, jh.LidarParams(), keys)
+    ro.check_start(straight, FlightConfig(start_s=length - 1.5))  # just before: flies
+
+
+@pytest.mark.parametrize("chunk_s", [float("inf"), float("nan"), 0.0, -1.0, True, None])
+def test_fly_chunked_refuses_chunks_that_are_no_finite_time(straight, chunk_s, monkeypatch):
+    """Before: chunk_s=inf raised OverflowError (cannot convert float infinity to integer)."""
+    from jaxheading.sim import rollout as ro
+
+    monkeypatch.setattr(ro.jax, "jit", lambda *a, **k: pytest.fail("compiled"))
+    with pytest.raises(ValueError, match="chunk_s must be a finite number of seconds > 0"):
+        ro.fly_chunked(straight, FlightConfig(duration=1.0), jh.LidarParams(),
+                       jax.random.split(jax.random.key(0), 2), chunk_s=chunk_s)
+
+
+def test_flown_duration_is_whole_sensor_ticks(straight):
+    from jaxheading.sim.rollout import flown_duration
+
+    assert flown_duration(straight, FlightConfig(duration=0.001)) == 0.1  # one 10 Hz tick
+    assert flown_duration(straight, FlightConfig(duration=0.15)) == 0.2
+    assert flown_duration(straight, FlightConfig(duration=70.0)) == 70.0
+    assert flown_duration(straight, FlightConfig(method="depth", duration=0.001)) == 0.05

@@ -215,3 +215,16 @@ def test_evaluate_flies_the_potential_field_when_asked(tmp_path, capsys):
     assert record["field_law"] == "inverse_square" and record["field_gain"] == 0.7
     assert cli.main(["evaluate", str(bundle), "--field-law", "balance"]) == 2
     assert "--field-law: needs --avoid-walls" in capsys.readouterr().err
+
+
+def test_report_json_is_strict(tmp_path):
+    """Before: write_json used json.dumps(default=float): tune's summary.json `bins` and
+    evaluate's evaluation.json held `"curvature_max": Infinity`, which no JSON reader takes."""
+    from jaxheading.runtime import jsonio
+    from jaxheading.train import report
+
+    path = report.write_json(tmp_path / "summary.json", {
+        "bins": [{"curvature_min": np.float64(0.2), "curvature_max": float("inf")}],
+        "cost": np.float32("nan"), "seeds": np.arange(2)})
+    assert jsonio.loads(path.read_text()) == {
+        "bins": [{"curvature_min": 0.2, "curvature_max": None}], "cost": None, "seeds": [0, 1]}
