@@ -21,6 +21,7 @@ from jaxheading.sim.rollout import FlightConfig
 from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective
+from jaxheading.train.limits import check_generation, check_number
 
 __all__ = ["CmaesSettings", "run_cmaes"]
 
@@ -35,6 +36,13 @@ class CmaesSettings:
     generations: int = 6
     sigma: float = 0.25  # initial step, in unit-square coordinates
     seed: int = 0
+
+    def __post_init__(self):
+        """ValueError naming a field out of its range (`train.limits`, as the flags)."""
+        for name in ("population", "episodes", "generations", "sigma", "seed"):
+            check_number(name, getattr(self, name))
+        space.axes(self.method)  # ValueError naming the methods
+        check_generation(self.population, self.episodes)
 
     @property
     def rollouts(self) -> int:

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import time
@@ -71,8 +72,10 @@ from jaxheading.sim import families as _families
 from jaxheading.sim.tunnel import read_json_object
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 from jaxheading.train.files import write_atomic
+from jaxheading.train.limits import NUMBERS, check_number
 
-__all__ = ["TrainSettings", "LABELS", "PRECISIONS", "mape", "soft_cross_entropy", "targets",
+__all__ = ["TrainSettings", "CheckpointUnreadable", "LABELS", "PRECISIONS", "mape",
+           "soft_cross_entropy", "targets",
            "make_optimizer", "make_step", "mirror_half", "replicate", "evaluate", "train",
            "CPU_DEFAULTS", "GPU_DEFAULTS"]
 
@@ -104,10 +107,10 @@ class TrainSettings:
     data: DataSettings = DataSettings()
 
     def __post_init__(self):
-        for name in ("epochs", "steps", "batch", "eval_images"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.images < 0 or (self.images and self.images * self.split < self.batch):
+        """ValueError naming a field out of its range (`train.limits`, as the flags)."""
+        for name in ("epochs", "steps", "batch", "images", "eval_images", "seed"):
+            check_number(name, getattr(self, name))
+        if self.images and self.images * self.split < self.batch:
             raise ValueError(f"a pool of {self.images} frames holds fewer than one batch "
                              f"({self.batch}) in its {self.split:.0%} training part")
         if not 0 < self.split < 1:
@@ -119,11 +122,25 @@ class TrainSettings:
             raise ValueError(f"label must be one of {LABELS}, got {self.label!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if not isinstance(self.mirror, bool):
+            raise ValueError(f"mirror must be true or false, got {self.mirror!r}")
+        if not isinstance(self.family, str):
+            raise ValueError(f"family must be a name or a .json path, got {self.family!r}")
         if self.family:
             _families.load_family(self.family)  # a bad family fails here, in one line
+        for name in ("train_seeds", "test_seeds"):
+            seeds = getattr(self, name)
+            if not isinstance(seeds, tuple):
+                raise ValueError(f"{name} must be a tuple of seeds, got {seeds!r}")
+            check_number(f"the number of {name}", len(seeds), NUMBERS["cnn_tunnels"])
+            for seed in seeds:
+                check_number(f"{name}: a seed", seed, NUMBERS["seed"])
         if set(self.train_seeds) & set(self.test_seeds):
             raise ValueError("train and test tunnels overlap: "
                              f"{sorted(set(self.train_seeds) & set(self.test_seeds))}")
+        if not (isinstance(self.arch, Architecture) and isinstance(self.data, DataSettings)):
+            raise ValueError(f"arch and data must be an Architecture and a DataSettings, got "
+                             f"{self.arch!r}, {self.data!r}")
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
@@ -133,11 +150,25 @@ class TrainSettings:
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainSettings:
+        """The settings `to_dict` wrote (a field absent: its default); ValueError names an
+        unknown or malformed field."""
+        if not isinstance(data, dict):
+            raise ValueError(f"settings must be an object, got {type(data).__name__}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - fields)
+        if unknown:
+            raise ValueError(f"unknown settings {unknown}; known: {sorted(fields)}")
         data = dict(data)
-        data["arch"] = Architecture.from_dict(data["arch"])
-        data["data"] = DataSettings(**data["data"])
-        data["train_seeds"] = tuple(data["train_seeds"])
-        data["test_seeds"] = tuple(data["test_seeds"])
+        try:
+            if "arch" in data:
+                data["arch"] = Architecture.from_dict(data["arch"])
+            if "data" in data:
+                data["data"] = DataSettings(**data["data"])
+        except (TypeError, KeyError) as err:
+            raise ValueError(f"arch or data: {err}") from None
+        for name in ("train_seeds", "test_seeds"):
+            if isinstance(data.get(name), list):
+                data[name] = tuple(data[name])
         return cls(**data)
 
 
@@ -291,6 +322,10 @@ def evaluate(pred, data: dict, beta: float = _rate.BETA_CONTOUR) -> dict:
     out = dict(mape=float(100 * np.mean(np.abs(err) / np.maximum(np.abs(label), _EPS))),
                mae=float(np.mean(np.abs(err))), rmse=float(np.sqrt(np.mean(err**2))),
                yaw_rate_mae=float(np.mean(np.abs(rate(pred) - rate(label)))))
+    # the same keys for any data (NaN where it has no pursuit target or truth): every
+    # epoch's history row has the same columns, whatever the set holds
+    out.update(dict.fromkeys(("pursuit_mae", "truth_mae", "truth_mape", "label_truth_mae",
+                              "side_agreement", "thirds"), math.nan))
     pursuit = np.asarray(data.get("pursuit", np.full(len(pred), np.nan)))
     if np.isfinite(pursuit).any():
         out.update(pursuit_mae=float(np.nanmean(np.abs(pred - pursuit))))
@@ -309,10 +344,26 @@ def evaluate(pred, data: dict, beta: float = _rate.BETA_CONTOUR) -> dict:
 
 
 def _write_history(out: Path, history: list[dict]):
-    with (out / "history.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(history[0]))
-        writer.writeheader()
-        writer.writerows(history)
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(history[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(history)
+    write_atomic(out / "history.csv", text.getvalue())  # a kill leaves the old or the new
+
+
+def _read_history(out: Path, last: int) -> list[dict]:
+    """The rows of OUT/history.csv up to epoch `last` (none if absent); ValueError naming
+    the file if a cell is not a number."""
+    path = out / "history.csv"
+    if not path.exists():
+        return []
+    try:
+        with path.open() as handle:
+            rows = [{k: int(v) if k == "epoch" else float(v) for k, v in row.items()}
+                    for row in csv.DictReader(handle)]
+    except (OSError, UnicodeDecodeError, ValueError, TypeError) as err:
+        raise ValueError(f"{path}: not a history train-cnn wrote ({err})") from None
+    return [h for h in rows if h["epoch"] <= last]
 
 
 def plot_history(out: Path, history: list[dict], label: str = "paper") -> Path | None:
@@ -340,7 +391,7 @@ def plot_history(out: Path, history: list[dict], label: str = "paper") -> Path |
     axes[0].legend(fontsize=8)
     axes[1].plot(epochs, [h["val_mae"] for h in history], label="validation vs (i)")
     axes[1].plot(epochs, [h["test_mae"] for h in history], label="held-out vs (i)")
-    if "test_truth_mae" in history[0]:
+    if any(math.isfinite(h["test_truth_mae"]) for h in history):
         axes[1].plot(epochs, [h["test_truth_mae"] for h in history],
                      label="held-out vs truth (ii)")
     axes[1].set(xlabel="epoch", ylabel="MAE of sx (fraction of width)")
@@ -371,15 +422,36 @@ def _save(manager, epoch: int, params, opt_state, key):
     manager.wait_until_finished()
 
 
-def _restore(manager, params, opt_state, key):
+class CheckpointUnreadable(Exception):
+    """No kept checkpoint of the run restores (a data error: it names the checkpoint)."""
+
+
+def _restore(manager, params, opt_state, key, log=print):
+    """(epoch, params, opt_state, key) of the newest kept checkpoint that restores, or the
+    inputs at epoch 0 if none was kept. A newer one that does not restore (a truncated
+    or corrupt file) is deleted, and the epochs after the one restored are trained again
+    (from (seed, epoch) alone, so to the same weights); CheckpointUnreadable if none does."""
     import orbax.checkpoint as ocp
 
-    epoch = manager.latest_step()
-    if epoch is None:
-        return 0, params, opt_state, key
     target = dict(params=params, opt_state=opt_state, key=jax.random.key_data(key))
-    tree = manager.restore(epoch, args=ocp.args.StandardRestore(target))
-    return epoch, tree["params"], tree["opt_state"], jax.random.wrap_key_data(tree["key"])
+    failed = []
+    for epoch in sorted(manager.all_steps(), reverse=True):
+        try:
+            tree = manager.restore(epoch, args=ocp.args.StandardRestore(target))
+        except Exception as err:  # orbax raises plain Exceptions for a file cut short
+            failed.append((epoch, " ".join(str(err).split())[:200]))
+            continue
+        for bad, why in failed:
+            log(f"checkpoint {manager.directory / str(bad)} does not restore ({why}); "
+                f"resuming from epoch {epoch}")
+            manager.delete(bad)  # so that epoch can be saved again
+        return epoch, tree["params"], tree["opt_state"], jax.random.wrap_key_data(tree["key"])
+    if failed:
+        epoch, why = failed[0]
+        raise CheckpointUnreadable(
+            f"{manager.directory / str(epoch)}: the checkpoint does not restore ({why}), nor "
+            f"does an older one; delete {manager.directory} to train from the start")
+    return 0, params, opt_state, key
 
 
 def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_dir=None):
@@ -418,6 +490,15 @@ def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_
     return train_part, val, test, train_tunnels
 
 
+def _family_content(family: str) -> dict:
+    """What a family file holds (settings.json keeps its path): part of the run's identity,
+    as a sweep's tunnel content is, so a resume after the file changed is refused. A preset
+    or random:A-B is its name."""
+    if not family or family in _families.FAMILIES or _families.random_family(family):
+        return {}
+    return {"family_content": _families.family_to_dict(_families.load_family(family))}
+
+
 def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
           real_dir=None, max_seconds: float | None = None) -> dict:
     """Train (or resume) into OUT; returns the summary (also OUT/summary.json).
@@ -431,7 +512,7 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    mine = settings.to_dict()
+    mine = {**settings.to_dict(), **_family_content(settings.family)}
     saved = out / "settings.json"
     if saved.exists():  # a resume may only train for more (or fewer) epochs
         # (settings.json files from before `precision` existed trained at its default)
@@ -455,16 +536,11 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     opt_state = optimizer.init(params)
     key = jax.random.fold_in(jax.random.key(settings.seed), 4)
     manager = _checkpointer(out)
-    start, params, opt_state, key = _restore(manager, params, opt_state, key)
+    start, params, opt_state, key = _restore(manager, params, opt_state, key, log)
     params, opt_state = replicate((params, opt_state), mesh)
     if start:
         log(f"resuming after epoch {start} from {out / 'checkpoints'}")
-    history = []
-    if start and (out / "history.csv").exists():
-        with (out / "history.csv").open() as handle:
-            history = [{k: int(v) if k == "epoch" else float(v) for k, v in row.items()}
-                       for row in csv.DictReader(handle)]
-        history = [h for h in history if h["epoch"] <= start]
+    history = _read_history(out, start) if start else []
 
     # donated: the loop keeps only what each step returns, so the update goes in place
     # (BENCHMARKS.md, "a donated CNN step")

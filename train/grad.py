@@ -29,6 +29,7 @@ from jaxheading.sim.bank import pick
 from jaxheading.sim.rollout import FlightConfig, rollout, timing
 from jaxheading.train import space
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective, smooth_cost
+from jaxheading.train.limits import check_number
 
 __all__ = ["GradSettings", "run_grad", "grad_config", "smooth_loss", "best_iterate"]
 
@@ -43,6 +44,15 @@ class GradSettings:
     clip: float = 1.0  # global gradient-norm clip
     seed: int = 0
     fresh_episodes: bool = True  # new episodes every step; False: the same R every step
+
+    def __post_init__(self):
+        """ValueError naming a field out of its range (`train.limits`, as the flags)."""
+        for name in ("steps", "episodes", "horizon", "learning_rate", "clip", "seed"):
+            check_number(name, getattr(self, name))
+        if not isinstance(self.fresh_episodes, bool):
+            raise ValueError(f"fresh_episodes must be true or false, got "
+                             f"{self.fresh_episodes!r}")
+        space.axes(self.method)  # ValueError naming the methods
 
     @property
     def rollouts(self) -> int:

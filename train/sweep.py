@@ -2,11 +2,12 @@
 
 All cells x episodes are one flat list of work items flown in fixed-size chunks by a
 `BatchRunner`. Each finished chunk is written at once, atomically, as its own CSV under
-`OUT/chunks/`, sealed with a checksum and the run's identity (`train.files`); a sweep
-that is interrupted (Ctrl-C, a kill) and started again with the same settings skips the
-chunks whose seal holds, flies the rest (a cut or foreign chunk among them) and loses
-nothing. The identity is a hash of the full settings, the tunnel's content and the CNN's
-weights included, so a resume never mixes two tunnels. Every cell flies the same R
+`OUT/chunks/`, sealed with a checksum, the run's identity and its index (`train.files`);
+a sweep that is interrupted (Ctrl-C, a kill) and started again with the same settings
+skips the chunks whose seal holds and whose rows are exactly their own (cell, episode)
+items, flies the rest (a cut, foreign or misplaced chunk among them) and loses nothing.
+The identity is a hash of the full settings, the tunnel's content and the CNN's weights
+included, so a resume never mixes two tunnels. Every cell flies the same R
 episodes (common random numbers).
 
 Several processes (`jax.distributed`, one per node) share one sweep without talking to each
@@ -35,6 +36,7 @@ from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective
 from jaxheading.train.files import identity, sealed, unseal, write_atomic
+from jaxheading.train.limits import check_cells, check_number
 from jaxheading.train.space import grid_points
 
 __all__ = ["SweepSettings", "run_sweep", "sweep_table", "episode_keys", "chunk_slices",
@@ -62,6 +64,15 @@ class SweepSettings:
     tunnel_spec: dict | None = None  # the tunnel's content (a file's text can change)
     weights_sha256: str | None = None  # method cnn: a digest of the network's weights
     family: dict | None = None  # a tunnel family's ranges and seeds (episode e: tunnel e)
+
+    def __post_init__(self):
+        """ValueError naming a field out of its range (`train.limits`, as the flags)."""
+        check_cells(self.cells)
+        for name in ("episodes", "seed", "chunk", "duration"):
+            check_number(name, getattr(self, name))
+        if not isinstance(self.estimator, dict):
+            raise ValueError(f"estimator must be an object of settings, got {self.estimator!r}")
+        self.base_params()  # ValueError naming an unknown method or a bad setting
 
     @property
     def identity(self) -> str:
@@ -144,27 +155,40 @@ def chunk_path(out, chunk: int) -> Path:
     return Path(out) / "chunks" / f"chunk_{chunk:05d}.csv"
 
 
-def _read_chunk(path: Path, settings: SweepSettings) -> list[dict] | None:
-    """A chunk's rows, or None if it is absent, cut, changed or from another sweep."""
+def _seal(settings: SweepSettings, chunk: int) -> str:
+    """What chunk `chunk`'s seal names: this sweep and this index."""
+    return f"{settings.identity}/{chunk}"
+
+
+def _read_chunk(out, settings: SweepSettings, chunk: int) -> list[dict] | None:
+    """Chunk `chunk`'s rows, or None if it is absent, cut, changed, another sweep's or
+    another chunk's: its seal must name this sweep and this index, and its rows must be
+    exactly its own (cell, episode) items, in order."""
     try:
-        body = unseal(path.read_text(), settings.identity)
+        body = unseal(chunk_path(out, chunk).read_text(), _seal(settings, chunk))
     except (OSError, UnicodeDecodeError):
         return None
-    return None if body is None else list(csv.DictReader(io.StringIO(body)))
+    if body is None:
+        return None
+    rows = list(csv.DictReader(io.StringIO(body)))
+    cell, episode = _work_items(settings)
+    items = chunk_slices(settings)[chunk]
+    mine = [(str(c), str(e)) for c, e in zip(cell[items], episode[items], strict=True)]
+    return rows if [(r.get("cell"), r.get("episode")) for r in rows] == mine else None
 
 
 def missing_chunks(out, settings: SweepSettings) -> list[int]:
     """Indices of the chunks not (yet) on disk whole, for this sweep."""
     return [c for c in range(len(chunk_slices(settings)))
-            if _read_chunk(chunk_path(out, c), settings) is None]
+            if _read_chunk(out, settings, c) is None]
 
 
-def _write_chunk(path: Path, rows: list[dict], settings: SweepSettings):
+def _write_chunk(out, chunk: int, rows: list[dict], settings: SweepSettings):
     text = io.StringIO()
     writer = csv.DictWriter(text, fieldnames=list(rows[0]), lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    write_atomic(path, sealed(text.getvalue(), settings.identity))  # whole or absent
+    write_atomic(chunk_path(out, chunk), sealed(text.getvalue(), _seal(settings, chunk)))
 
 
 def _as_json(settings: SweepSettings) -> dict:
@@ -230,8 +254,7 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
     for c, items in enumerate(chunk_slices(settings)):
         if chunk_owner(c, process_count) != process_index:
             continue
-        path = chunk_path(out, c)
-        if _read_chunk(path, settings) is not None:
+        if _read_chunk(out, settings, c) is not None:
             if progress:
                 progress(len(cell[items]))
             continue
@@ -253,7 +276,7 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
             row.update({f: float(getattr(metrics, f)[j]) for f in METRIC_FIELDS})
             row["cost"] = float(cost[j])
             rows.append(row)
-        _write_chunk(path, rows, settings)
+        _write_chunk(out, c, rows, settings)  # whole or absent
         flown += 1
         if progress:
             progress(len(rows))
@@ -285,10 +308,18 @@ def gather_from_processes(name: str, value: int, process_index: int, process_cou
 
 
 def sweep_table(out, settings: SweepSettings) -> list[dict]:
-    """Per cell: gains, episodes, success rate, mean cost and metrics (from the chunk files)."""
-    rows = []
-    for c in range(len(chunk_slices(settings))):
-        rows.extend(_read_chunk(chunk_path(out, c), settings) or [])
+    """Per cell: gains, episodes, success rate, mean cost and metrics (from the chunk files).
+
+    Only from the whole sweep: ValueError if a chunk is missing or not whole (running the
+    sweep again flies it), so every cell has all its episodes, each once.
+    """
+    chunks = [_read_chunk(out, settings, c) for c in range(len(chunk_slices(settings)))]
+    missing = [c for c, rows in enumerate(chunks) if rows is None]
+    if missing:
+        raise ValueError(f"{len(missing)} chunks are missing or not whole in {out}/chunks "
+                         f"(first {missing[0]}); running the sweep again flies them (with "
+                         f"several processes: is {out} on a filesystem they all share?)")
+    rows = [row for chunk in chunks for row in chunk]
     axes = [a.name for a in space.axes(settings.method)]
     by_cell: dict[int, list[dict]] = {}
     for row in rows:

@@ -13,13 +13,13 @@ import numpy as np
 
 from jaxheading import methods
 from jaxheading.params import params_from_settings, settings_of
-from jaxheading.runtime.schema import RUN_LIMITS
 from jaxheading.sim import families
 from jaxheading.sim.bank import make_bank, single_bank
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.train import report, space
 from jaxheading.train.cost import OBJECTIVES
+from jaxheading.train.limits import CELLS_MAX, NUMBERS, check_cells, check_generation, check_number
 
 __all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "NUMBERS", "CELLS_MAX", "check_settings", "run_tune",
            "run_sweep_report"]
@@ -40,23 +40,7 @@ SWEEP_DEFAULTS = {
 }
 
 
-# Every number of a sweep or tune: (type, least, most, least excluded); README, "Failure
-# behaviour". Batches are also held to what fits in memory (BatchRunner's check).
-_BATCH = RUN_LIMITS["batch"]
-NUMBERS = {
-    "budget": (int, 1, 10**7, False),  # search rollouts: time only, the history is small
-    "population": (int, 4, 4096, False),  # CMA-ES needs 4
-    "episodes": (int, 1, 4096, False),  # per candidate or cell
-    "eval_episodes": (int, 1, _BATCH, False),
-    "train_tunnels": (int, 1, 4096, False),  # each is built and kept on the device
-    "eval_tunnels": (int, 1, 4096, False),
-    "chunk": (int, 1, _BATCH, False),
-    "seed": (int, 0, RUN_LIMITS["seed"], False),
-    "duration": ((int, float), 0, RUN_LIMITS["duration"], False),  # 0: fly the tunnel
-    "horizon": ((int, float), 0, RUN_LIMITS["duration"], True),
-    "learning_rate": ((int, float), 0, 10.0, True),
-}
-CELLS_MAX = 256  # per axis: 65536 cells; finer steps across a gain's range are below the noise
+# Every number of a sweep or tune: train.limits.NUMBERS (README, "Failure behaviour").
 _TEXTS = ("tunnels", "method", "search", "out", "cells", "objective")
 
 
@@ -78,22 +62,22 @@ def check_settings(settings: dict, defaults: dict) -> dict:
             raise ValueError(f"{key} must be a string, got {s[key]!r}")
     if not isinstance(s.get("weights") or "", str):
         raise ValueError(f"weights must be a path, got {s['weights']!r}")
-    for key, (kind, least, most, open_) in NUMBERS.items():
-        if key not in s or (key == "chunk" and s[key] == "auto"):
-            continue
-        value, whole = s[key], kind is int
-        low = "(" if open_ else "["
-        what = (f"an integer in {low}{least}, {most}]" if whole else
-                f"a number in {low}{least:g}, {most:g}]")
-        if isinstance(value, bool) or not isinstance(value, kind) or not (
-                least < value <= most if open_ else least <= value <= most):  # NaN fails
-            raise ValueError(f"{key} must be {what}, got {value!r}")
-    if "population" in s and s["population"] * s["episodes"] > _BATCH:
-        raise ValueError(f"population x episodes = {s['population'] * s['episodes']} episodes "
-                         f"per generation; at most {_BATCH}")
+    for key in [k for k in NUMBERS if k in s]:
+        if not (key == "chunk" and s[key] == "auto"):
+            check_number(key, s[key])
+    if "population" in s:
+        check_generation(s["population"], s["episodes"])
     spec = methods.get(s["method"]).spec  # ValueError naming the methods
     if families.is_family(s["tunnels"]):
-        families.load_family(s["tunnels"])  # raises with its own message
+        family = families.load_family(s["tunnels"])  # raises with its own message
+        # a sweep flies one train tunnel per episode; tune its train and held-out tunnels
+        wanted = {"train": ("train_tunnels" if "train_tunnels" in s else "episodes"),
+                  "heldout": "eval_tunnels"}
+        for split, key in wanted.items():
+            try:
+                families.seeds(family, split, s.get(key, 1))
+            except ValueError as err:
+                raise ValueError(f"{key} {s[key]}: {err}") from None
     else:
         parse_tunnel(s["tunnels"])
     if s["objective"] not in OBJECTIVES:
@@ -130,9 +114,7 @@ def _cells(text) -> tuple[int, int]:
         a, b = (int(v) for v in str(text).lower().split("x"))
     except ValueError:
         raise ValueError(f"cells must look like 8x8, got {text!r}") from None
-    if not (1 <= a <= CELLS_MAX and 1 <= b <= CELLS_MAX):
-        raise ValueError(f"cells must be in [1, {CELLS_MAX}] along each axis, got {text!r}")
-    return a, b
+    return check_cells((a, b))
 
 
 def _banks(s: dict, train_tunnels: int):
@@ -341,7 +323,6 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
         SweepSettings,
         check_sweep,
         gather_from_processes,
-        missing_chunks,
         owned_items,
         run_sweep,
         sweep_table,
@@ -386,17 +367,14 @@ def run_sweep_report(s: dict, say=print, process_index: int = 0,
         say(f"process {process_index}/{process_count}: {mine} chunks flown now; "
             f"process 0 writes the report in {out}/")
         return {"command": "sweep", "process_index": process_index, "chunks_flown_now": mine}
-    missing = missing_chunks(out, settings)
-    if missing:  # every process says it is done, yet chunks are absent: never report them
-        raise RuntimeError(f"{len(missing)} chunks are missing from {out}/chunks (first "
-                           f"{missing[0]}): is {out} on a filesystem every process shares? "
-                           f"Running the sweep again flies them")
+    # every process says it is done: the report comes from the whole sweep or not at all
+    # (ValueError naming the missing chunks), and is written only once it is all computed
     table = sweep_table(out, settings)
     axes = space.axes(s["method"])
-    report.write_csv(out / "sweep.csv", table)
-    report.plot_heatmaps(out, table, axes, settings.cells)
     best = min(table, key=lambda r: r["cost" if s["objective"] == "mean" else "cvar10"])
     best_params = settings.base_params().replace(**{a.name: best[a.name] for a in axes})
+    report.write_csv(out / "sweep.csv", table)
+    report.plot_heatmaps(out, table, axes, settings.cells)
     prov = report.provenance(record, s["seed"])
     summary = {"command": "sweep", "method": s["method"], "cells": list(settings.cells),
                "episodes_per_cell": settings.episodes, "rollouts": total,

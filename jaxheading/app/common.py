@@ -12,7 +12,8 @@ from pathlib import Path
 from jaxheading.runtime import schema
 
 __all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
-           "duration", "output_dir", "output_file", "check_output", "add_tunnel",
+           "duration", "output_dir", "output_file", "check_output", "check_report_out",
+           "report_dir", "report_command", "REPORTS", "add_tunnel",
            "parse_tunnel", "add_weights", "check_weights_flag", "frame_size", "RENDER_MAX"]
 
 USAGE, DATA = 2, 1  # exit codes: the command line (or a settings file) is wrong; a data file is
@@ -116,9 +117,65 @@ def check_output(path, folder: bool = True) -> str | None:
     return None
 
 
+# What each report command writes in its --out (train/tune.py, train/cnn_train.py and
+# flight.py's evaluate); a name ending in "/" is a folder.
+REPORTS = {
+    "sweep": ("sweep.json", "config.json", "summary.json", "sweep.csv",
+              "heatmap_success_rate.png", "heatmap_cost.png", "chunks/", "bundle/"),
+    "tune": ("config.json", "summary.json", "history.csv", "heldout_paper.csv",
+             "heldout_tuned.csv", "convergence.png", "robustness.png", "bundle/"),
+    "train-cnn": ("settings.json", "summary.json", "history.csv", "curves.png", "weights.npz",
+                  "arch.json", "checkpoints/", "data/", "bundle/"),
+    "evaluate": ("evaluation.json", "robustness.png"),
+}
+# the runs a resume continues or a re-run replaces: no other command writes into them
+RUNS = ("sweep", "tune", "train-cnn")
+_MARKS = {"sweep.json": "sweep", "settings.json": "train-cnn", "evaluation.json": "evaluate"}
+
+
+def report_command(folder) -> str | None:
+    """The report command whose run `folder` holds, or None: the `command` its config.json
+    or summary.json records (sweep and tune), else a file only one command writes."""
+    from jaxheading.runtime import jsonio
+
+    folder = Path(folder)
+    for name in ("config.json", "summary.json"):
+        try:
+            command = jsonio.loads((folder / name).read_text()).get("command")
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+            continue
+        if command in REPORTS:
+            return command
+    return next((command for mark, command in _MARKS.items() if (folder / mark).exists()),
+                None)
+
+
+def check_report_out(path, command: str) -> str | None:
+    """Why `path` cannot be `command`'s report folder, or None: `check_output`'s reasons,
+    a folder holding another command's run, or an entry of the wrong kind where the
+    report writes a file or a folder. Nothing is created."""
+    problem = check_output(path)
+    path = Path(path)
+    if problem or not path.is_dir():
+        return problem
+    theirs = report_command(path)
+    if theirs not in (None, command):
+        return f"{path} holds a {theirs} report; give another folder for the {command}"
+    for name in REPORTS[command]:
+        entry = path / name.rstrip("/")
+        if name.endswith("/") and entry.exists() and not entry.is_dir():
+            return f"{entry} is a file where {command} writes a folder; give another --out"
+        if not name.endswith("/") and entry.is_dir():
+            return f"{entry} is a folder where {command} writes a file; give another --out"
+    return None
+
+
 def _output_type(folder: bool):
     def parse(text: str) -> str:
         problem = check_output(text, folder)
+        theirs = report_command(text) if folder and not problem else None
+        if theirs in RUNS:
+            problem = f"{text} holds a {theirs} report; give another folder"
         if problem:
             raise argparse.ArgumentTypeError(problem)
         return text
@@ -127,7 +184,21 @@ def _output_type(folder: bool):
     return parse
 
 
+# a folder for plain outputs: new, or existing but not a sweep's, tune's or train-cnn's run
 output_dir, output_file = _output_type(True), _output_type(False)
+
+
+def report_dir(command: str):
+    """An argparse type: a folder `check_report_out(path, command)` accepts."""
+
+    def parse(text: str) -> str:
+        problem = check_report_out(text, command)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return text
+
+    parse.__name__ = "folder"
+    return parse
 
 
 RENDER_MAX = 1280  # px a side: twice the paper's 640x480; the CNN sees 128x128 after resizing

@@ -11,15 +11,16 @@ from jaxheading.app.common import (
     CliError,
     add_weights,
     at_most,
-    check_output,
+    check_report_out,
     count,
     frame_size,
-    output_dir,
     positive,
+    report_dir,
     seed,
 )
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import jsonio, schema
+from jaxheading.train.limits import NUMBERS
 
 
 def _experiment_settings(args, defaults: dict) -> dict:
@@ -58,7 +59,7 @@ def _run_experiment(args, name: str) -> int:
         cluster = _distributed_spec(args)
     except ValueError as err:
         raise CliError(name, err) from None
-    problem = check_output(settings["out"])
+    problem = check_report_out(settings["out"], name)
     if problem:
         raise CliError("--out", problem)
     if settings.get("weights"):  # read once now: a bad file is a data error, before compiling
@@ -69,7 +70,10 @@ def _run_experiment(args, name: str) -> int:
         except ValueError as err:
             raise CliError(None, err, DATA) from None  # names the file
     if name == "tune":
-        tune.run_tune(settings)
+        try:
+            tune.run_tune(settings)
+        except ValueError as err:  # what the checks above could not see: one line
+            raise CliError("tune", err, DATA) from None
         return 0
     share = {}
     if cluster is not None:
@@ -214,6 +218,8 @@ def cmd_train_cnn(args) -> int:
         failure = CliError("train-cnn", err)
     except cnn_train.TrainingDiverged as err:
         failure = CliError(f"train-cnn: {out}", err, code=DATA)
+    except cnn_train.CheckpointUnreadable as err:  # names the checkpoint
+        failure = CliError(None, err, code=DATA)
     finally:
         for bar in bars.values():
             bar.close()
@@ -271,9 +277,11 @@ def _add_experiment_args(parser):
     parser.add_argument("--duration", type=float, help="s per episode (0: fly the tunnel)")
 
 
-# train-cnn's sizes (README, "Failure behaviour"): the pool is 128x128 float frames (64 KB
-# each: 4 GB at the limit); the paper trains batches of 32 on 16 tunnels.
-CNN_LIMITS = {"batch": 1024, "images": 65536, "eval_images": 8192, "tunnels": 256}
+def _limited(key: str):
+    """An argparse type: an integer within train.limits.NUMBERS[key], as TrainSettings
+    checks it (README, "Failure behaviour")."""
+    _, least, most, _ = NUMBERS[key]
+    return at_most(most, least)
 
 
 def add_parsers(sub) -> None:
@@ -291,9 +299,9 @@ def add_parsers(sub) -> None:
                          "the checkpoint lets a later run go on")
     tc.add_argument("--epochs", type=count)
     tc.add_argument("--steps", type=count, help="steps per epoch")
-    tc.add_argument("--batch", type=at_most(CNN_LIMITS["batch"]),
-                    help=f"at most {CNN_LIMITS['batch']}")
-    tc.add_argument("--images", type=at_most(CNN_LIMITS["images"], least=0),
+    tc.add_argument("--batch", type=_limited("batch"),
+                    help=f"at most {NUMBERS['batch'][2]}")
+    tc.add_argument("--images", type=_limited("images"),
                     help="pool of N rendered frames; 0 streams fresh frames every step")
     tc.add_argument("--label", choices=schema.CNN_LABELS,
                     help="truth: the geometric target, where the tunnel goes (the default); "
@@ -307,11 +315,11 @@ def add_parsers(sub) -> None:
     tc.add_argument("--family", metavar="F",
                     help="tunnel family of the frames (mixed, mjolkudd-like, ..., or a .json); "
                          "'' for the random tunnels random:SEED")
-    tc.add_argument("--tunnels", type=at_most(CNN_LIMITS["tunnels"]),
+    tc.add_argument("--tunnels", type=_limited("cnn_tunnels"),
                     help="training tunnels (the family's train seeds, or random:100 on)")
-    tc.add_argument("--test-tunnels", type=at_most(CNN_LIMITS["tunnels"]), dest="test_tunnels",
+    tc.add_argument("--test-tunnels", type=_limited("cnn_tunnels"), dest="test_tunnels",
                     help="held-out tunnels (the family's held-out seeds, or random:900 on)")
-    tc.add_argument("--eval-images", type=at_most(CNN_LIMITS["eval_images"]),
+    tc.add_argument("--eval-images", type=_limited("eval_images"),
                     dest="eval_images")
     tc.add_argument("--render", type=frame_size, metavar="WxH", help="frame size before resizing")
     tc.add_argument("--randomise", action=argparse.BooleanOptionalAction,
@@ -328,7 +336,7 @@ def add_parsers(sub) -> None:
     tc.add_argument("--seed", type=seed)
     tc.add_argument("--data", metavar="DIR", help="train on .npz shards from this folder")
     tc.add_argument("--real", metavar="DIR", help="add real images, labelled by method a")
-    tc.add_argument("--out", default="reports/cnn", metavar="DIR", type=output_dir)
+    tc.add_argument("--out", default="reports/cnn", metavar="DIR", type=report_dir("train-cnn"))
     tc.set_defaults(func=cmd_train_cnn)
 
     sweep = sub.add_parser("sweep", help="grid sweep over a method's gains (resumable)")

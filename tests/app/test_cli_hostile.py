@@ -195,7 +195,64 @@ CASES = [
     (["demo", "--yaw", "nan"], USAGE, "--yaw: must be within +-89 deg"),
     (["demo", "--offset", "5"], USAGE, "--offset: must be within +-1.4 m"),
     (["fly-faster"], USAGE, "command: invalid choice"),
+    # a family with fewer seeds than asked for, before anything runs
+    (["tune", "--tunnels", "random:0-3", "--budget", "4", "--population", "4", "--episodes",
+      "1", "--eval-episodes", "1", "--duration", "1", "--out", "@new"], USAGE,
+     "tune: train_tunnels 32: tunnel family 'random:0-3': train seeds [0, 4) hold 4"),
+    (["tune", "--tunnels", "random:0-3", "--train-tunnels", "4", "--out", "@new"], USAGE,
+     "eval_tunnels 16: tunnel family 'random:0-3': heldout seeds [4, 8) hold 4"),
+    (["sweep", "--tunnels", "random:0-3", "--episodes", "5", "--out", "@new"], USAGE,
+     "episodes 5: tunnel family 'random:0-3': train seeds [0, 4) hold 4"),
 ]
+
+# --out folders another command's run or a wrong kind of entry blocks: name -> (files, folders)
+BLOCKED = {"sweep_report": ({"config.json": '{"command": "sweep"}', "sweep.json": "{}"}, ()),
+           "tune_report": ({"config.json": '{"command": "tune"}'}, ("bundle",)),
+           "cnn_run": ({"settings.json": "{}"}, ("checkpoints",)),
+           "eval_report": ({"evaluation.json": "{}"}, ()),
+           "chunks_file": ({"chunks": ""}, ()), "sweep_json_folder": ({}, ("sweep.json",)),
+           "checkpoints_file": ({"checkpoints": ""}, ())}
+_SWEEP = ["sweep", "--tunnels", "straight", "--cells", "1x1", "--episodes", "1", "--duration",
+          "1", "--out"]
+_TUNE = ["tune", "--tunnels", "straight", "--budget", "4", "--population", "4", "--episodes",
+         "1", "--eval-episodes", "1", "--duration", "1", "--out"]
+OUT_CASES = [
+    (_TUNE, "sweep_report", "holds a sweep report"),
+    (_SWEEP, "tune_report", "holds a tune report"),
+    (_SWEEP, "cnn_run", "holds a train-cnn report"),
+    (_SWEEP, "eval_report", "holds a evaluate report"),
+    (["train-cnn", "--out"], "sweep_report", "holds a sweep report"),
+    (["train-cnn", "--out"], "eval_report", "holds a evaluate report"),
+    (["evaluate", "@lidar_bundle", "--out"], "tune_report", "holds a tune report"),
+    (["evaluate", "@lidar_bundle", "--out"], "cnn_run", "holds a train-cnn report"),
+    (_SWEEP, "chunks_file", "chunks is a file where sweep writes a folder"),
+    (_SWEEP, "sweep_json_folder", "sweep.json is a folder where sweep writes a file"),
+    (["train-cnn", "--out"], "checkpoints_file", "checkpoints is a file where train-cnn"),
+]
+
+
+@pytest.mark.parametrize("argv, folder, message", OUT_CASES,
+                         ids=[f"{a[0]} into {f}" for a, f, _ in OUT_CASES])
+def test_an_out_holding_another_run_is_refused_before_any_work(argv, folder, message, d,
+                                                               tmp_path, capsys):
+    out = tmp_path / folder
+    files, folders = BLOCKED[folder]
+    out.mkdir()
+    for name, text in files.items():
+        (out / name).write_text(text)
+    for name in folders:
+        (out / name).mkdir()
+    before = sorted((p.relative_to(out), p.is_dir() or p.read_bytes()) for p in out.rglob("*"))
+    try:
+        rc = cli.main(_expand(argv, d) + [str(out)])
+    except SystemExit as exit_:  # argparse's usage errors exit from parse_args
+        rc = exit_.code
+    err = capsys.readouterr().err
+    assert rc == USAGE, err
+    assert err.startswith("jaxheading: --out: ") and err.count("\n") == 1, err
+    assert message in err, err
+    assert sorted((p.relative_to(out), p.is_dir() or p.read_bytes())
+                  for p in out.rglob("*")) == before  # nothing written, nothing replaced
 
 
 @pytest.mark.parametrize("argv, code, message", CASES,
@@ -302,3 +359,90 @@ def test_frames_fixture_is_a_real_jpeg_with_a_png_name(tmp_path):
     path = tmp_path / "photo.png"
     path.write_bytes(iio.imwrite("<bytes>", frame, extension=".jpg"))
     assert io.load_image(path).shape == (48, 64, 3)
+
+
+def _fake_evaluation(monkeypatch, banks: list):
+    """cmd_evaluate with the flights faked (nothing compiles): `banks` collects the family
+    each bank is made of; every flight reports an open upper curvature bin (inf)."""
+    from types import SimpleNamespace
+
+    from jaxheading.sim import bank as bank_module
+    from jaxheading.train import evaluation
+
+    def make_bank(family, seeds):
+        banks.append(family)
+        return SimpleNamespace(duration=2.0, size=len(seeds), world=None, tunnels=None)
+
+    row = {"cost": 1.0, "success_rate": 1.0}
+    monkeypatch.setattr(bank_module, "make_bank", make_bank)
+    monkeypatch.setattr(evaluation, "runner_for", lambda *a: None)
+    monkeypatch.setattr(evaluation, "plot_robustness", lambda *a, **k: None)
+    monkeypatch.setattr(evaluation, "evaluate_bank", lambda *a, **k: evaluation.Evaluation(
+        overall=row, bins=[dict(curvature_min=0.2, curvature_max=float("inf"), **row)],
+        tunnels=[dict(seed=1_000_000, **row)]))
+
+
+def test_evaluate_flies_the_family_the_bundle_recorded_not_the_file_now(
+        tmp_path, monkeypatch, capsys):
+    """Before: `evaluate BUNDLE` re-read the family file named in the provenance, so an
+    edit (curvature 0 -> 0.3) changed the tunnels, and from another folder the relative
+    path was not found; and its --json record and evaluation.json held `Infinity`."""
+    from jaxheading.runtime import jsonio
+    from jaxheading.sim.families import family_to_dict, load_family
+
+    family_file = tmp_path / "f2.json"
+    ranges = {"length": 6.0, "width": 2.0, "s_wavelength": 12.0, "curvature": 0.0}
+    family_file.write_text(json.dumps({"ranges": ranges}))
+    monkeypatch.chdir(tmp_path)
+    recorded = load_family("f2.json")
+    bundle = write_bundle(tmp_path / "bundle", "lidar", default_estimator("lidar"),
+                          provenance={"tunnels": "f2.json", "seed": 4,
+                                      "family": family_to_dict(recorded)})
+    family_file.write_text(json.dumps({"ranges": {**ranges, "curvature": 0.3}}))  # edited
+    banks = []
+    _fake_evaluation(monkeypatch, banks)
+    argv = ["evaluate", str(bundle), "--episodes", "1", "--eval-tunnels", "1", "--no-paper",
+            "--json"]
+    assert cli.main(argv + ["--out", str(tmp_path / "ev")]) == 0
+    record = jsonio.loads(capsys.readouterr().out)  # strict JSON: no Infinity
+    assert record["bundle"]["bins"][0]["curvature_max"] is None  # the open upper edge
+    assert record["seed"] == 5 and record["tunnels"] == "f2.json"
+    assert jsonio.loads((tmp_path / "ev" / "evaluation.json").read_text()) == record
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # the relative path no longer names the file
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    assert banks == [recorded, recorded] and recorded.ranges["curvature"] == (0.0, 0.0)
+    capsys.readouterr()
+    assert cli.main(argv + ["--tunnels", str(family_file)]) == 0  # --tunnels: the file now
+    assert banks[-1].ranges["curvature"] == (0.3, 0.3)
+
+
+def test_evaluate_refuses_a_recorded_family_that_is_no_family(tmp_path, monkeypatch, capsys):
+    bundle = write_bundle(tmp_path / "bundle", "lidar", default_estimator("lidar"),
+                          provenance={"tunnels": "f2.json", "family": {"rangez": {}}})
+    _fake_evaluation(monkeypatch, [])
+    assert cli.main(["evaluate", str(bundle), "--episodes", "1", "--no-paper"]) == DATA
+    err = capsys.readouterr().err
+    assert err.startswith(f"jaxheading: {bundle}: provenance: family: unknown keys") and \
+        err.count("\n") == 1, err
+
+
+def test_fly_reports_the_duration_it_flew(d, monkeypatch, capsys):
+    """Before: `fly --duration 0.001 --json` said 0.001 s but flew one 0.1 s lidar tick."""
+    import dataclasses
+
+    from jaxheading.sim import rollout
+
+    def fake_fly(world, config, params, keys, **kwargs):
+        n = keys.shape[0]
+        fields = {f.name: np.zeros(n, np.float32) for f in dataclasses.fields(rollout.Metrics)}
+        return rollout.Metrics(**fields), None
+
+    monkeypatch.setattr(rollout, "fly_chunked", fake_fly)
+    tiny = d / "tiny_duration.json"
+    tiny.write_text(json.dumps({"length": 6.0}))
+    for asked, flown in (("0.001", 0.1), ("0.15", 0.2), ("2", 2.0)):
+        assert cli.main(["fly", "--tunnel", str(tiny), "--drones", "1", "--duration", asked,
+                         "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["duration"] == flown

@@ -134,3 +134,16 @@ def test_sweep_chunk_auto_is_printed_bounded_by_memory_and_kept_on_resume(tunnel
     free["bytes"] = 100e6
     per, why = auto_chunk(world, FlightConfig(duration=3.0), default_params("lidar"), 10**6)
     assert per == int(AUTO_CHUNK_SHARE * 100) and "1.00 MB per episode" in why
+
+
+def test_a_value_error_from_the_run_is_one_line(monkeypatch, tmp_path, capsys):
+    from jaxheading.train import tune
+
+    def refuse(settings, say=print):
+        raise ValueError("a problem only the run sees")
+
+    monkeypatch.setattr(tune, "run_tune", refuse)
+    argv = ["tune", "--tunnels", "straight", "--out", str(tmp_path / "t")]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err == "jaxheading: tune: a problem only the run sees\n"

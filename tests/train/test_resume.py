@@ -11,6 +11,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -188,3 +189,103 @@ def test_a_sweep_killed_and_resumed_writes_the_uninterrupted_chunks(tmp_path):
     assert cli.main(_sweep_argv(tunnel, cut)) == 0
     assert _chunks(cut) == _chunks(whole)
     assert (cut / "sweep.csv").read_text() == (whole / "sweep.csv").read_text()
+
+
+@pytest.mark.slow  # the cheap variant: test_train.py, test_a_chunk_that_is_not_its_own_items_...
+def test_a_chunk_copied_onto_another_index_is_flown_again(tmp_path, capsys):
+    argv = ["sweep", "--tunnels", "straight", "--cells", "2x1", "--episodes", "1", "--chunk",
+            "1", "--duration", "1", "--out", str(tmp_path / "sw")]
+    assert cli.main(argv) == 0
+    whole = (tmp_path / "sw" / "sweep.csv").read_text()
+    chunks = tmp_path / "sw" / "chunks"
+    (chunks / "chunk_00001.csv").write_bytes((chunks / "chunk_00000.csv").read_bytes())
+    assert cli.main(argv) == 0  # cell 1's chunk held cell 0's episode: flown again
+    assert "1 chunks flown now" in capsys.readouterr().out
+    assert (tmp_path / "sw" / "sweep.csv").read_text() == whole  # both cells, each once
+
+
+def test_a_changed_family_file_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+    from jaxheading.sim import families
+
+    family = tmp_path / "fam.json"
+    content = families.family_to_dict(families.FAMILIES["mixed"])
+    family.write_text(json.dumps(content))
+    settings = cnn_train.TrainSettings(**{**SETTINGS.__dict__, "family": str(family)})
+
+    def past_the_check(*args, **kwargs):
+        raise RuntimeError("past the settings check")
+
+    monkeypatch.setattr(cnn_train, "_datasets", past_the_check)
+    out = tmp_path / "run"
+    with pytest.raises(RuntimeError, match="past the settings check"):
+        cnn_train.train(settings, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # the same path, other content: another run (settings.json holds only the path)
+    wider = {**content["ranges"], "width": [content["ranges"]["width"][0], 19.0]}
+    family.write_text(json.dumps({**content, "ranges": wider}))
+    with pytest.raises(ValueError, match="other settings"):
+        cnn_train.train(settings, out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    family.write_text(json.dumps(content))  # back as it was: the same run again
+    with pytest.raises(RuntimeError, match="past the settings check"):
+        cnn_train.train(settings, out)
+
+
+def test_evaluation_rows_have_the_same_columns_whatever_the_data_holds(tmp_path):
+    n = 6
+    pred = np.linspace(0.2, 0.8, n)
+    full = {"label": np.full(n, 0.5), "truth": np.full(n, 0.4), "truth_ok": np.ones(n, bool),
+            "pursuit": np.full(n, 0.6)}
+    bare = {"label": np.full(n, 0.5), "truth": np.zeros(n), "truth_ok": np.zeros(n, bool)}
+    rich, poor = cnn_train.evaluate(pred, full), cnn_train.evaluate(pred, bare)
+    assert rich.keys() == poor.keys()
+    assert np.isnan(poor["truth_mae"]) and np.isnan(poor["pursuit_mae"])
+    np.testing.assert_allclose(rich["truth_mae"], np.mean(np.abs(pred - 0.4)))
+    # a history with such rows reads back (NaN cells too), to the epoch asked for
+    rows = [{"epoch": e, **{f"test_{k}": v for k, v in (rich if e % 2 else poor).items()}}
+            for e in (1, 2, 3)]
+    cnn_train._write_history(tmp_path, rows)
+    back = cnn_train._read_history(tmp_path, 2)
+    assert [r["epoch"] for r in back] == [1, 2]
+    np.testing.assert_equal(back, rows[:2])
+    (tmp_path / "history.csv").write_text("epoch,test_mae\n1,\n")  # a blank cell
+    with pytest.raises(ValueError, match="history.csv: not a history"):
+        cnn_train._read_history(tmp_path, 1)
+
+
+def _truncate_checkpoint(out, epoch):
+    files = [p for p in (out / "checkpoints" / str(epoch)).rglob("ocdbt.process_0/d/*")
+             if p.is_file()]
+    assert files
+    for path in files:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def test_a_truncated_checkpoint_falls_back_to_the_older_one(shards, uninterrupted, tmp_path,
+                                                            monkeypatch, capsys):
+    out = tmp_path / "cut"
+    shutil.copytree(uninterrupted, out)
+    (out / "weights.npz").unlink()
+    _truncate_checkpoint(out, 3)  # the newest of the two kept
+    said = []
+    cnn_train.train(SETTINGS, out, log=said.append, data_dir=shards)
+    assert any("does not restore" in line and "resuming from epoch 2" in line for line in said)
+    mine, theirs = _weights(out), _weights(uninterrupted)
+    for k in theirs:  # epoch 3 trained again from epoch 2's checkpoint: the same weights
+        np.testing.assert_array_equal(mine[k], theirs[k], err_msg=k)
+    assert (out / "history.csv").read_text() == (uninterrupted / "history.csv").read_text()
+    # neither kept checkpoint restores: one error naming the newest
+    for epoch in (2, 3):
+        _truncate_checkpoint(out, epoch)
+    with pytest.raises(cnn_train.CheckpointUnreadable,
+                       match=r"checkpoints/3: the checkpoint does not restore"):
+        cnn_train.train(SETTINGS, out, log=lambda *_: None, data_dir=shards)
+    # the command line: one line, exit code 1
+    def unreadable(*args, **kwargs):
+        raise cnn_train.CheckpointUnreadable(f"{out}/checkpoints/3: the checkpoint does not "
+                                             f"restore")
+
+    monkeypatch.setattr(cnn_train, "train", unreadable)
+    assert cli.main(["train-cnn", "--out", str(tmp_path / "cli")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("jaxheading: ") and err.count("\n") == 1 and "checkpoints/3" in err

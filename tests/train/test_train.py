@@ -17,6 +17,8 @@ import dataclasses
 import json
 import math
 import os
+import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -36,7 +38,9 @@ from jaxheading.sim.tunnel import TunnelSpec
 from jaxheading.sim.world import make_world
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cmaes import CmaesSettings, run_cmaes
+from jaxheading.train.cnn_train import TrainSettings
 from jaxheading.train.cost import CostWeights, evaluate, hard_cost, smooth_cost
+from jaxheading.train.files import sealed, unseal
 from jaxheading.train.grad import GradSettings, grad_config, run_grad, smooth_loss
 from jaxheading.train.space import axes, decode, encode, grid_points
 from jaxheading.train.sweep import (
@@ -216,17 +220,15 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(world, runners,
     one_device = jax.devices()[:1]
     assert run_sweep(world, CONFIG, SETTINGS, out, max_chunks=1, devices=one_device) == 1
     assert list(_chunk_files(out)) == ["chunk_00000.csv"]
-    partial = sweep_table(out, SETTINGS)
-    assert [r["cell"] for r in partial] == list(range(11))
-    assert [r["episodes"] for r in partial] == [3] * 10 + [2]  # cell 10 is split
+    with pytest.raises(ValueError, match=r"1 chunks are missing .*\(first 1\)"):
+        sweep_table(out, SETTINGS)  # a report only from the whole sweep
     # a kill during the next chunk's write leaves its temporary file half written, and a
     # chunk file cut short (a full disk, a copy interrupted) must not count as finished
     stray = out / "chunks" / ".chunk_00001.csv.0badf00d.tmp"
     stray.write_text("cell,episode,theta_geom\n10,2,0.")
     whole = (reference_sweep / "chunks" / "chunk_00001.csv").read_text()
     (out / "chunks" / "chunk_00001.csv").write_text(whole[: len(whole) // 2])
-    assert sweep_table(out, SETTINGS) == partial  # only whole chunks count
-    assert missing_chunks(out, SETTINGS) == [1]
+    assert missing_chunks(out, SETTINGS) == [1]  # only whole chunks count
     seen = []
     assert run_sweep(world, CONFIG, SETTINGS, out, progress=seen.append,
                      devices=one_device) == 1
@@ -248,6 +250,96 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(world, runners,
     assert _chunk_files(out) == _chunk_files(reference_sweep)
     # every sweep above flew on one runner, compiled once
     assert runners.cache[runners.key(world, CONFIG, 32, one_device)].traces == 1
+
+
+def test_a_chunk_that_is_not_its_own_items_is_flown_again(reference_sweep, tmp_path):
+    out = tmp_path / "moved"
+    shutil.copytree(reference_sweep, out)
+    chunks = out / "chunks"
+    assert missing_chunks(out, SETTINGS) == []
+    # chunk 0 copied onto chunk 1: sealed for this sweep, but another index's rows
+    shutil.copy(chunks / "chunk_00000.csv", chunks / "chunk_00001.csv")
+    assert missing_chunks(out, SETTINGS) == [1]
+    with pytest.raises(ValueError, match="missing or not whole"):
+        sweep_table(out, SETTINGS)
+    # sealed for index 1 (as a forged or buggy writer would) yet holding chunk 0's rows
+    body = unseal((reference_sweep / "chunks" / "chunk_00000.csv").read_text(),
+                  f"{SETTINGS.identity}/0")
+    (chunks / "chunk_00001.csv").write_text(sealed(body, f"{SETTINGS.identity}/1"))
+    assert missing_chunks(out, SETTINGS) == [1]
+    # the right rows, in order, but the seal of another index: refused as well
+    body = unseal((reference_sweep / "chunks" / "chunk_00001.csv").read_text(),
+                  f"{SETTINGS.identity}/1")
+    (chunks / "chunk_00001.csv").write_text(sealed(body, f"{SETTINGS.identity}/0"))
+    assert missing_chunks(out, SETTINGS) == [1]
+    shutil.copy(reference_sweep / "chunks" / "chunk_00001.csv", chunks / "chunk_00001.csv")
+    assert sweep_table(out, SETTINGS) == sweep_table(reference_sweep, SETTINGS)
+
+
+_TINY_ARCH = jh.cnn.Architecture(widths=(2,), dense=4)
+BAD_SETTINGS = [
+    (CmaesSettings, dict(method="lidar", sigma=math.nan), "sigma must be"),
+    (CmaesSettings, dict(method="lidar", population=0), "population must be"),
+    (CmaesSettings, dict(method="lidar", population=4096, episodes=4096), "per generation"),
+    (CmaesSettings, dict(method="nope"), "nope"),
+    (GradSettings, dict(method="lidar", steps=0), "steps must be"),
+    (GradSettings, dict(method="lidar", horizon=math.inf), "horizon must be"),
+    (GradSettings, dict(method="lidar", fresh_episodes="no"), "fresh_episodes must be"),
+    (SweepSettings, dict(method="lidar", tunnel="t", chunk=-1), "chunk must be"),
+    (SweepSettings, dict(method="lidar", tunnel="t", chunk=0), "chunk must be"),
+    (SweepSettings, dict(method="lidar", tunnel="t", cells=(0, 3)), "cells must be"),
+    (SweepSettings, dict(method="lidar", tunnel="t", estimator=[1]), "estimator must be"),
+    (SweepSettings, dict(method="lidar", tunnel="t", duration=math.nan), "duration must be"),
+    (TrainSettings, dict(epochs=math.inf), "epochs must be"),
+    (TrainSettings, dict(epochs=1.5), "epochs must be"),
+    (TrainSettings, dict(images=math.nan), "images must be"),
+    (TrainSettings, dict(mirror="no"), "mirror must be"),
+    (TrainSettings, dict(seed=-1), "seed must be"),
+    (TrainSettings, dict(train_seeds=()), "train_seeds must be"),
+    (TrainSettings, dict(test_seeds=(900, -3)), "test_seeds: a seed must be"),
+    (TrainSettings, dict(batch=10**9), "batch must be"),
+]
+
+
+@pytest.mark.parametrize("cls, fields, message", BAD_SETTINGS,
+                         ids=[f"{c.__name__} {f}" for c, f, _ in BAD_SETTINGS])
+def test_settings_classes_refuse_what_the_flags_refuse(cls, fields, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        cls(**fields)
+
+
+def test_settings_classes_and_settings_files_share_one_check():
+    from jaxheading.train.tune import SWEEP_DEFAULTS, TUNE_DEFAULTS, check_settings
+
+    for key, value in (("chunk", 0), ("episodes", 5000), ("seed", -1), ("duration", math.inf)):
+        with pytest.raises(ValueError) as by_file:
+            check_settings({key: value}, SWEEP_DEFAULTS)
+        with pytest.raises(ValueError) as by_class:
+            SweepSettings(method="lidar", tunnel="t", **{key: value})
+        assert str(by_class.value) == str(by_file.value)
+    for key, value in (("population", 3), ("episodes", 0)):
+        with pytest.raises(ValueError) as by_file:
+            check_settings({key: value}, TUNE_DEFAULTS)
+        with pytest.raises(ValueError) as by_class:
+            CmaesSettings(method="lidar", **{key: value})
+        assert str(by_class.value) == str(by_file.value)
+    # the train-cnn flags' range is TrainSettings'
+    from jaxheading.app.experiments import _limited
+
+    with pytest.raises(Exception, match=r"\[1, 1024\]"):
+        _limited("batch")("1025")
+    with pytest.raises(ValueError, match=r"batch must be an integer in \[1, 1024\]"):
+        TrainSettings(batch=1025)
+
+
+def test_train_settings_from_dict_reads_to_dict_and_names_bad_fields():
+    settings = TrainSettings(epochs=2, arch=_TINY_ARCH, train_seeds=(1, 2), test_seeds=(9,))
+    assert TrainSettings.from_dict(json.loads(json.dumps(settings.to_dict()))) == settings
+    assert TrainSettings.from_dict({}) == TrainSettings()  # absent fields: the defaults
+    with pytest.raises(ValueError, match=r"unknown settings \['epoch'\]"):
+        TrainSettings.from_dict({"epoch": 3})
+    with pytest.raises(ValueError, match="arch or data"):
+        TrainSettings.from_dict({"data": {"wdth": 3}})
 
 
 _SHARDED = """
