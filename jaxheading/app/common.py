@@ -160,7 +160,7 @@ def check_report_out(path, command: str) -> str | None:
         return problem
     theirs = report_command(path)
     if theirs not in (None, command):
-        return f"{path} holds a {theirs} report; give another folder for the {command}"
+        return f"{path} holds {theirs}'s report; give another folder for the {command}"
     for name in REPORTS[command]:
         entry = path / name.rstrip("/")
         if name.endswith("/") and entry.exists() and not entry.is_dir():
@@ -175,7 +175,7 @@ def _output_type(folder: bool):
         problem = check_output(text, folder)
         theirs = report_command(text) if folder and not problem else None
         if theirs in RUNS:
-            problem = f"{text} holds a {theirs} report; give another folder"
+            problem = f"{text} holds {theirs}'s report; give another folder"
         if problem:
             raise argparse.ArgumentTypeError(problem)
         return text

@@ -16,6 +16,7 @@ from jaxheading.app.common import (
     output_dir,
     output_file,
     positive,
+    report_dir,
     seed,
 )
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
@@ -341,7 +342,7 @@ def add_parsers(sub) -> None:
     ev.add_argument("--no-paper", action="store_true", dest="no_paper",
                     help="skip the paper's gains (flown on the same episodes by default)")
     ev.add_argument("--json", action="store_true", help="one JSON object")
-    ev.add_argument("--out", metavar="DIR", type=output_dir,
+    ev.add_argument("--out", metavar="DIR", type=report_dir("evaluate"),
                     help="write evaluation.json, per-tunnel CSVs and robustness.png")
     ev.set_defaults(func=cmd_evaluate)
 

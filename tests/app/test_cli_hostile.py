@@ -211,23 +211,26 @@ BLOCKED = {"sweep_report": ({"config.json": '{"command": "sweep"}', "sweep.json"
            "cnn_run": ({"settings.json": "{}"}, ("checkpoints",)),
            "eval_report": ({"evaluation.json": "{}"}, ()),
            "chunks_file": ({"chunks": ""}, ()), "sweep_json_folder": ({}, ("sweep.json",)),
-           "checkpoints_file": ({"checkpoints": ""}, ())}
+           "checkpoints_file": ({"checkpoints": ""}, ()),
+           "eval_json_folder": ({}, ("evaluation.json",))}
 _SWEEP = ["sweep", "--tunnels", "straight", "--cells", "1x1", "--episodes", "1", "--duration",
           "1", "--out"]
 _TUNE = ["tune", "--tunnels", "straight", "--budget", "4", "--population", "4", "--episodes",
          "1", "--eval-episodes", "1", "--duration", "1", "--out"]
 OUT_CASES = [
-    (_TUNE, "sweep_report", "holds a sweep report"),
-    (_SWEEP, "tune_report", "holds a tune report"),
-    (_SWEEP, "cnn_run", "holds a train-cnn report"),
-    (_SWEEP, "eval_report", "holds a evaluate report"),
-    (["train-cnn", "--out"], "sweep_report", "holds a sweep report"),
-    (["train-cnn", "--out"], "eval_report", "holds a evaluate report"),
-    (["evaluate", "@lidar_bundle", "--out"], "tune_report", "holds a tune report"),
-    (["evaluate", "@lidar_bundle", "--out"], "cnn_run", "holds a train-cnn report"),
+    (_TUNE, "sweep_report", "holds sweep's report"),
+    (_SWEEP, "tune_report", "holds tune's report"),
+    (_SWEEP, "cnn_run", "holds train-cnn's report"),
+    (_SWEEP, "eval_report", "holds evaluate's report"),
+    (["train-cnn", "--out"], "sweep_report", "holds sweep's report"),
+    (["train-cnn", "--out"], "eval_report", "holds evaluate's report"),
+    (["evaluate", "@lidar_bundle", "--out"], "tune_report", "holds tune's report"),
+    (["evaluate", "@lidar_bundle", "--out"], "cnn_run", "holds train-cnn's report"),
     (_SWEEP, "chunks_file", "chunks is a file where sweep writes a folder"),
     (_SWEEP, "sweep_json_folder", "sweep.json is a folder where sweep writes a file"),
     (["train-cnn", "--out"], "checkpoints_file", "checkpoints is a file where train-cnn"),
+    (["evaluate", "@lidar_bundle", "--out"], "eval_json_folder",
+     "evaluation.json is a folder where evaluate writes a file"),
 ]
 
 
