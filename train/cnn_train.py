@@ -73,6 +73,7 @@ from jaxheading.sim.tunnel import read_json_object
 from jaxheading.train.cnn_data import DataSettings, generate, sample_batch, tunnel_set
 from jaxheading.train.files import write_atomic
 from jaxheading.train.limits import NUMBERS, check_number
+from jaxheading.train.report import write_json
 
 __all__ = ["TrainSettings", "CheckpointUnreadable", "LABELS", "PRECISIONS", "mape",
            "soft_cross_entropy", "targets",
@@ -594,7 +595,7 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
 
     model = nnx.merge(graphdef, params)
     np.savez(out / "weights.npz", **weights_dict(model))
-    (out / "arch.json").write_text(json.dumps(settings.arch.to_dict(), indent=1))
+    write_json(out / "arch.json", settings.arch.to_dict())
     if history:
         plot_history(out, history, settings.label)
     last = int(history[-1]["epoch"]) if history else start
@@ -608,5 +609,5 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
         label_truth_mae_test=float(np.mean(np.abs(test["label"] - test["truth"])[
             np.asarray(test["truth_ok"], bool)])),
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary)  # strict: a metric the data lacks is null
     return dict(summary=summary, model=model, history=history)

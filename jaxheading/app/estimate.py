@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 from jaxheading.app.common import DATA, CliError, add_weights, check_weights_flag, output_dir, seed
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 
 
 def _estimators(args):
@@ -138,7 +137,7 @@ def cmd_estimate(args) -> int:
                      "error; please report it)", DATA).report()
             continue
         if args.json:
-            print(json.dumps(record), flush=True)
+            print(jsonio.dumps(record), flush=True)
         else:
             records.append(record)
     if records:

@@ -23,6 +23,7 @@ import pytest
 
 from jaxheading.app import cli
 from jaxheading.cnn import Architecture
+from jaxheading.runtime import jsonio
 from jaxheading.train import cnn_train
 from jaxheading.train.cnn_data import FIELDS, DataSettings, save_shards
 
@@ -82,6 +83,8 @@ def test_train_cnn_interrupted_and_resumed_gives_the_same_weights(shards, uninte
     for k in mine:
         np.testing.assert_array_equal(mine[k], theirs[k], err_msg=k)
     assert (out / "history.csv").read_text() == (uninterrupted / "history.csv").read_text()
+    for name in ("summary.json", "arch.json"):  # strict JSON: a metric the data lacks is null
+        jsonio.loads((out / name).read_text())
 
 
 def test_a_diverged_run_stops_and_exports_nothing(shards, tmp_path, monkeypatch, capsys):
