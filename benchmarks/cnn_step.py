@@ -9,7 +9,9 @@ inputs already on the device, at float32 and at bfloat16 (`TrainSettings.precisi
                     ReLU, then pool
   step P conv       the one-channel first convolution by `jaxheading.cnn.conv_valid` (a
                     patch matmul)
-  step P            as it is (`jaxheading.cnn.conv_block`): also the pool before the ReLU
+  step P pooled     also the pool before the ReLU
+  step P            as it is (`jaxheading.cnn.conv_block`): also each block's input cropped
+                    to the rows and columns its pool keeps
   step P threaded   as it is, each call's parameters and optimizer state fed to the next,
                     as the training loop does
   step P donated    that, with the parameters and optimizer state donated to the step
@@ -17,10 +19,10 @@ inputs already on the device, at float32 and at bfloat16 (`TrainSettings.precisi
   grad P            the loss and its gradient alone (no optimizer update)
   forward P         the loss alone
 
-"before" and the step as it is start from the same parameters and batch; their losses
-and updated parameters differ by rounding (another summation order). Timing: median of
-repeated calls after one untimed warm-up, each ending in block_until_ready; inputs rotate
-over three batches.
+"before", "pooled" and the step as it is start from the same parameters and batch; their
+losses and updated parameters differ by rounding (another summation order). Timing:
+median of repeated calls after one untimed warm-up, each ending in block_until_ready;
+inputs rotate over three batches.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step,
 
 VARIANTS = {" before": lambda conv, x: cnn.max_pool(nnx.relu(conv(x))),
             " conv": lambda conv, x: cnn.max_pool(nnx.relu(cnn.conv_valid(conv, x))),
+            " pooled": lambda conv, x: nnx.relu(cnn.max_pool(cnn.conv_valid(conv, x))),
             "": cnn.conv_block}
 
 
@@ -136,12 +139,13 @@ def main(argv=None):
         progress(json.dumps(rows[-1]))
     agree = {}
     for short in ("f32", "bf16"):
-        before, after = results[f"step {short} before"], results[f"step {short}"]
-        diffs = [float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max())
-                 for a, b in zip(jax.tree.leaves(before[0]), jax.tree.leaves(after[0]),
-                                 strict=True)]
-        agree[short] = {"loss_diff": float(abs(before[2] - after[2])),
-                        "max_param_diff": max(diffs)}
+        for base in ("before", "pooled"):
+            before, after = results[f"step {short} {base}"], results[f"step {short}"]
+            diffs = [float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max())
+                     for a, b in zip(jax.tree.leaves(before[0]), jax.tree.leaves(after[0]),
+                                     strict=True)]
+            agree[f"{short} {base}"] = {"loss_diff": float(abs(before[2] - after[2])),
+                                        "max_param_diff": max(diffs)}
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"machine": env, "rows": rows, "agreement": agree}, f, indent=1)
@@ -150,7 +154,7 @@ def main(argv=None):
     print("| row | images/s | ms per step |\n|---|---:|---:|")
     for r in rows:
         print(f"| {r['name']} | {r['images_per_s']:,.0f} | {1e3 * r['median_s']:.3f} |")
-    print("\nbefore vs as it is: " + json.dumps(agree))
+    print("\nbefore (or pooled) vs as it is: " + json.dumps(agree))
     print_profiles(rows)
 
 

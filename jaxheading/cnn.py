@@ -114,7 +114,15 @@ def conv_block(conv: nnx.Conv, x):
     """One feature block: the convolution, its 2x2 max-pool, then the ReLU. The paper's
     order is ReLU then pool; both give the same values and the same gradient (the ReLU is
     monotone, and its gradient is 0 wherever the window's maximum is <= 0), but this way
-    the ReLU and its gradient run on a quarter of the elements."""
+    the ReLU and its gradient run on a quarter of the elements.
+
+    The input is first cropped to the rows and columns the pool keeps: where the output
+    side is odd, its last row only feeds the pool's dropped row, so the values and the
+    gradient are the same, and the gradient of the convolution needs no negative padding
+    (which cuDNN cannot fuse: XLA ran it as a pad and an unfused convolution)."""
+    kh, kw = conv.kernel_size
+    keep = lambda side, k: side - (side - k + 1) % 2  # an even output side
+    x = x[:, : keep(x.shape[1], kh), : keep(x.shape[2], kw)]
     return nnx.relu(max_pool(conv_valid(conv, x)))
 
 

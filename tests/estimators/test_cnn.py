@@ -477,3 +477,9 @@ def test_pool_then_relu_equals_the_papers_relu_then_pool_values_and_gradient():
              for f in (conv_block, papers)]
     for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    # odd output sides (19 x 15): conv_block crops its input, and the input's gradient
+    # (what the layer below receives) stays the same, zero on the cropped row and column
+    assert pre.shape[1] % 2 and pre.shape[2] % 2
+    dx = [jax.grad(lambda x, f=f: (f(conv, x) * weights).sum())(x) for f in (conv_block, papers)]
+    np.testing.assert_allclose(dx[0], dx[1], rtol=1e-6, atol=1e-6)
+    assert not dx[1][:, -1].any() and not dx[1][:, :, -1].any()
