@@ -18,11 +18,15 @@ prefix is computed; a stage's cost is its row's time less the row before:
   full histogram  with the airlight from a scattered 256-bin histogram of the dark
                 channel's levels, and masked maxima over (H, W, 3) of the float frame
                 (as on 2026-12-22)
-  full          `depth_heading` as it is: the labels by `_nearest`, fused into the sums,
-                and the airlight by counts
+  full counts   with the airlight by counts on int32 levels, its maxima in one reduction,
+                and the K-means sums over an `(n, k)` comparison (as on 2026-12-22 noon)
+  full          `depth_heading` as it is: the labels by `_nearest`, one sum per cluster,
+                and the airlight by counts on uint8 levels
 
-The full rows must give identical outputs. Timing: median of repeated calls after one
-untimed warm-up, each ending in block_until_ready; inputs rotate over three batches.
+The full rows must give identical outputs, but "full counts": its K-means sums add in
+another order, and may differ in the last bits. Timing: median of
+repeated calls after one untimed warm-up, each ending in block_until_ready; inputs rotate
+over three batches.
 """
 
 from __future__ import annotations
@@ -87,6 +91,33 @@ def airlight_histogram(frame, dark, fraction):
                        masked_max(x[last], row_tie & (rank < left)))
 
 
+def kmeans_broadcast(values, k, iterations):
+    """`depth.kmeans_1d` with each step's sums over an `(n, k)` comparison (as it was)."""
+    values = jnp.asarray(values, jnp.float32).ravel()
+    lo, hi = values.min(), values.max()
+    centres = lo + (hi - lo) * (jnp.arange(k, dtype=jnp.float32) + 0.5) / k
+
+    def step(centres, _):
+        mine = depth._nearest(values, centres)[:, None] == jnp.arange(k)
+        count = mine.sum(0, dtype=jnp.float32)
+        total = jnp.where(mine, values[:, None], 0.0).sum(0)
+        return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
+
+    centres, _ = lax.scan(step, centres, None, length=iterations)
+    return centres, depth._nearest(values, centres)
+
+
+def airlight_counts(frame, dark, fraction):
+    """The airlight by counts on int32 levels, its maxima in one reduction (as it was)."""
+    n_top = max(1, int(round(fraction * frame.shape[0] * frame.shape[1])))
+    levels = jnp.round(dark * 255.0).astype(jnp.int32)
+    one_pass = lambda f, take: jnp.where(jnp.repeat(take, f.shape[-1], axis=1),
+                                         f.reshape(f.shape[0], -1), jnp.uint8(0)
+                                         ).max(0).reshape(-1, f.shape[-1]).max(0)
+    with mock.patch.object(depth, "_masked_max", one_pass):
+        return as_float(depth._airlight_levels(frame, levels, n_top))
+
+
 def _prefix(stop: str):
     """Method a up to and including `stop`, then a sum (per image)."""
     def fn(image):
@@ -128,6 +159,13 @@ def pipelines() -> dict:
     out["full argmin"] = (full_argmin, "rgb")
     out["full topk"] = (with_airlight(airlight_topk), "rgb")
     out["full histogram"] = (with_airlight(airlight_histogram), "rgb")
+    def as_at_noon(x):
+        with mock.patch.object(depth, "kmeans_1d", kmeans_broadcast), \
+             mock.patch.object(depth, "_cluster_sizes", lambda labels, k: (
+                 labels[:, None] == jnp.arange(k)).sum(0, dtype=jnp.int32)):
+            return with_airlight(airlight_counts)(x)
+
+    out["full counts"] = (as_at_noon, "rgb")
     out["full"] = (lambda x: depth.depth_heading(P, x), "rgb")
     return out
 
@@ -171,7 +209,7 @@ def main(argv=None):
             rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
     pairs = {"kmeans": ("full argmin", "full"), "airlight": ("full topk", "full"),
-             "airlight counts": ("full histogram", "full")}
+             "airlight counts": ("full histogram", "full"), "noon": ("full counts", "full")}
     same = {k: all(np.array_equal(a, b) for a, b in zip(
                 jax.tree.leaves(results[x]), jax.tree.leaves(results[y]), strict=True))
             for k, (x, y) in pairs.items() if x in results and y in results}

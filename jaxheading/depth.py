@@ -115,10 +115,8 @@ def kmeans_1d(values, k: int, iterations: int):
     centres = lo + (hi - lo) * (jnp.arange(k, dtype=jnp.float32) + 0.5) / k
 
     def step(centres, _):
-        mine = _nearest(values, centres)[:, None] == jnp.arange(k)
-        count = mine.sum(0, dtype=jnp.float32)
-        # a float32 sum, not a matmul: by default JAX may run a float32 matmul in TF32 on a GPU
-        total = jnp.where(mine, values[:, None], 0.0).sum(0)
+        count, total = _cluster_sums(_nearest(values, centres), k, values)
+        count = count.astype(jnp.float32)
         return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
 
     centres, _ = lax.scan(step, centres, None, length=iterations)
@@ -140,10 +138,23 @@ def _nearest(values, centres):
     return label
 
 
+def _cluster_sums(labels, k: int, values=None):
+    """Per cluster j < k: the count of `labels == j`, `(k,)` int32, and the float32 sum of
+    `values` there, `(k,)` (None without `values`).
+
+    One sum per cluster: a sum over an `(n, k)` comparison read the pixels once per
+    cluster (on an H100; on a 2-core CPU it was 1.5x slower too), and a scatter-add into
+    k bins queues each bin's atomic updates one after another on a GPU. Float32 adds, not
+    a matmul: by default JAX may run a float32 matmul in TF32 on a GPU."""
+    count = jnp.stack([(labels == j).sum(dtype=jnp.int32) for j in range(k)])
+    if values is None:
+        return count, None
+    return count, jnp.stack([jnp.where(labels == j, values, 0.0).sum() for j in range(k)])
+
+
 def _cluster_sizes(labels, k: int):
-    """Pixels per cluster, `(k,)` int32, by comparison and sum: a scatter-add of every pixel
-    into k bins would queue each bin's atomic updates one after another on a GPU."""
-    return (labels[:, None] == jnp.arange(k, dtype=labels.dtype)).sum(0, dtype=jnp.int32)
+    """Pixels per cluster, `(k,)` int32 (`_cluster_sums`' counts)."""
+    return _cluster_sums(labels, k)[0]
 
 
 def _airlight(frame, dark, fraction: float):
@@ -165,7 +176,9 @@ def _airlight(frame, dark, fraction: float):
 
     if frame.dtype != jnp.uint8:
         return by_sort()
-    levels = lambda: _airlight_levels(frame, jnp.round(dark * 255.0).astype(jnp.int32), n_top)
+    # the levels in uint8: each of the 8 counts below reads them again (4 bytes each was
+    # a quarter of the airlight's time on an H100)
+    levels = lambda: _airlight_levels(frame, jnp.round(dark * 255.0).astype(jnp.uint8), n_top)
     return as_float(lax.platform_dependent(cuda=levels, default=by_sort))
 
 
@@ -180,7 +193,7 @@ def _airlight_levels(frame, levels, n_top: int):
     On a GPU each count is one fused reduction; a 256-bin histogram was a scatter whose
     atomics on the few levels of a dark frame queue up (3 us of method a per 640x480 frame
     on an H100, and the sort it replaced 19 us)."""
-    t = jnp.zeros((), jnp.int32)
+    t = jnp.zeros((), levels.dtype)
     for bit in (128, 64, 32, 16, 8, 4, 2, 1):
         enough = (levels >= (t | bit)).sum(dtype=jnp.int32) >= n_top
         t = jnp.where(enough, t | bit, t)
@@ -200,15 +213,16 @@ def _airlight_levels(frame, levels, n_top: int):
 
 def _masked_max(frame, take):
     """Per channel, the max of `frame` `(H, W, C)` over the pixels where `take` `(H, W)`;
-    the dtype's lowest value where none. As one column reduction of the `(H, W * C)` view:
-    reducing the two major axes of `(H, W, C)` keeps only C outputs and runs slowly on a
-    GPU (7 us per 640x480 frame on an H100)."""
+    the dtype's lowest value where none. First a column reduction of the `(H, W * C)` view,
+    then the `(W, C)` maxima: reducing the two major axes of `(H, W, C)` at once keeps only
+    C outputs and runs slowly on a GPU (7 us per 640x480 frame on an H100). The barrier
+    keeps XLA from merging the two reductions back into that one."""
     h, w, c = frame.shape
     low = (-jnp.inf if jnp.issubdtype(frame.dtype, jnp.floating)
            else jnp.iinfo(frame.dtype).min)
     flat = jnp.where(jnp.repeat(take, c, axis=1), frame.reshape(h, w * c),
                      jnp.array(low, frame.dtype))
-    return flat.max(0).reshape(w, c).max(0)
+    return lax.optimization_barrier(flat.max(0)).reshape(w, c).max(0)
 
 
 def _depth_core(params: DepthParams, image) -> DepthResult:
