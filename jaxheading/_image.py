@@ -54,17 +54,20 @@ def map_images(fn, image, name: str = "image"):
     return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
 
 
-def finite_image(image):
-    """(image, every pixel finite): a float image holding NaN or inf is no measurement.
+def usable_image(image):
+    """(image, usable): a float image holding NaN or inf, or a pixel outside [0, 1] by more
+    than half a grey level (`conventions.PIXEL_SLACK`), is no measurement.
 
-    The estimators run on a copy with those pixels at 0, so nothing non-finite reaches their
-    arithmetic (or a gradient), and report the image invalid (rate 0). Per image, so under
-    vmap one bad frame leaves the others alone.
+    The estimators run on a copy with the non-finite pixels at 0, so nothing non-finite
+    reaches their arithmetic (or a gradient), and report the image invalid (rate 0). Per
+    image, so under vmap one bad frame leaves the others alone. The same rule as the
+    runtime's (`conventions.usable_pixels`).
     """
     if image.dtype == jnp.uint8:
         return image, jnp.asarray(True)
     finite = jnp.isfinite(image)
-    return jnp.where(finite, image, jnp.zeros((), image.dtype)), finite.all()
+    clean = jnp.where(finite, image, jnp.zeros((), image.dtype))
+    return clean, conventions.usable_pixels(image, jnp).all()
 
 
 def grey_levels(image) -> jax.Array:

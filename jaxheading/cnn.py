@@ -30,7 +30,7 @@ import numpy as np
 from flax import nnx
 
 from jaxheading import rate as _rate
-from jaxheading._image import finite_image, grey_levels, map_images, split_batch
+from jaxheading._image import grey_levels, map_images, split_batch, usable_image
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import schema
@@ -197,12 +197,12 @@ def preprocess_grey(grey, size: int = INPUT_SIZE):
 
 def _cnn_core(params: CnnParams, model: HeadingCNN, image) -> CnnResult:
     width = image.shape[1]
-    image, finite = finite_image(image)
+    image, usable = usable_image(image)
     levels = grey_levels(image)
     z = model.logit(preprocess_grey(levels.astype(jnp.float32), params.size)[None])[0]
-    # As the other camera methods: a constant image has nothing to see, and a NaN / inf
-    # pixel or logit is no estimate; then the centre and rate 0.
-    valid = finite & (levels.max() > levels.min()) & jnp.isfinite(z)
+    # As the other camera methods: a constant image has nothing to see, and a NaN / inf or
+    # out-of-range pixel, or a NaN / inf logit, is no estimate; then the centre and rate 0.
+    valid = usable & (levels.max() > levels.min()) & jnp.isfinite(z)
     sx_unit = jnp.where(valid, nnx.sigmoid(jnp.where(valid, z, 0.0)), 0.5)
     rate, valid = _rate.gate(
         _rate.centroid_to_yaw_rate(sx_unit, 1.0, params.beta, params.max_yaw_rate), valid,

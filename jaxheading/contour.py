@@ -29,11 +29,11 @@ from jax import lax
 from jaxheading import label_kernel
 from jaxheading import rate as _rate
 from jaxheading._image import (
-    finite_image,
     grey_levels,
     map_images,
     pixel_grid,
     split_batch,
+    usable_image,
 )
 from jaxheading._image import level_histogram as _histogram
 from jaxheading._kernels import dispatch
@@ -315,7 +315,7 @@ def _dark_class(params: ContourParams, levels):
 
 
 def _contour_core(params: ContourParams, image) -> ContourResult:
-    image, finite = finite_image(image)
+    image, usable = usable_image(image)
     levels = grey_levels(image)
     h, w = levels.shape
     dark, threshold, contrast = _dark_class(params, levels)
@@ -326,7 +326,7 @@ def _contour_core(params: ContourParams, image) -> ContourResult:
         cx, cy = (xs * region).sum() / n, (ys * region).sum() / n
     else:  # box centre in continuous coordinates: OpenCV's x + width / 2
         cx, cy = (box[0] + box[2] + 1) / 2.0, (box[1] + box[3] + 1) / 2.0
-    contrast &= (area > 0) & finite
+    contrast &= (area > 0) & usable
     sx = jnp.where(contrast, cx, w / 2.0).astype(jnp.float32)
     sy = jnp.where(contrast, cy, h / 2.0).astype(jnp.float32)
     alpha = w if params.alpha is None else params.alpha

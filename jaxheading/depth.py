@@ -25,10 +25,10 @@ from jax import lax
 from jaxheading import rate as _rate
 from jaxheading._image import (
     as_float,
-    finite_image,
     map_images,
     pixel_grid,
     split_batch,
+    usable_image,
 )
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
@@ -47,7 +47,8 @@ class DepthResult:
     """Per image. sx, sy: centroid of the far cluster, px (continuous coordinates).
 
     valid is False when the closed depth map is constant (no structure to cluster) or a
-    pixel is NaN / inf; then sx, sy sit at the image centre and yaw_rate is 0.
+    pixel is NaN / inf or outside [0, 1] (`_image.usable_image`); then sx, sy sit at the
+    image centre and yaw_rate is 0.
     """
 
     sx: jax.Array
@@ -226,7 +227,7 @@ def _masked_max(frame, take):
 
 
 def _depth_core(params: DepthParams, image) -> DepthResult:
-    raw, finite = finite_image(image)
+    raw, usable = usable_image(image)
     image = as_float(raw)  # (H, W, C)
     h, w, _ = image.shape
     frame = raw.reshape(image.shape) if raw.dtype == jnp.uint8 else image  # uint8 as it came
@@ -242,7 +243,7 @@ def _depth_core(params: DepthParams, image) -> DepthResult:
     mask = (labels == far).reshape(h, w)
     xs, ys = pixel_grid(h, w)
     n = jnp.maximum(mask.sum(), 1).astype(jnp.float32)
-    contrast = (closed.max() > closed.min()) & finite
+    contrast = (closed.max() > closed.min()) & usable
     sx = jnp.where(contrast, (xs * mask).sum() / n, w / 2.0)
     sy = jnp.where(contrast, (ys * mask).sum() / n, h / 2.0)
     alpha = w if params.alpha is None else params.alpha

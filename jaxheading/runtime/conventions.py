@@ -26,6 +26,17 @@ MAX_BEAMS = 65_536
 # m: a range limit a message sends is not a 2D lidar's beyond this (and float32 sums of
 # MAX_BEAMS such ranges stay finite, so JAX and NumPy still agree).
 MAX_RANGE = 1e4
+# A float frame holds [0, 1]. One with a pixel beyond that by more than half a grey level
+# (a frame of 0..255 floats, an HDR render, a sign error) is no measurement: clipped to
+# [0, 1] it read as a white frame, and still gave a valid heading.
+PIXEL_SLACK = 0.5 / 255
+
+
+def usable_pixels(image, xp):
+    """Per pixel of a float frame, judged in float32: finite and in [0, 1] up to
+    PIXEL_SLACK."""
+    x = image.astype(xp.float32)
+    return xp.isfinite(x) & (x >= -PIXEL_SLACK) & (x <= 1 + PIXEL_SLACK)
 
 
 def flush_subnormal(x, xp):

@@ -76,16 +76,18 @@ def _check_image(image) -> np.ndarray:
     return image
 
 
-def _finite_image(image):
-    """(image, every pixel finite), as `jaxheading._image.finite_image`: a float image with
-    NaN or inf is no measurement; it is estimated with those pixels at 0 (as JAX does, so
-    the diagnostics agree) and reported invalid."""
+def _usable_image(image):
+    """(image, usable), as `jaxheading._image.usable_image`: a float image with NaN or inf,
+    or a pixel outside [0, 1] by more than half a grey level, is no measurement; it is
+    estimated with the non-finite pixels at 0 (as JAX does, so the diagnostics agree) and
+    reported invalid."""
     if image.dtype == np.uint8:
         return image, True
+    usable = bool(conventions.usable_pixels(image, np).all())
     finite = np.isfinite(image)
     if finite.all():
-        return image, True
-    return np.where(finite, image, image.dtype.type(0)), False
+        return image, usable
+    return np.where(finite, image, image.dtype.type(0)), usable
 
 
 def grey_levels(image) -> np.ndarray:
@@ -317,14 +319,14 @@ def depth_centroid(image, settings: dict):
 
     settings: the fields of `jaxheading.depth.DepthParams` (beta, alpha, max_yaw_rate are
     not used here). diag: sy (px), valid (False for a constant closed depth map or a
-    non-finite pixel: then sx, sy are the image centre), airlight (C,), centres (K,)
-    float32, far (index of the far cluster), mask (H, W) bool (its pixels), closed (H, W)
-    float32 (what is clustered).
+    non-finite or out-of-range pixel: then sx, sy are the image centre), airlight (C,),
+    centres (K,) float32, far (index of the far cluster), mask (H, W) bool (its pixels),
+    closed (H, W) float32 (what is clustered).
     """
     omega, t_min, scattering, patch, closing, k, iterations, fraction = _setting(
         settings, "omega", "t_min", "scattering", "patch", "closing_size", "k", "iterations",
         "airlight_fraction")
-    raw, finite = _finite_image(_check_image(image))
+    raw, usable = _usable_image(_check_image(image))
     image = _as_float(raw)
     h, w, c = image.shape
     if min(h, w) < max(patch, closing) // 2 + 1:
@@ -351,7 +353,7 @@ def depth_centroid(image, settings: dict):
     counts = np.bincount(labels, minlength=k)
     far = int(np.argmin(np.where(counts > 0, centres, np.inf)))
     mask = (labels == far).reshape(h, w)
-    valid = bool(closed.max() > closed.min()) and finite
+    valid = bool(closed.max() > closed.min()) and usable
     sx, sy, _ = _centroid(mask)
     if not valid:
         sx, sy = w / 2.0, h / 2.0
@@ -427,14 +429,14 @@ def contour_centroid(image, settings: dict):
     settings: the fields of `jaxheading.contour.ContourParams` (mode, band; beta, alpha and
     max_yaw_rate are not used here). The chosen region is the largest 8-connected one,
     the first in raster order on ties, as the JAX code. diag: sy, valid (False without two
-    grey levels, without a region or with a non-finite pixel: sx, sy are then the image
-    centre), threshold (int, dark is grey <= threshold), box (x0, y0, x1, y1) inclusive
-    ints, area (px), mask (H, W) bool of the region.
+    grey levels, without a region or with a non-finite or out-of-range pixel: sx, sy are
+    then the image centre), threshold (int, dark is grey <= threshold), box (x0, y0, x1,
+    y1) inclusive ints, area (px), mask (H, W) bool of the region.
     """
     mode, band = _setting(settings, "mode", "band")
     if mode not in _CONTOUR_MODES:
         raise ValueError(f"mode must be one of {_CONTOUR_MODES}, got {mode!r}")
-    image, finite = _finite_image(_check_image(image))
+    image, usable = _usable_image(_check_image(image))
     levels = grey_levels(image)
     h, w = levels.shape
     hist = np.bincount(levels.ravel(), minlength=256)
@@ -470,7 +472,7 @@ def contour_centroid(image, settings: dict):
         edges[f] = 1
         edges[g + 1] = -1
         region = np.cumsum(edges[:-1], dtype=np.int8).reshape(h, stride)[:, 1:-1] > 0
-    valid = valid and area > 0 and finite
+    valid = valid and area > 0 and usable
     sx, sy = (cx, cy) if valid else (w / 2.0, h / 2.0)
     diag = {"sy": sy, "valid": valid, "threshold": threshold, "box": box, "area": area,
             "mask": region}
@@ -506,10 +508,10 @@ def cnn_centroid(image, weights: dict, arch: dict):
     weights: `jaxheading.cnn.weights_dict`'s keys (convs.i.kernel HWIO, convs.i.bias,
     dense.kernel (F, D), dense.bias, head.kernel (D, 1), head.bias); arch:
     `Architecture.to_dict()`. diag: sx (px of the input image), valid (False for a
-    constant or non-finite image or a non-finite logit, as `jaxheading.cnn`: sx is then
-    the image centre, 0.5).
+    constant, non-finite or out-of-range image or a non-finite logit, as `jaxheading.cnn`:
+    sx is then the image centre, 0.5).
     """
-    image, finite = _finite_image(_check_image(image))
+    image, usable = _usable_image(_check_image(image))
     size = int(arch["size"])
     width = image.shape[1]
     levels = grey_levels(image)
@@ -522,7 +524,7 @@ def cnn_centroid(image, weights: dict, arch: dict):
                                                  get(f"convs.{i}.bias")), 0))
         x = np.maximum(x.reshape(-1) @ get("dense.kernel") + get("dense.bias"), 0)
         z = float((x @ get("head.kernel") + get("head.bias"))[0])
-    valid = finite and levels.max() > levels.min() and math.isfinite(z)
+    valid = usable and levels.max() > levels.min() and math.isfinite(z)
     if not valid:
         return 0.5, {"sx": 0.5 * width, "valid": False}
     e = math.exp(-abs(z))  # the stable sigmoid: math.exp overflows for z < -709

@@ -271,6 +271,12 @@ def _bad_images():
     out["all NaN"] = np.full_like(good, np.nan)
     out["constant 0.5"] = np.full_like(good, 0.5)
     out["constant above 1 (clips to one level)"] = np.full_like(good, 7.0)
+    # floats outside [0, 1]: clipped, each of these used to give a valid heading
+    out["0..255 floats"] = good * 255
+    for name, value in (("a pixel at 1.01", 1.01), ("a pixel at -0.01", -0.01)):
+        x = good.copy()
+        x[30, 50, 0] = value
+        out[name] = x
     return out
 
 
@@ -290,6 +296,22 @@ def test_camera_nan_paths_agree(method):
         got, single = RUNTIMES[method].step_image(image), jax_camera(method)(image)
         assert (got.valid, got.yaw_rate, bool(single.valid), float(single.yaw_rate)) == \
             (False, 0.0, False, 0.0)
+
+
+@pytest.mark.parametrize("method", CAMERAS)
+def test_float_pixels_within_half_a_grey_level_of_0_1_read_as_clipped(method):
+    """A renderer's 1 + 1e-4 is rounding, not a wrong scale: within PIXEL_SLACK (half a grey
+    level) of [0, 1] a frame stays a reading, the same as its clipped twin."""
+    from jaxheading.runtime.conventions import PIXEL_SLACK
+    good = _frame().astype(np.float32) / 255
+    edge = good.copy()
+    edge[good >= np.quantile(good, 0.99)] = 1.0 + 0.9 * PIXEL_SLACK
+    edge[good <= np.quantile(good, 0.01)] = -0.9 * PIXEL_SLACK
+    want = jax_camera(method)(np.clip(edge, 0, 1))
+    assert bool(want.valid)
+    for got in (RUNTIMES[method].step_image(edge), jax_camera(method)(edge)):
+        assert bool(got.valid) and float(got.yaw_rate) == pytest.approx(float(want.yaw_rate))
+        assert float(got.sx) == pytest.approx(float(want.sx))
 
 
 @pytest.mark.parametrize("method", CAMERAS)
