@@ -130,7 +130,7 @@ def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
     valid = (n_beams > 0) & nonzero
     # atan2 has no gradient at (0, 0): swap in (1, 0) before calling it, not after.
     heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))
-    theta_geom = jnp.maximum(jnp.asarray(params.theta_geom, jnp.float32), 1e-12)
+    theta_geom = jnp.maximum(jnp.asarray(params.theta_geom, jnp.float32), conventions.TINY)
     rate, valid = _rate.gate(
         jnp.clip(heading / theta_geom, -params.max_yaw_rate, params.max_yaw_rate), valid,
         params.max_yaw_rate)

@@ -70,11 +70,16 @@ def default_params(method: str):
     return params_class(method)()
 
 
-def params_from_settings(method: str, settings: dict):
+def params_from_settings(method: str, settings: dict, strict: bool = False):
     """Params from a bundle's estimator dict (bundle-only keys such as the CNN's arch are
-    dropped; sectors become tuples, as the defaults are)."""
+    dropped; sectors become tuples, as the defaults are). `strict`: a key that is no
+    setting of the method is a ValueError naming it, not dropped (a typo in a settings
+    file would otherwise leave the default in place without a word)."""
     spec = schema.method(method)
     names = {s.name for s in spec.settings}
+    unknown = sorted(set(settings) - names)
+    if strict and unknown:
+        raise ValueError(f"method {spec.name} has no setting {unknown[0]!r}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()
               if k in names}
     return params_class(method)(**values)

@@ -24,11 +24,30 @@ def pytree_dataclass(cls):
 
 
 def register(cls):
-    """Register a frozen dataclass as a pytree (static fields as metadata); adds `.replace`."""
+    """Register a frozen dataclass as a pytree (static fields as metadata); adds `.replace`.
+
+    Unflattening rebuilds the instance without calling `__init__`, so a class's
+    `__post_init__` checks what a caller constructs (or `.replace`s), never what a tree
+    map puts in its leaves: `jax.tree.map(lambda _: 0, sensor)` is an axis spec, not a
+    sensor with range_max 0."""
     fields = dataclasses.fields(cls)
     data = [f.name for f in fields if not f.metadata.get("static", False)]
     meta = [f.name for f in fields if f.metadata.get("static", False)]
-    jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+    def flatten_with_keys(obj):
+        children = [(jax.tree_util.GetAttrKey(n), getattr(obj, n)) for n in data]
+        return children, tuple(getattr(obj, n) for n in meta)
+
+    def flatten(obj):
+        return [getattr(obj, n) for n in data], tuple(getattr(obj, n) for n in meta)
+
+    def unflatten(aux, children):
+        obj = object.__new__(cls)
+        for name, value in (*zip(data, children, strict=True), *zip(meta, aux, strict=True)):
+            object.__setattr__(obj, name, value)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
     cls.replace = dataclasses.replace
     return cls
 
@@ -42,3 +61,20 @@ def check_positive(owner: str, **values) -> None:
     for name, value in values.items():
         if isinstance(value, numbers.Real) and not (value > 0 and math.isfinite(value)):
             raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+
+
+def is_plain_number(value) -> bool:
+    """A plain Python (or NumPy scalar) number, not a bool; arrays and tracers are not."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def check_in_range(owner: str, name: str, value, lo: float, hi: float,
+                   lo_ok: bool = True) -> None:
+    """ValueError unless a plain number is finite and in [lo, hi] (or (lo, hi] without
+    `lo_ok`). Arrays and tracers (traced fields under jit or vmap) pass unchecked; bools
+    and text do not."""
+    if isinstance(value, (bool, str, bytes)) or (is_plain_number(value) and not (
+            math.isfinite(value) and (lo <= value if lo_ok else lo < value) and value <= hi)):
+        span = (f"{'>=' if lo_ok else '>'} {lo:g}" if math.isinf(hi) else
+                f"in {'[' if lo_ok else '('}{lo:g}, {hi:g}]")
+        raise ValueError(f"{owner}.{name} must be a finite number {span}, got {value!r}")

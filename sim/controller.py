@@ -11,10 +11,13 @@ away from the walls), z = 1 m above the floor, and the estimator's yaw rate.
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import jax
 import jax.numpy as jnp
 
-from jaxheading.pytree import pytree_dataclass
+from jaxheading.pytree import check_in_range, pytree_dataclass
 from jaxheading.sim import world as _world
 
 __all__ = ["ControllerParams", "Command", "control", "euler_zyx"]
@@ -24,7 +27,9 @@ G = 9.81
 
 @pytree_dataclass
 class ControllerParams:
-    """Gains (SI); the defaults fly the 1.5 kg MAV stably at 100 Hz."""
+    """Gains (SI); the defaults fly the 1.5 kg MAV stably at 100 Hz. Each given as a plain
+    number must be finite and > 0 (ValueError naming it): a zero or negative gain or limit
+    does not fly, it falls or diverges. The tilt stays below 90 degrees."""
 
     k_vel: float = 1.5  # 1/s, velocity error -> acceleration
     accel_max: float = 2.0  # m/s^2, horizontal acceleration limit
@@ -34,6 +39,11 @@ class ControllerParams:
     k_att: float = 1.2  # N m / rad
     d_att: float = 0.22  # N m s / rad
     k_yaw: float = 0.4  # N m s / rad, yaw-rate tracking
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            hi = math.pi / 2 if f.name == "tilt_max" else math.inf
+            check_in_range("ControllerParams", f.name, getattr(self, f.name), 0.0, hi, False)
 
 
 @pytree_dataclass

@@ -11,11 +11,14 @@ range noise grows with distance; a beam with no echo within 12 m, one closer tha
 
 from __future__ import annotations
 
+import numbers
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from jaxheading.pytree import pytree_dataclass, static_field
+from jaxheading.pytree import check_in_range, is_plain_number, pytree_dataclass, static_field
+from jaxheading.runtime.conventions import MAX_BEAMS, MAX_RANGE
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.rays import EXACT, scene_of, trace_scene
 
@@ -26,7 +29,11 @@ _CUTOFF = 1.5  # casts stop at this multiple of range_max
 
 @pytree_dataclass
 class LidarSensor:
-    """RPLidar A2 model. noise: 1-sigma range noise as a fraction of range (datasheet ~1%)."""
+    """RPLidar A2 model. noise: 1-sigma range noise as a fraction of range (datasheet ~1%).
+
+    Every number given as a plain number is checked (ValueError naming the field): ranges
+    within MAX_RANGE and min < max, noise and dropout in [0, 1], 1 to MAX_BEAMS beams, and
+    at most one scan per physics step."""
 
     range_min: float = PAPER.range_min
     range_max: float = PAPER.range_max
@@ -34,6 +41,23 @@ class LidarSensor:
     dropout: float = 0.02  # probability that a beam reads 0
     n_beams: int = static_field(PAPER.lidar_beams)
     rate_hz: float = static_field(PAPER.lidar_hz)
+
+    def __post_init__(self):
+        from jaxheading.sim.world import TIMESTEP
+
+        for name, lo, hi, lo_ok in (("range_min", 0.0, MAX_RANGE, True),
+                                    ("range_max", 0.0, MAX_RANGE, False),
+                                    ("noise", 0.0, 1.0, True), ("dropout", 0.0, 1.0, True),
+                                    ("rate_hz", 0.0, 1.0 / TIMESTEP, False)):
+            check_in_range("LidarSensor", name, getattr(self, name), lo, hi, lo_ok)
+        if (is_plain_number(self.range_min) and is_plain_number(self.range_max)
+                and not self.range_min < self.range_max):
+            raise ValueError(f"LidarSensor.range_min must be below range_max "
+                             f"({self.range_max!r}), got {self.range_min!r}")
+        if not (isinstance(self.n_beams, numbers.Integral) and not isinstance(self.n_beams, bool)
+                and 1 <= self.n_beams <= MAX_BEAMS):
+            raise ValueError(f"LidarSensor.n_beams must be a whole number in [1, {MAX_BEAMS}], "
+                             f"got {self.n_beams!r}")
 
 
 def beam_angles(n_beams: int = PAPER.lidar_beams):

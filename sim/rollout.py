@@ -18,7 +18,6 @@ shapes stay fixed.
 from __future__ import annotations
 
 import math
-import numbers
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +28,13 @@ from mujoco import mjx
 import jaxheading as jh
 from jaxheading import methods
 from jaxheading import rate as _rate
-from jaxheading.pytree import check_positive, pytree_dataclass, static_field
+from jaxheading.pytree import (
+    check_in_range,
+    check_positive,
+    is_plain_number,
+    pytree_dataclass,
+    static_field,
+)
 from jaxheading.runtime.schema import FIELD_LAW, FIELD_LAWS, PAPER, RUN_LIMITS
 from jaxheading.sim import world as _world
 from jaxheading.sim.bank import Tunnel, tunnel_of, with_sensors
@@ -128,26 +133,12 @@ class FlightConfig:
         check_positive("FlightConfig", field_gain=self.field_gain,
                        centring_gain=self.centring_gain)  # a negative gain pulls to the wall
         for name, (lo, hi, lo_ok) in _RANGES.items():
-            _check_number(name, getattr(self, name), lo, hi, lo_ok)
-        if _plain(self.yaw_sign) and self.yaw_sign not in (1, -1):
+            check_in_range("FlightConfig", name, getattr(self, name), lo, hi, lo_ok)
+        if is_plain_number(self.yaw_sign) and self.yaw_sign not in (1, -1):
             raise ValueError(f"FlightConfig.yaw_sign must be 1 or -1, got {self.yaw_sign!r}")
-        if not _plain(self.duration):  # static: a Python number, never traced
+        if not is_plain_number(self.duration):  # static: a Python number, never traced
             raise ValueError(f"FlightConfig.duration must be a number of seconds, got "
                              f"{self.duration!r}")
-
-
-def _plain(value) -> bool:
-    """A plain Python (or NumPy scalar) number, not a bool; arrays and tracers are not."""
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-def _check_number(name: str, value, lo: float, hi: float, lo_ok: bool) -> None:
-    """ValueError unless a FlightConfig number is finite and in its range. Arrays and
-    tracers (the traced fields under jit or vmap) pass unchecked; bools and text do not."""
-    if isinstance(value, (bool, str, bytes)) or (_plain(value) and not (
-            math.isfinite(value) and (lo <= value if lo_ok else lo < value) and value <= hi)):
-        raise ValueError(f"FlightConfig.{name} must be a finite number in "
-                         f"{'[' if lo_ok else '('}{lo:g}, {hi:g}], got {value!r}")
 
 
 def check_start(world, config: FlightConfig, tunnel: Tunnel | None = None) -> None:
@@ -157,7 +148,7 @@ def check_start(world, config: FlightConfig, tunnel: Tunnel | None = None) -> No
     lengths or starts (under jit) go unchecked."""
     length = world.meta.length if tunnel is None else tunnel.length
     last = config.start_s + config.start_spread
-    if isinstance(length, jax.core.Tracer) or not _plain(last):
+    if isinstance(length, jax.core.Tracer) or not is_plain_number(last):
         return
     shortest = float(np.min(np.asarray(length)))
     if not last < shortest - FINISH_MARGIN:
@@ -484,7 +475,7 @@ def fly_chunked(world, config: FlightConfig, params, keys, chunk_s: float = 5.0,
     from jaxheading.memory import check_fits
 
     _check_params(config, params)
-    if not (_plain(chunk_s) and 0 < chunk_s < math.inf):
+    if not (is_plain_number(chunk_s) and 0 < chunk_s < math.inf):
         raise ValueError(f"chunk_s must be a finite number of seconds > 0, got {chunk_s!r}")
     if tunnels is not None and tunnel is not None:
         raise ValueError("give tunnels (one per drone) or tunnel (one for all), not both")

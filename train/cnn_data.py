@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -35,14 +36,17 @@ from jax.sharding import PartitionSpec as P
 
 import jaxheading as jh
 from jaxheading.cnn import INPUT_SIZE, preprocess
+from jaxheading.runtime.conventions import MAX_PIXELS
 from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.camera import CameraParams, render_scene
 from jaxheading.sim.randomise import Randomisation, render_randomised
 from jaxheading.sim.truth import farthest_visible_x_in, pursuit_x_in, random_pose_in, stack_tunnels
+from jaxheading.sim.tunnel import LIMITS as TUNNEL_LIMITS
 from jaxheading.sim.tunnel import random_tunnel
 from jaxheading.sim.world import make_world
 from jaxheading.train.files import write_atomic
+from jaxheading.train.limits import check_number
 
 __all__ = ["DataSettings", "TunnelSet", "tunnel_set", "sample", "sample_batch", "generate",
            "save_shards", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
@@ -61,6 +65,20 @@ class DataSettings:
     margin: float = 0.6  # m kept from the walls
     label_size: int = LABEL_SIZE
     randomise: bool = False  # domain randomisation, `sim.randomise.Randomisation()`'s ranges
+
+    def __post_init__(self):
+        """ValueError naming a field out of its range: what a settings file may hold."""
+        side = (int, 2, 8192, False)
+        for name in ("width", "height", "label_size"):
+            check_number(name, getattr(self, name), side)
+        for name, most in (("width * height", self.width * self.height),
+                           ("label_size ** 2", self.label_size ** 2)):
+            if most > MAX_PIXELS:
+                raise ValueError(f"{name} must be at most {MAX_PIXELS} pixels, got {most}")
+        check_number("max_yaw", self.max_yaw, ((int, float), 0, math.pi, False))
+        check_number("margin", self.margin, ((int, float), 0, TUNNEL_LIMITS["width"] / 2, False))
+        if not isinstance(self.randomise, bool):
+            raise ValueError(f"randomise must be true or false, got {self.randomise!r}")
 
     def camera(self) -> CameraParams:
         return CameraParams(width=self.width, height=self.height)

@@ -81,7 +81,7 @@ class SweepSettings:
 
     def base_params(self):
         """The params every cell flies, its gains aside: the defaults with `estimator`."""
-        return params_from_settings(self.method, self.estimator)
+        return params_from_settings(self.method, self.estimator, strict=True)
 
 
 def episode_keys(seed: int, episodes: int):

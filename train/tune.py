@@ -102,10 +102,7 @@ def _fixed_settings(spec, estimator) -> dict:
     searched = sorted(gains & set(estimator))
     if searched:
         raise ValueError(f"{searched[0]} is searched by the tuner; it cannot be fixed")
-    unknown = sorted(set(estimator) - {x.name for x in spec.settings})
-    if unknown:
-        raise ValueError(f"method {spec.name} has no setting {unknown[0]!r}")
-    params_from_settings(spec.name, estimator)  # ValueError naming a bad value
+    params_from_settings(spec.name, estimator, strict=True)  # names a bad key or value
     return dict(estimator)
 
 

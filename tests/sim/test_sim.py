@@ -465,6 +465,42 @@ def test_flight_config_keeps_sensible_numbers_and_traced_ones():
     assert jax.tree.unflatten(jax.tree.structure(config), jax.tree.leaves(config)) == config
 
 
+@pytest.mark.parametrize("owner, field, bad", [
+    ("LidarSensor", "range_max", -1.0), ("LidarSensor", "range_max", float("nan")),
+    ("LidarSensor", "range_max", 2e4), ("LidarSensor", "range_min", -0.1),
+    ("LidarSensor", "range_min", 20.0), ("LidarSensor", "noise", float("nan")),
+    ("LidarSensor", "noise", -0.01), ("LidarSensor", "dropout", 1.5),
+    ("LidarSensor", "n_beams", 0), ("LidarSensor", "n_beams", 2.5),
+    ("LidarSensor", "n_beams", 70_000), ("LidarSensor", "rate_hz", 0.0),
+    ("LidarSensor", "rate_hz", 1e4), ("LidarSensor", "rate_hz", True),
+    ("ControllerParams", "k_vel", 0.0), ("ControllerParams", "accel_max", float("inf")),
+    ("ControllerParams", "tilt_max", 2.0), ("ControllerParams", "k_yaw", -0.4),
+    ("ControllerParams", "d_att", float("nan")), ("ControllerParams", "k_z", "9"),
+])
+def test_sensor_and_controller_refuse_numbers_that_do_not_fly(owner, field, bad):
+    """Before: a negative range_max read every return as open space, a NaN noise made every
+    range NaN, a zero gain or a tilt past 90 degrees flew into the floor; all silently."""
+    from jaxheading.sim.controller import ControllerParams
+    from jaxheading.sim.lidar import LidarSensor
+
+    cls = {"LidarSensor": LidarSensor, "ControllerParams": ControllerParams}[owner]
+    with pytest.raises(ValueError, match=rf"{owner}\.{field} must be"):
+        cls(**{field: bad})
+
+
+def test_tree_maps_build_pytrees_without_the_constructors_checks():
+    """An axis spec (`jax.tree.map(lambda _: 0, config)`) is no sensor: unflattening skips
+    `__post_init__`, construction and `.replace` do not."""
+    from jaxheading.sim.lidar import LidarSensor
+
+    spec = jax.tree.map(lambda _: 0, FlightConfig())
+    assert spec.lidar.range_max == 0 and spec.vx == 0
+    with pytest.raises(ValueError, match=r"LidarSensor\.range_max"):
+        LidarSensor().replace(range_max=0.0)
+    with pytest.raises(ValueError, match=r"FlightConfig\.altitude"):
+        FlightConfig().replace(altitude=0.0)
+
+
 def test_a_start_past_the_finish_is_refused_before_anything_compiles(straight, monkeypatch):
     """start_s beyond the 40 m straight tunnel was clipped to its end: success at once."""
     from jaxheading.sim import rollout as ro

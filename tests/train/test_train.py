@@ -38,6 +38,7 @@ from jaxheading.sim.tunnel import TunnelSpec
 from jaxheading.sim.world import make_world
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cmaes import CmaesSettings, run_cmaes
+from jaxheading.train.cnn_data import DataSettings
 from jaxheading.train.cnn_train import TrainSettings
 from jaxheading.train.cost import CostWeights, evaluate, hard_cost, smooth_cost
 from jaxheading.train.files import sealed, unseal
@@ -298,6 +299,15 @@ BAD_SETTINGS = [
     (TrainSettings, dict(train_seeds=()), "train_seeds must be"),
     (TrainSettings, dict(test_seeds=(900, -3)), "test_seeds: a seed must be"),
     (TrainSettings, dict(batch=10**9), "batch must be"),
+    # a typo'd setting was dropped without a word, and the default flown
+    (SweepSettings, dict(method="lidar", tunnel="t", estimator={"theta_gem": 1.0}),
+     "method lidar has no setting 'theta_gem'"),
+    (DataSettings, dict(width=0), "width must be"),
+    (DataSettings, dict(height=480.0), "height must be"),
+    (DataSettings, dict(width=8192, height=8192), "width * height must be at most"),
+    (DataSettings, dict(max_yaw=math.nan), "max_yaw must be"),
+    (DataSettings, dict(margin=-0.1), "margin must be"),
+    (DataSettings, dict(randomise="yes"), "randomise must be"),
 ]
 
 
