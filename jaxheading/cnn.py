@@ -205,8 +205,7 @@ def _cnn_core(params: CnnParams, model: HeadingCNN, image) -> CnnResult:
     valid = usable & (levels.max() > levels.min()) & jnp.isfinite(z)
     sx_unit = jnp.where(valid, nnx.sigmoid(jnp.where(valid, z, 0.0)), 0.5)
     rate, valid = _rate.gate(
-        _rate.centroid_to_yaw_rate(sx_unit, 1.0, params.beta, params.max_yaw_rate), valid,
-        params.max_yaw_rate)
+        _rate.centroid_to_yaw_rate(sx_unit, 1.0, params.beta, params.max_yaw_rate), valid, params)
     return CnnResult(sx=sx_unit * width, sx_unit=sx_unit, yaw_rate=rate, valid=valid)
 
 

@@ -331,8 +331,7 @@ def _contour_core(params: ContourParams, image) -> ContourResult:
     sy = jnp.where(contrast, cy, h / 2.0).astype(jnp.float32)
     alpha = w if params.alpha is None else params.alpha
     rate, valid = _rate.gate(
-        _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate), contrast,
-        params.max_yaw_rate)
+        _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate), contrast, params)
     return ContourResult(
         sx=sx, sy=sy, yaw_rate=rate, valid=valid,
         threshold=threshold, box=box, area=area, mask=region,

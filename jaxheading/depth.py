@@ -248,8 +248,7 @@ def _depth_core(params: DepthParams, image) -> DepthResult:
     sy = jnp.where(contrast, (ys * mask).sum() / n, h / 2.0)
     alpha = w if params.alpha is None else params.alpha
     rate, valid = _rate.gate(
-        _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate), contrast,
-        params.max_yaw_rate)
+        _rate.centroid_to_yaw_rate(sx, alpha, params.beta, params.max_yaw_rate), contrast, params)
     return DepthResult(
         sx=sx, sy=sy, yaw_rate=rate, valid=valid, depth=depth,
         closed=closed, mask=mask, centres=centres, airlight=light,

@@ -132,12 +132,18 @@ def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
     heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))
     theta_geom = jnp.maximum(jnp.asarray(params.theta_geom, jnp.float32), conventions.TINY)
     rate, valid = _rate.gate(
-        jnp.clip(heading / theta_geom, -params.max_yaw_rate, params.max_yaw_rate), valid,
-        params.max_yaw_rate)
+        jnp.clip(heading / theta_geom, -params.max_yaw_rate, params.max_yaw_rate), valid, params)
     return LidarResult(
         sx=d[0], sy=d[1], yaw_rate=rate, valid=valid, heading=heading,
         d_centre=d_c, d_left=d_l, d_right=d_r, n_beams=n_beams,
     )
+
+
+def _broadcasts_to(shape, target) -> bool:
+    try:
+        return np.broadcast_shapes(shape, target) == tuple(target)
+    except ValueError:
+        return False
 
 
 def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
@@ -156,18 +162,19 @@ def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
     for name, values in (("ranges", ranges), ("angles", angles)):
         if not jnp.issubdtype(values.dtype, jnp.floating):  # bfloat16 is a float here
             ros.check_numbers(values.dtype, name)  # the runtime's rule: no bools, no complex
-    if not jnp.issubdtype(ranges.dtype, jnp.floating):
-        ranges = ranges.astype(jnp.float32)
+    # float32 whatever came (float16 and bfloat16 too): the runtime computes in float32,
+    # and a float16 scan's sums were 1.6e-4 rad/s off its
+    ranges = ranges.astype(jnp.float32)
     if ranges.ndim < 1 or ranges.shape[-1] < 1:
         raise ValueError(f"ranges must be (..., N) with N >= 1, got shape {ranges.shape}")
-    if angles.ndim < 1 or angles.shape[-1] != ranges.shape[-1]:
+    if angles.ndim < 1 or not _broadcasts_to(angles.shape, ranges.shape):
         raise ValueError(f"angles must be (N,) or (..., N) matching ranges {ranges.shape}, "
                          f"got shape {angles.shape}")
     if params.median_window > ranges.shape[-1]:
         raise ValueError(f"median_window {params.median_window} exceeds the "
                          f"{ranges.shape[-1]} beams of the scan")
     lead = ranges.shape[:-1]
-    angles = jnp.broadcast_to(angles.astype(ranges.dtype), ranges.shape)
+    angles = jnp.broadcast_to(angles.astype(jnp.float32), ranges.shape)
     n = ranges.shape[-1]
     out = jax.vmap(lambda r, a: _lidar_core(params, r, a))(
         ranges.reshape(-1, n), angles.reshape(-1, n))
@@ -191,8 +198,11 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
     if ranges.ndim < 1:
         raise ValueError(f"ranges must be (..., N), got shape {ranges.shape}")
     n = ranges.shape[-1]
-    if all(isinstance(v, (int, float)) for v in (angle_min, angle_increment)):
-        ros.check_sweep(angle_min, angle_increment, n)  # the runtime's rule; traced: unchecked
+    # the runtime's rule for every value known now (NumPy and JAX scalars too); traced
+    # ones are unchecked
+    if not any(isinstance(v, jax.core.Tracer) or np.ndim(v) for v in (angle_min,
+                                                                      angle_increment)):
+        ros.check_sweep(float(angle_min), float(angle_increment), n)
     angles = angle_min + angle_increment * jnp.arange(n, dtype=jnp.float32)
     if range_min is not None or range_max is not None:
         lo, hi = conventions.scan_limits(range_min, range_max, params.range_min,

@@ -43,6 +43,9 @@ class Estimator:
             raise TypeError(f"method {self.name} takes {self.params.__name__}, got "
                             f"{type(params).__name__}")
         if self.sensor == "lidar":
+            if not (isinstance(reading, (tuple, list)) and len(reading) == 2):
+                raise TypeError(f"method {self.name} reads a (ranges, angles) pair, got "
+                                f"{type(reading).__name__}")
             ranges, angles = reading
             return self.fn(params, ranges, angles)
         if self.spec.weights:  # a learned estimator takes its model

@@ -5,10 +5,10 @@
 Each is a frozen dataclass registered as a pytree: traced settings (the gains, ranges,
 sectors) are leaves you can `vmap` or `grad` over; static ones (sizes, modes, the median
 window) are part of the `jit` key. A Python value is checked against the schema when the
-params are made (ValueError naming the field); arrays and tracers pass unchecked, since
-under `jit`/`vmap` their values are not known: the estimators make divisors safe, and
-report valid=False with rate 0 where the gains give no finite command or the clip is not
-> 0 (`jaxheading.rate.gate`).
+params are made (ValueError naming the field); arrays and tracers cannot be refused there,
+since under `jit`/`vmap` their values are not known: the estimators judge them with the
+same rules (`settings_hold`) and report valid=False with rate 0 where one is out of its
+range, or where the gains give no finite command (`jaxheading.rate.gate`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ import numbers
 from jaxheading.pytree import register
 from jaxheading.runtime import schema
 
-__all__ = ["params_class", "default_params", "params_from_settings", "settings_of"]
+__all__ = ["params_class", "default_params", "params_from_settings", "settings_of",
+           "settings_hold"]
 
 
 def _is_concrete(value) -> bool:
@@ -55,6 +56,10 @@ def params_class(method: str) -> type:
                 except schema.SettingError as bad:
                     raise ValueError(f"{spec.params}.{s.name} must be {bad}, got "
                                      f"{value!r}") from None
+        values = {s.name: getattr(self, s.name) for s in spec.settings}
+        if spec.ordered and all(map(_is_concrete, values.values())) \
+                and not spec.ordered(values):
+            raise ValueError(f"{spec.params}: {spec.consistent(values)}")
 
     fields = [(s.name, object, dataclasses.field(default=s.default,
                                                  metadata={"static": s.static}))
@@ -63,6 +68,24 @@ def params_class(method: str) -> type:
         "__post_init__": __post_init__, "__doc__": _doc(spec), "method": spec.name})
     cls.__module__ = spec.jax.split(":")[0]
     return register(cls)
+
+
+def settings_hold(params):
+    """A boolean scalar: every traced setting of `params` is what the schema accepts (its
+    range, and the method's order between settings), judged on the values themselves.
+    Plain numbers were checked when the params were made; arrays and tracers (vmapped or
+    jitted gains) are judged here, so that the estimators report valid=False with rate 0
+    where a gain is out of its range: a divisor <= 0 or inf made a full-rate command."""
+    import jax.numpy as jnp
+
+    spec = schema.method(params.method)
+    ok = jnp.asarray(True)
+    for s in spec.settings:
+        if not s.static:
+            ok = ok & s.holds(getattr(params, s.name), jnp)
+    if spec.ordered:
+        ok = ok & spec.ordered({s.name: getattr(params, s.name) for s in spec.settings})
+    return ok
 
 
 def default_params(method: str):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxheading.params import settings_hold
 from jaxheading.runtime import conventions, schema
 
 # The paper's presets live in the settings schema; these names are kept for callers.
@@ -49,12 +50,13 @@ def centroid_to_yaw_rate(sx, alpha=IMAGE_WIDTH, beta=BETA_CONTOUR, max_yaw_rate=
     return jnp.clip(rate, -max_yaw_rate, max_yaw_rate)
 
 
-def gate(rate, valid, max_yaw_rate=MAX_YAW_RATE):
+def gate(rate, valid, params):
     """(yaw_rate, valid) as every estimator returns them: the rate where valid, else 0.
 
-    A rate that is not finite, or a clip that is not > 0, is no command either: gains given
-    as arrays (traced, vmapped) pass the schema unchecked, and a NaN beta or a negative
-    max_yaw_rate would otherwise come out as a valid NaN or a constant full turn.
+    A rate that is not finite, or `params` with a traced setting out of its range, is no
+    command either: gains given as arrays (traced, vmapped) cannot be refused when the
+    params are made, and a NaN beta, a theta_geom <= 0 or an inf max_yaw_rate would
+    otherwise come out as a valid NaN or a constant full turn (`params.settings_hold`).
     """
-    valid = valid & jnp.isfinite(rate) & (jnp.asarray(max_yaw_rate) > 0)
+    valid = valid & jnp.isfinite(rate) & settings_hold(params)
     return jnp.where(valid, rate, 0.0), valid

@@ -33,7 +33,7 @@ class LidarSensor:
 
     Every number given as a plain number is checked (ValueError naming the field): ranges
     within MAX_RANGE and min < max, noise and dropout in [0, 1], 1 to MAX_BEAMS beams, and
-    at most one scan per physics step."""
+    a scan every whole number of physics steps."""
 
     range_min: float = PAPER.range_min
     range_max: float = PAPER.range_max
@@ -54,6 +54,11 @@ class LidarSensor:
                 and not self.range_min < self.range_max):
             raise ValueError(f"LidarSensor.range_min must be below range_max "
                              f"({self.range_max!r}), got {self.range_min!r}")
+        steps = 1.0 / (self.rate_hz * TIMESTEP) if is_plain_number(self.rate_hz) else 1.0
+        if abs(steps - round(steps)) > 1e-6:  # the sim would tick at another rate
+            raise ValueError(f"LidarSensor.rate_hz must be a divisor of the {1 / TIMESTEP:g} Hz "
+                             f"physics rate (a scan every whole number of steps), got "
+                             f"{self.rate_hz!r}")
         if not (isinstance(self.n_beams, numbers.Integral) and not isinstance(self.n_beams, bool)
                 and 1 <= self.n_beams <= MAX_BEAMS):
             raise ValueError(f"LidarSensor.n_beams must be a whole number in [1, {MAX_BEAMS}], "

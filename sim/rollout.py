@@ -38,6 +38,7 @@ from jaxheading.pytree import (
 from jaxheading.runtime.schema import FIELD_LAW, FIELD_LAWS, PAPER, RUN_LIMITS
 from jaxheading.sim import world as _world
 from jaxheading.sim.bank import Tunnel, tunnel_of, with_sensors
+from jaxheading.sim.camera import CameraParams
 from jaxheading.sim.controller import Command, ControllerParams, control, euler_zyx
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan_scene
 from jaxheading.sim.metrics import locate
@@ -123,6 +124,13 @@ class FlightConfig:
         if spec.weights and self.cnn is None:
             raise ValueError("the cnn method needs a trained network: FlightConfig(cnn=model), "
                              "or --weights/--bundle on the command line")
+        for name, kind in (("lidar", LidarSensor), ("controller", ControllerParams),
+                           ("camera", CameraParams)):
+            value = getattr(self, name)
+            if not (isinstance(value, kind) or (name == "camera" and value is None)):
+                raise ValueError(f"FlightConfig.{name} must be a {kind.__name__}"
+                                 f"{' or None' if name == 'camera' else ''}, got "
+                                 f"{type(value).__name__}")
         if self.field_law not in FIELD_LAWS:
             raise ValueError(f"field_law must be one of {', '.join(FIELD_LAWS)}, "
                              f"got {self.field_law!r}")

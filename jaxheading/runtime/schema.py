@@ -169,6 +169,9 @@ def _odd(value, most: int) -> int:
     return int(value)
 
 
+_SECTOR_SLACK = 1e-3  # rad: takes pi written to 3 decimals
+
+
 def _sector(value) -> list:
     if not isinstance(value, (list, tuple)) or len(value) != 2:  # a dict has a len too
         raise SettingError("[lo, hi] in radians")
@@ -176,11 +179,24 @@ def _sector(value) -> list:
     if not lo < hi:
         raise SettingError("[lo, hi] with lo < hi")
     # beam angles are wrapped to [-pi, pi): an edge beyond would only look like it widens
-    # the sector (the slack takes pi written to 3 decimals)
-    if not (-math.pi - 1e-3 <= lo and hi <= math.pi + 1e-3):
+    # the sector
+    if not (-math.pi - _SECTOR_SLACK <= lo and hi <= math.pi + _SECTOR_SLACK):
         raise SettingError("[lo, hi] within [-pi, pi]")
     return [lo, hi]
 
+
+# `Setting.holds`: each kind's rule on float32 arrays (traced settings pass `check`
+# unseen). NaN fails every comparison.
+_HOLDS = {
+    _real: lambda v: abs(v) <= _FLOAT32_MAX,
+    _positive: lambda v: (v >= conventions.FLT_MIN) & (v <= _FLOAT32_MAX),
+    _below_one: lambda v: (v >= conventions.FLT_MIN) & (v < 1),
+    _yaw_rate: lambda v: (v >= conventions.FLT_MIN) & (v <= LIMITS["yaw_rate"]),
+    _non_negative: lambda v: (v >= 0) & (v <= _FLOAT32_MAX),
+    _fraction: lambda v: (v > 0) & (v <= 1),
+    _sector: lambda lo, hi: ((lo < hi) & (-math.pi - _SECTOR_SLACK <= lo)
+                             & (hi <= math.pi + _SECTOR_SLACK)),
+}
 
 # Upper bounds of the sizes that drive memory or time (README, "Failure behaviour"); every
 # default is well inside. Windows: 99 px/beams is 6.6x the paper's 15 px patch (the
@@ -328,6 +344,19 @@ class Setting:
             return value
         return self.kind(value)
 
+    def holds(self, value, xp):
+        """`check` for a value that may be an array or a tracer: a boolean (array), True
+        where it is what `check` accepts. Static settings are checked when made: True."""
+        if value is None and self.optional:
+            return True
+        rule = _HOLDS.get(self.kind)
+        if rule is None:
+            return True
+        if self.kind is _sector:
+            lo, hi = (xp.asarray(v, xp.float32) for v in value)
+            return rule(lo, hi)
+        return rule(xp.asarray(value, xp.float32))
+
     def expectation(self) -> str:
         """What a value must be, for help texts and messages."""
         try:
@@ -352,8 +381,13 @@ def _alpha() -> Setting:
                    _positive, optional=True)
 
 
+def _lidar_ordered(s: dict):
+    """The lidar's range limits in order: a bool, or a boolean array for traced values."""
+    return s["range_min"] < s["range_max"]
+
+
 def _lidar_consistent(s: dict) -> str | None:
-    if not s["range_min"] < s["range_max"]:
+    if not _lidar_ordered(s):
         return f"range_min {s['range_min']} must be below estimator.range_max {s['range_max']}"
     return None
 
@@ -384,6 +418,8 @@ class Method:
     bundle_only: tuple[Setting, ...] = ()
     weights: tuple[str, ...] = ()  # weight sets a bundle must hold
     consistent: Callable[[dict], str | None] = lambda s: None
+    # the part of `consistent` that holds between traced settings, as a boolean (array)
+    ordered: Callable[[dict], object] | None = None
 
     @property
     def all_settings(self) -> tuple[Setting, ...]:
@@ -459,6 +495,7 @@ _LIDAR = Method(
                 "4.4; odd, 1 = off)", lambda v: _odd(v, LIMITS["window"]), static=True),
     ),
     consistent=_lidar_consistent,
+    ordered=_lidar_ordered,
 )
 
 _DEPTH = Method(

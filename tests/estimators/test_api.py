@@ -106,7 +106,67 @@ def test_gains_given_as_arrays_that_make_no_command_give_an_invalid_one(method):
     good = _estimate(method, params.replace(**{divisor: np.array(getattr(params, divisor))}),
                      reading)
     assert bool(good.valid) and float(good.yaw_rate) != 0.0
+    # and every traced setting out of the schema's range (a divisor <= 0 or inf made a
+    # valid full turn, an inf clip a 559 rad/s command, a negative range_max a valid turn)
+    extra = {"lidar": [{"range_max": np.array(-1.0)}, {"range_min": np.array(20.0)},
+                       {"range_min": np.array(-0.5)},
+                       {"centre_sector": (np.array(0.5), np.array(-0.5))}],
+             "depth": [{"scattering": np.array(-1.0)}, {"alpha": np.array(np.inf)},
+                       {"omega": np.array(1.5)}, {"t_min": np.array(1.0)}],
+             "contour": [{"alpha": np.array(0.0)}, {"alpha": np.array(-64.0)}],
+             "cnn": []}[method]
     for bad in ({divisor: np.array(np.nan)}, {"max_yaw_rate": np.array(-1.0)},
-                {"max_yaw_rate": np.array(np.nan)}, {"max_yaw_rate": np.array(0.0)}):
+                {"max_yaw_rate": np.array(np.nan)}, {"max_yaw_rate": np.array(0.0)},
+                {divisor: np.array(-1.0)}, {divisor: np.array(0.0)},
+                {divisor: np.array(np.inf)}, {"max_yaw_rate": np.array(np.inf)},
+                {"max_yaw_rate": np.array(13.0)}, *extra):
         out = _estimate(method, params.replace(**bad), reading)
         assert not bool(out.valid) and float(out.yaw_rate) == 0.0, (bad, out.yaw_rate)
+    # the same rules under vmap, one drone's gains at a time
+    gains = np.array([getattr(params, divisor), np.nan, -1.0, 0.0, np.inf], np.float32)
+    if method != "cnn":  # (its model is no pytree argument here)
+        valid = jax.vmap(lambda g: _estimate(method, params.replace(**{divisor: g}),
+                                             reading).valid)(gains)
+        np.testing.assert_array_equal(valid, [True, False, False, False, False])
+
+
+def test_lidar_params_with_limits_out_of_order_are_refused_when_made():
+    with pytest.raises(ValueError, match="range_min 20.0 must be below"):
+        jh.LidarParams(range_min=20.0, range_max=12.0)
+    jh.LidarParams(range_min=np.array(20.0))  # an array: judged by the estimator instead
+
+
+def test_numpy_scalar_sweeps_are_checked_like_python_numbers():
+    ranges, _ = _one_reading("lidar")
+    params = jh.LidarParams()
+    for start, step in ((np.float32(0.0), np.float32(0.0)), (np.float32(-3.14), np.float32(100)),
+                        (0.0, np.int64(1)), (jax.numpy.float32(0.0), 0.0)):
+        with pytest.raises(ValueError, match="scan angle_min"):
+            jh.lidar_heading_laserscan(params, ranges, start, step)
+    out = jh.lidar_heading_laserscan(params, ranges, np.float32(-math.pi),
+                                     np.float32(2 * math.pi / 360))
+    assert bool(out.valid)
+
+
+def test_scans_of_any_float_are_estimated_in_float32_as_the_runtime_does():
+    from jaxheading.runtime import HeadingRuntime, default_estimator
+
+    ranges, angles = _one_reading("lidar")
+    ranges = ranges + np.linspace(0, 0.37, 360, dtype=np.float32)  # not exact in float16
+    half = ranges.astype(np.float16)
+    runtime = HeadingRuntime("lidar", default_estimator("lidar"))
+    want = runtime.step_scan(half, angles.astype(np.float16))
+    got = jh.lidar_heading(jh.LidarParams(), half, angles.astype(np.float16))
+    assert got.yaw_rate.dtype == np.float32
+    assert abs(float(got.yaw_rate) - want.yaw_rate) <= 1e-6
+
+
+def test_mismatched_scan_shapes_and_readings_are_refused_in_one_line():
+    ranges, angles = _one_reading("lidar")
+    params = jh.LidarParams()
+    for r, a in ((np.stack([ranges] * 2), np.stack([angles] * 3)),
+                 (ranges, np.stack([angles] * 2))):
+        with pytest.raises(ValueError, match="angles must be"):
+            jh.lidar_heading(params, r, a)
+    with pytest.raises(TypeError, match=r"reads a \(ranges, angles\) pair"):
+        jh.methods.get("lidar").run(params, np.zeros((48, 64, 3), np.uint8))

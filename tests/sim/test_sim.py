@@ -473,6 +473,7 @@ def test_flight_config_keeps_sensible_numbers_and_traced_ones():
     ("LidarSensor", "n_beams", 0), ("LidarSensor", "n_beams", 2.5),
     ("LidarSensor", "n_beams", 70_000), ("LidarSensor", "rate_hz", 0.0),
     ("LidarSensor", "rate_hz", 1e4), ("LidarSensor", "rate_hz", True),
+    ("LidarSensor", "rate_hz", 30.0), ("LidarSensor", "rate_hz", 7.0),  # 3.3, 14.3 steps
     ("ControllerParams", "k_vel", 0.0), ("ControllerParams", "accel_max", float("inf")),
     ("ControllerParams", "tilt_max", 2.0), ("ControllerParams", "k_yaw", -0.4),
     ("ControllerParams", "d_att", float("nan")), ("ControllerParams", "k_z", "9"),
@@ -486,6 +487,13 @@ def test_sensor_and_controller_refuse_numbers_that_do_not_fly(owner, field, bad)
     cls = {"LidarSensor": LidarSensor, "ControllerParams": ControllerParams}[owner]
     with pytest.raises(ValueError, match=rf"{owner}\.{field} must be"):
         cls(**{field: bad})
+
+
+@pytest.mark.parametrize("field", ["lidar", "controller", "camera"])
+def test_flight_config_refuses_parts_of_the_wrong_kind(field):
+    """Before: lidar=None or camera="x" raised AttributeError deep inside the rollout."""
+    with pytest.raises(ValueError, match=rf"FlightConfig\.{field} must be a"):
+        FlightConfig(**{field: "x"})
 
 
 def test_tree_maps_build_pytrees_without_the_constructors_checks():
