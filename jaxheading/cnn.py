@@ -33,7 +33,7 @@ from jaxheading import rate as _rate
 from jaxheading._image import grey_levels, map_images, split_batch, usable_image
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import ARCH_DEFAULT
 
@@ -71,7 +71,7 @@ class Architecture:
 
     @classmethod
     def from_dict(cls, data: dict) -> Architecture:
-        return cls(**{**data, "widths": tuple(int(w) for w in data["widths"])})
+        return cls(**{**data, "widths": tuple(data["widths"])})  # the schema checks each
 
 
 def max_pool(x):
@@ -264,7 +264,6 @@ def load_model(path, size: int = INPUT_SIZE) -> HeadingCNN:
     """A trained HeadingCNN from a bundle folder (manifest.json), a `train-cnn` output
     folder (weights.npz + arch.json) or a bare weights .npz (architecture read off the
     shapes, input `size`). Errors name the path and what is wrong."""
-    import json
     from pathlib import Path
 
     path = Path(path)
@@ -282,7 +281,7 @@ def load_model(path, size: int = INPUT_SIZE) -> HeadingCNN:
     if path.is_dir():
         if (path / "arch.json").exists():
             try:
-                arch = Architecture.from_dict(json.loads((path / "arch.json").read_text()))
+                arch = Architecture.from_dict(jsonio.loads((path / "arch.json").read_text()))
             except (ValueError, TypeError, KeyError, AttributeError) as err:
                 raise ValueError(f"{path / 'arch.json'}: not an architecture ({err})") from None
         path = path / "weights.npz"

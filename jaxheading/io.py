@@ -27,8 +27,11 @@ class InputError(ValueError):
 
 
 def load_image(path) -> np.ndarray:
-    """RGB uint8 `(H, W, 3)` from a PNG or JPEG of any size (grey and RGBA are converted)."""
+    """RGB uint8 `(H, W, 3)` from a PNG or JPEG of any size: grey, grey + alpha, RGBA and
+    CMYK are converted (alpha dropped), and a JPEG's EXIF orientation is applied, so the
+    pixels are those a viewer shows."""
     import imageio.v3 as iio
+    from PIL import Image, ImageOps
 
     path = Path(path)
     if path.suffix.lower() not in IMAGE_SUFFIXES:
@@ -36,17 +39,20 @@ def load_image(path) -> np.ndarray:
     _check_readable(path)
     side = RUN_LIMITS["image_side"]
     try:
-        from PIL import Image
-
         with Image.open(path) as header:  # reads the size only: refuse before decoding
             w, h = header.size
+            mode = header.mode
     except Exception:  # Pillow raises many types for a corrupt file
-        w = h = 0
+        w, h, mode = 0, 0, None
     if max(w, h) > side:
         raise InputError(f"image of {w}x{h} px is too large (at most {side} px a side; "
                          "resize it first)")
     try:
-        image = np.asarray(iio.imread(path, plugin="pillow"))
+        if mode == "CMYK":  # its four planes are no RGB: Pillow converts them
+            with Image.open(path) as im:
+                image = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
+        else:
+            image = np.asarray(iio.imread(path, plugin="pillow", rotate=True))
     except Exception:  # imageio/Pillow raise many types for a corrupt file
         raise InputError(f"cannot decode as {path.suffix.lstrip('.').upper()}: the file is "
                          "corrupt or not an image") from None
@@ -58,10 +64,10 @@ def load_image(path) -> np.ndarray:
         raise InputError(f"unsupported pixel type {image.dtype}")
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, axis=-1)
-    if image.ndim != 3 or image.shape[-1] not in (1, 3, 4):
+    if image.ndim != 3 or image.shape[-1] not in (1, 2, 3, 4):
         raise InputError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got {image.shape}")
-    if image.shape[-1] == 1:
-        image = np.repeat(image, 3, axis=-1)
+    if image.shape[-1] <= 2:  # grey, or grey + alpha
+        image = np.repeat(image[..., :1], 3, axis=-1)
     image = image[..., :3]
     if min(image.shape[:2]) < 16:
         raise InputError(f"image of {image.shape[1]}x{image.shape[0]} px is too small "
@@ -144,6 +150,18 @@ def _read_csv(path: Path) -> dict:
     return _scan_from_mapping({"angles": values[:, 0], "ranges": values[:, 1]})
 
 
+# the words a JSON scan's ranges may hold (JSON has no inf or NaN); other text is refused
+_RANGE_WORDS = {"inf": np.inf, "+inf": np.inf, "infinity": np.inf, "+infinity": np.inf,
+                "-inf": -np.inf, "-infinity": -np.inf, "nan": np.nan}
+
+
+def _range_word(text: str, key: str) -> float:
+    if key == "ranges" and text.strip().lower() in _RANGE_WORDS:
+        return _RANGE_WORDS[text.strip().lower()]
+    raise InputError(f"{key} holds the text {text[:40]!r}: numbers only (a range may be "
+                     f'"inf": no return)')
+
+
 def load_scan(path) -> dict:
     """A scan as {'ranges', 'angles'[, 'range_min', 'range_max']}, float32 arrays.
 
@@ -171,10 +189,10 @@ def load_scan(path) -> dict:
             raise InputError("JSON scan must be an object")
         for key in ("ranges", "angles"):  # "inf" for no return, null for an error
             if isinstance(data.get(key), list):
-                data[key] = [np.nan if v is None else float(v) if isinstance(v, str) else
-                             ros.real_number(v, key) for v in data[key]]
+                data[key] = [np.nan if v is None else _range_word(v, key) if isinstance(v, str)
+                             else ros.real_number(v, key) for v in data[key]]
         return _scan_from_mapping(data)
     except InputError:
         raise
-    except (ValueError, OSError, TypeError, KeyError, UnicodeDecodeError) as err:
+    except (ValueError, OSError, TypeError, KeyError, UnicodeDecodeError, csv.Error) as err:
         raise InputError(f"cannot read scan: {err}".splitlines()[0][:300]) from None

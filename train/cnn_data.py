@@ -124,10 +124,11 @@ def _resize_rgb(image, size: int):
     return jnp.round(small).astype(jnp.uint8)
 
 
-def paper_label(image, size: int = LABEL_SIZE):
-    """Label (i) of one frame: method a's sx on the size x size resize, / size."""
-    resized = _resize_rgb(image, size)
-    return jh.depth_heading(jh.DepthParams(), resized).sx / size
+def paper_label(image, size: int = LABEL_SIZE, with_valid: bool = False):
+    """Label (i) of one frame: method a's sx on the size x size resize, / size (and its
+    valid flag, with `with_valid`)."""
+    result = jh.depth_heading(jh.DepthParams(), _resize_rgb(image, size))
+    return (result.sx / size, result.valid) if with_valid else result.sx / size
 
 
 def sample(tunnels: TunnelSet, settings: DataSettings, key):
@@ -206,11 +207,30 @@ def save_shards(out, data: dict, shard: int = 4096, meta: dict | None = None) ->
     return paths
 
 
-def load_shards(folder) -> dict:
-    """Read every shard_*.npz in `folder` back into one dict of arrays."""
+def shard_paths(folder) -> list:
+    """The shard_*.npz files of `folder`, sorted; ValueError naming it when there are none."""
+    if not Path(folder).is_dir():
+        raise ValueError(f"{folder}: no such folder (of shard_*.npz files)")
     paths = sorted(Path(folder).glob("shard_*.npz"))
     if not paths:
-        raise FileNotFoundError(f"no shard_*.npz files in {folder}")
+        raise ValueError(f"{folder}: no shard_*.npz files")
+    return paths
+
+
+def image_paths(folder) -> list:
+    """The PNG and JPEG files of `folder`, sorted; ValueError naming it when there are none."""
+    if not Path(folder).is_dir():
+        raise ValueError(f"{folder}: no such folder (of PNG or JPEG images)")
+    paths = sorted(p for p in Path(folder).iterdir()
+                   if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if not paths:
+        raise ValueError(f"{folder}: no PNG or JPEG images")
+    return paths
+
+
+def load_shards(folder) -> dict:
+    """Read every shard_*.npz in `folder` back into one dict of arrays."""
+    paths = shard_paths(folder)
     parts = []
     for path in paths:
         with np.load(path, allow_pickle=False) as z:
@@ -223,29 +243,40 @@ def load_shards(folder) -> dict:
     return {f: np.concatenate([p[f] for p in parts]) for f in FIELDS}
 
 
-def label_folder(folder, size: int = LABEL_SIZE, progress=None) -> dict:
+def label_folder(folder, size: int = LABEL_SIZE, progress=None, log=print) -> dict:
     """Real images (PNG/JPEG) in `folder`, labelled by method a like the sim frames.
 
-    There is no geometric truth for them: `truth` is NaN and `truth_ok` False.
+    There is no geometric truth for them: `truth` is NaN and `truth_ok` False. An image
+    method a finds nothing in (valid=False: a constant frame) has no label and is left
+    out, said in `log`; ValueError naming the file that cannot be read, or when no image
+    is left.
     """
     from jaxheading.io import load_image
 
-    paths = sorted(p for p in Path(folder).iterdir()
-                   if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
-    if not paths:
-        raise FileNotFoundError(f"no PNG or JPEG images in {folder}")
-    label = jax.jit(lambda im: (preprocess(im, INPUT_SIZE), paper_label(im, size)))
-    xs, labels = [], []
+    paths = image_paths(folder)
+    label = jax.jit(lambda im: (preprocess(im, INPUT_SIZE), *paper_label(im, size, True)))
+    xs, labels, unlabelled = [], [], []
     for path in paths:
-        image = load_image(path)
+        try:
+            image = load_image(path)
+        except (ValueError, OSError) as err:
+            raise ValueError(f"{path}: {err}") from None
         if image.ndim == 2:
             image = np.repeat(image[..., None], 3, axis=-1)
-        x, y = label(jnp.asarray(image[..., :3]))
-        xs.append(np.asarray(x))
-        labels.append(float(y))
+        x, y, valid = label(jnp.asarray(image[..., :3]))
+        if bool(valid):
+            xs.append(np.asarray(x))
+            labels.append(float(y))
+        else:
+            unlabelled.append(path.name)
         if progress:
             progress(1)
-    n = len(paths)
+    if unlabelled:
+        log(f"{folder}: {len(unlabelled)} image(s) method a finds nothing in, left out: "
+            f"{', '.join(unlabelled[:5])}{' ...' if len(unlabelled) > 5 else ''}")
+    if not xs:
+        raise ValueError(f"{folder}: method a labels none of its {len(paths)} image(s)")
+    n = len(xs)
     return dict(x=np.stack(xs), label=np.asarray(labels, np.float32),
                 truth=np.full(n, np.nan, np.float32), truth_ok=np.zeros(n, bool),
                 pursuit=np.full(n, np.nan, np.float32))

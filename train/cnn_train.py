@@ -455,7 +455,8 @@ def _restore(manager, params, opt_state, key, log=print):
     return 0, params, opt_state, key
 
 
-def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_dir=None):
+def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_dir=None,
+              log=print):
     """(train pool or None, validation set, held-out set, training TunnelSet)."""
     from jaxheading.train.cnn_data import label_folder, load_shards, save_shards
 
@@ -482,13 +483,30 @@ def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_
         if settings.label != "paper":
             raise ValueError("real images have no geometric truth: train on them with "
                              "--label paper")
-        real = label_folder(real_dir, settings.data.label_size, progress=progress)
+        real = label_folder(real_dir, settings.data.label_size, progress=progress, log=log)
         pool = real if pool is None else {f: np.concatenate([pool[f], real[f]]) for f in pool}
     order = np.random.default_rng(settings.seed).permutation(len(pool["x"]))
     cut = int(round(settings.split * len(order)))
     train_part = {f: v[order[:cut]] for f, v in pool.items()}
     val = {f: v[order[cut:]] for f, v in pool.items()}
     return train_part, val, test, train_tunnels
+
+
+def _source_content(data_dir, real_dir) -> dict:
+    """Digests of the --data shards and --real images, when given: part of the run's
+    identity, so a resume on other frames is refused instead of training on both."""
+    import hashlib
+
+    from jaxheading.train.cnn_data import image_paths, shard_paths
+
+    out = {}
+    for name, folder, paths in (("data", data_dir, shard_paths), ("real", real_dir, image_paths)):
+        if folder is not None:
+            digest = hashlib.sha256()
+            for path in paths(folder):
+                digest.update(path.name.encode() + b"\0" + path.read_bytes())
+            out[f"{name}_sha256"] = digest.hexdigest()
+    return out
 
 
 def _family_content(family: str) -> dict:
@@ -512,8 +530,9 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     ("data") and steps taken ("step").
     """
     out = Path(out)
+    sources = _source_content(data_dir, real_dir)  # ValueError for a folder of nothing
     out.mkdir(parents=True, exist_ok=True)
-    mine = {**settings.to_dict(), **_family_content(settings.family)}
+    mine = {**settings.to_dict(), **_family_content(settings.family), **sources}
     saved = out / "settings.json"
     if saved.exists():  # a resume may only train for more (or fewer) epochs
         # (settings.json files from before `precision` existed trained at its default)
@@ -527,7 +546,7 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
 
 
     t0 = time.perf_counter()
-    pool, val, test, tunnels = _datasets(settings, out, tick("data"), data_dir, real_dir)
+    pool, val, test, tunnels = _datasets(settings, out, tick("data"), data_dir, real_dir, log)
     data_s = time.perf_counter() - t0
 
     mesh = _mesh()

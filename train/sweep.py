@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from jaxheading.params import params_from_settings
+from jaxheading.runtime import jsonio
 from jaxheading.sim.rollout import FlightConfig, Metrics
 from jaxheading.train import space
 from jaxheading.train.batch import BatchRunner
@@ -217,7 +218,10 @@ def check_sweep(out: Path, settings: SweepSettings):
         except OSError:  # a filesystem without hard links: replace is atomic, not exclusive
             os.replace(tmp, meta)
         tmp.unlink(missing_ok=True)
-    theirs = json.loads(meta.read_text())
+    try:
+        theirs = jsonio.loads(meta.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{meta}: not a sweep's record ({err}); use another --out") from None
     if theirs != mine:
         raise ValueError(f"{out} holds a different sweep ({theirs}); use another --out")
 

@@ -140,12 +140,11 @@ def _auto_chunk(s: dict, out: Path, world, config, bank, say, process_index: int
                 process_count: int) -> int:
     """`--chunk auto`: a resumed sweep keeps its chunk; a new one takes what fits in memory
     (`train.sweep.auto_chunk`), the smallest over the processes, and says so."""
-    import json
-
+    from jaxheading.runtime import jsonio
     from jaxheading.train.sweep import auto_chunk, gather_from_processes
 
     try:
-        previous = json.loads((out / "sweep.json").read_text()).get("chunk")
+        previous = jsonio.loads((out / "sweep.json").read_text()).get("chunk")
     except (OSError, ValueError, AttributeError):
         previous = None
     if isinstance(previous, int) and previous > 0:

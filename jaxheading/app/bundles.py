@@ -22,6 +22,16 @@ def _export_settings(args) -> dict:
     return settings
 
 
+def _merge_settings(flags: dict, given: dict) -> dict:
+    """The settings of the setting flags and of --set together; ValueError where both name
+    one setting with different values (the flag was dropped without a word)."""
+    for name in sorted(set(flags) & set(given)):
+        if flags[name] != given[name]:
+            raise ValueError(f"--{name.replace('_', '-')} {flags[name]!r} and --set "
+                             f"{name}={given[name]!r} disagree; give one")
+    return {**flags, **given}
+
+
 def _export(args):
     """Write the bundle `export` asks for; returns its path."""
     from jaxheading.runtime.bundle import default_estimator, read_bundle, write_bundle
@@ -37,14 +47,14 @@ def _export(args):
         if args.method and args.method != source.method:
             raise ValueError(f"--method {args.method}, but --bundle {args.bundle} is a "
                              f"{source.method} bundle")
-        settings = {**settings_from_flags(args, source.method), **settings}
+        settings = _merge_settings(settings_from_flags(args, source.method), settings)
         provenance = {"command": "export", "changed": settings,
                       "source": {"bundle": str(args.bundle), **source.provenance}}
         return write_bundle(args.out, source.method, {**source.estimator, **settings},
                             source.weights, provenance)
     if not args.method:
         raise ValueError("--method is required (or --bundle B to start from a bundle)")
-    settings = {**settings_from_flags(args, args.method), **settings}
+    settings = _merge_settings(settings_from_flags(args, args.method), settings)
     spec = schema.method(args.method)
     estimator = {**default_estimator(args.method), **settings}
     weights = None

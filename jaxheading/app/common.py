@@ -14,7 +14,8 @@ from jaxheading.runtime import schema
 __all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
            "duration", "output_dir", "output_file", "check_output", "check_report_out",
            "report_dir", "report_command", "REPORTS", "add_tunnel",
-           "parse_tunnel", "add_weights", "check_weights_flag", "frame_size", "RENDER_MAX"]
+           "parse_tunnel", "add_weights", "check_weights_flag", "load_cnn", "frame_size",
+           "RENDER_MAX"]
 
 USAGE, DATA = 2, 1  # exit codes: the command line (or a settings file) is wrong; a data file is
 
@@ -98,8 +99,11 @@ seed = at_most(schema.RUN_LIMITS["seed"], least=0)
 def check_output(path, folder: bool = True) -> str | None:
     """Why `path` cannot be written (a folder, or a file when `folder` is False), or None.
 
-    Nothing is created: the nearest existing ancestor must be a writable folder.
+    Nothing is created: the nearest existing ancestor must be a writable folder. An empty
+    path is refused: it would write into the current folder.
     """
+    if not str(path).strip():
+        return "an empty path; give a folder or file name"
     path = Path(path)
     if folder and path.exists() and not path.is_dir():
         return f"{path} is an existing file; give a folder (new or existing)"
@@ -117,8 +121,8 @@ def check_output(path, folder: bool = True) -> str | None:
     return None
 
 
-# What each report command writes in its --out (train/tune.py, train/cnn_train.py and
-# flight.py's evaluate); a name ending in "/" is a folder.
+# What each report command writes in its --out (train/tune.py, train/cnn_train.py,
+# flight.py's evaluate and paper.py); a name ending in "/" is a folder.
 REPORTS = {
     "sweep": ("sweep.json", "config.json", "summary.json", "sweep.csv",
               "heatmap_success_rate.png", "heatmap_cost.png", "chunks/", "bundle/"),
@@ -127,10 +131,12 @@ REPORTS = {
     "train-cnn": ("settings.json", "summary.json", "history.csv", "curves.png", "weights.npz",
                   "arch.json", "checkpoints/", "data/", "bundle/"),
     "evaluate": ("evaluation.json", "robustness.png"),
+    "paper": ("paper.json", "report.md", "yaw_rates.png"),  # and fig*.png (app/paper.py)
 }
 # the runs a resume continues or a re-run replaces: no other command writes into them
 RUNS = ("sweep", "tune", "train-cnn")
-_MARKS = {"sweep.json": "sweep", "settings.json": "train-cnn", "evaluation.json": "evaluate"}
+_MARKS = {"sweep.json": "sweep", "settings.json": "train-cnn", "evaluation.json": "evaluate",
+          "paper.json": "paper"}
 
 
 def report_command(folder) -> str | None:
@@ -229,6 +235,24 @@ def check_weights_flag(method: str, weights) -> None:
         raise ValueError(f"method {method} needs --weights (a bundle, a train-cnn folder or a "
                          f".npz)" if not weights else
                          f"--weights applies to a learned method, not {method}")
+
+
+def load_cnn(weights, settings: dict):
+    """The network of --weights, with `settings["size"]` set to its input side. A bare
+    .npz is read at the --size given (its shapes fix the rest); a --size that differs from
+    the network's is a ValueError, never dropped. A file at fault is a CliError (DATA)."""
+    from jaxheading.cnn import INPUT_SIZE, load_model
+
+    size = settings.get("size")
+    try:
+        model = load_model(weights, INPUT_SIZE if size is None else size)
+    except ValueError as err:  # BundleError too: the file is at fault, not the flags
+        raise CliError(None, err, DATA) from None  # names the file
+    if size is not None and size != model.arch.size:
+        raise ValueError(f"--size {size}, but {weights} is a network of {model.arch.size} px "
+                         f"inputs")
+    settings["size"] = model.arch.size
+    return model
 
 
 def add_tunnel(parser, positional=False):

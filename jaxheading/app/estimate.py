@@ -6,7 +6,15 @@ import argparse
 import math
 from pathlib import Path
 
-from jaxheading.app.common import DATA, CliError, add_weights, check_weights_flag, output_dir, seed
+from jaxheading.app.common import (
+    DATA,
+    CliError,
+    add_weights,
+    check_weights_flag,
+    load_cnn,
+    output_dir,
+    seed,
+)
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
 from jaxheading.runtime import jsonio, schema
 
@@ -22,13 +30,7 @@ def _estimators(args):
     settings = settings_from_flags(args, args.method)
     model = None
     if estimator.spec.weights:
-        from jaxheading.cnn import load_model
-
-        try:
-            model = load_model(args.weights)
-        except ValueError as err:  # BundleError too: the file is at fault, not the flags
-            raise CliError(None, err, DATA) from None  # names the file
-        settings["size"] = model.arch.size  # the network fixes its input size
+        model = load_cnn(args.weights, settings)  # the network fixes its input size
     params = params_from_settings(args.method, settings)
     run = jax.jit(lambda p, reading: estimator.run(p, reading, model))
     return params, run
@@ -55,15 +57,20 @@ def _scan_record(path, result):
     }
 
 
-def _overlay_names(paths, method: str) -> list[str]:
+def _overlay_names(paths, method: str, folder=None) -> list[str]:
     """One overlay file name per input, STEM_METHOD.png, unique within the batch: where two
-    inputs share a stem (a/x.png, b/x.png) the folder's name goes in front, then a count."""
+    inputs share a stem (a/x.png, b/x.png) the folder's name goes in front, then a count.
+    In `folder` no name is an input's own file: x.png's overlay never overwrites an input
+    x_contour.png (a count goes after it)."""
     stems = [p.stem for p in paths]
+    inputs = {p.resolve() for p in paths}
+    clash = (lambda n: folder is not None
+             and (Path(folder) / f"{n}_{method}.png").resolve() in inputs)
     names, taken = [], set()
     for p in paths:
         base = p.stem if stems.count(p.stem) == 1 else f"{p.parent.name or 'input'}_{p.stem}"
         name, i = base, 2
-        while name in taken:
+        while name in taken or clash(name):
             name, i = f"{base}-{i}", i + 1
         taken.add(name)
         names.append(f"{name}_{method}.png")
@@ -124,7 +131,7 @@ def cmd_estimate(args) -> int:
     failed, records = 0, []
     quiet = args.json or len(args.inputs) < 4
     paths = [Path(name) for name in args.inputs]
-    names = _overlay_names(paths, args.method)
+    names = _overlay_names(paths, args.method, args.overlay)
     bar = tqdm(list(zip(paths, names, strict=True)), desc=f"estimate {args.method}",
                disable=True if quiet else None, unit="file")  # None: no bar off a terminal
     for path, name in bar:

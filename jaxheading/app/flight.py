@@ -13,6 +13,7 @@ from jaxheading.app.common import (
     at_most,
     check_weights_flag,
     duration,
+    load_cnn,
     output_dir,
     output_file,
     positive,
@@ -61,19 +62,23 @@ def _flight_setup(args):
         settings = settings_from_flags(args, args.method)
         cnn = None
         if args.weights:
-            from jaxheading.cnn import load_model
-
-            try:
-                cnn = load_model(args.weights)
-            except ValueError as err:  # BundleError too: the file is at fault, not the flags
-                raise CliError(None, err, DATA) from None  # names the file
-            settings["size"] = cnn.arch.size
+            cnn = load_cnn(args.weights, settings)
         params = params_from_settings(args.method, settings)
     world = make_world(args.tunnel)
     duration = args.duration or tunnel_duration(world)
     config = FlightConfig(method=args.method, duration=float(duration),
                           trace=bool(args.out or args.video), cnn=cnn, **_field(args))
     return world, config, params
+
+
+def _video_file(text: str) -> str:
+    """--video: a writable file whose name ends in .mp4, checked before anything flies
+    (ffmpeg refused other names only after the whole flight)."""
+    import argparse
+
+    if not text.lower().endswith(".mp4"):
+        raise argparse.ArgumentTypeError(f"must be a .mp4 file name, got {text!r}")
+    return output_file(text)
 
 
 def _add_field_flags(parser) -> None:
@@ -317,7 +322,7 @@ def add_parsers(sub) -> None:
     fly.add_argument("--json", action="store_true", help="one JSON object with the metrics")
     fly.add_argument("--out", metavar="DIR", type=output_dir,
                      help="write top-down, yaw-rate and frame plots")
-    fly.add_argument("--video", metavar="FILE.mp4", type=output_file,
+    fly.add_argument("--video", metavar="FILE.mp4", type=_video_file,
                      help="drone 0's camera and top-down view")
     add_setting_flags(fly)
     fly.set_defaults(func=cmd_fly, tunnel_arg=True)

@@ -25,8 +25,18 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from jaxheading.app.common import DATA, USAGE, CliError, add_weights, count, frame_size, positive
-from jaxheading.runtime import schema
+from jaxheading.app.common import (
+    DATA,
+    USAGE,
+    CliError,
+    add_weights,
+    count,
+    duration,
+    frame_size,
+    report_dir,
+    seed,
+)
+from jaxheading.runtime import jsonio, schema
 from jaxheading.runtime.schema import PAPER
 
 FULL_DRONES = 8
@@ -193,9 +203,9 @@ def _cnn_summary(weights, model) -> dict:
             settings, final = provenance.get("settings", {}), provenance.get("metrics") or {}
         elif path.is_dir():
             if (path / "settings.json").exists():
-                settings = json.loads((path / "settings.json").read_text())
+                settings = jsonio.loads((path / "settings.json").read_text())
             if (path / "summary.json").exists():
-                final = json.loads((path / "summary.json").read_text()).get("final") or {}
+                final = jsonio.loads((path / "summary.json").read_text()).get("final") or {}
     except (OSError, ValueError):
         pass
     data = settings.get("data") or {}
@@ -422,7 +432,7 @@ def cmd_paper(args) -> int:
 def add_parsers(sub) -> None:
     paper = sub.add_parser("paper", help="re-run the paper's field trials in the simulator: "
                            "its figures and statements against the measured numbers")
-    paper.add_argument("--out", default="reports/paper", metavar="DIR")
+    paper.add_argument("--out", type=report_dir("paper"), default="reports/paper", metavar="DIR")
     paper.add_argument("--full", action="store_true",
                        help=f"GPU sizes: the paper's {PAPER.image_width}x{PAPER.image_height} "
                             f"camera, {FULL_DRONES} drones, whole tunnels (default: "
@@ -433,11 +443,11 @@ def add_parsers(sub) -> None:
                             "letters a-d (default: all; cnn needs --weights)")
     add_weights(paper)
     paper.add_argument("--drones", type=count, help="drones per flight")
-    paper.add_argument("--duration", type=positive, help="s per flight (default: the tunnel "
+    paper.add_argument("--duration", type=duration, help="s per flight (default: the tunnel "
                        "at 0.5 m/s plus 30%%)")
     paper.add_argument("--camera", type=frame_size, metavar="WxH", help="camera frame size")
     paper.add_argument("--contour-mode", dest="contour_mode",
                        choices=schema.CONTOUR_MODES, default="paper",
                        help="method b's variant (default paper: the method as published)")
-    paper.add_argument("--seed", type=int, default=0)
+    paper.add_argument("--seed", type=seed, default=0)
     paper.set_defaults(func=cmd_paper)

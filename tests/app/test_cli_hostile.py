@@ -63,6 +63,17 @@ def d(tmp_path_factory):
     for key, value in {"seed": "x", "episodes": 2.5, "estimator": [1], "tunnel": 5,
                        "method": ["lidar"], "duration": True, "out": 3}.items():
         (d / f"config_{key}.json").write_text(json.dumps({"command": "tune", key: value}))
+    (d / "big_field.csv").write_text("angle,range\n" + "1" * 200000 + ",2\n")
+    angles = tunnel_scan(64)[1].tolist()
+    (d / "text_angles.json").write_text(json.dumps({"ranges": [2.0] * 64,
+                                                    "angles": [str(a) for a in angles]}))
+    for name, text in {"deep": "[" * 100000 + "]" * 100000,
+                       "twice": '{"widths": [4], "dense": 8, "kernel": 3, "dropout": 0.5, '
+                                '"size": 32, "size": 64}',
+                       "fraction": '{"widths": [4.9], "dense": 8, "kernel": 3, "dropout": 0.5, '
+                                   '"size": 32}'}.items():
+        (d / f"arch_{name}").mkdir()
+        (d / f"arch_{name}" / "arch.json").write_text(text)
     bad_bundle = d / "bad_bundle"
     bad_bundle.mkdir()
     (bad_bundle / "manifest.json").write_text("{not json")
@@ -203,6 +214,29 @@ CASES = [
      "eval_tunnels 16: tunnel family 'random:0-3': heldout seeds [4, 8) hold 4"),
     (["sweep", "--tunnels", "random:0-3", "--episodes", "5", "--out", "@new"], USAGE,
      "episodes 5: tunnel family 'random:0-3': train seeds [0, 4) hold 4"),
+    # the third round of probes: each was a traceback, a silent choice or a valid answer
+    (["estimate", "lidar", "@big_field.csv"], DATA, "field larger than field limit"),
+    (["estimate", "lidar", "@text_angles.json"], DATA, "angles holds the text"),
+    (["estimate", "cnn", "@random.bag", "--weights", "@arch_deep"], DATA,
+     "arch.json: not an architecture (nested more than 32"),
+    (["estimate", "cnn", "@random.bag", "--weights", "@arch_twice"], DATA,
+     "arch.json: not an architecture (duplicate key"),
+    (["estimate", "cnn", "@random.bag", "--weights", "@arch_fraction"], DATA,
+     "arch.json: not an architecture"),
+    (["estimate", "lidar", "@corrupt.npz", "--range-min", "20", "--range-max", "5"], USAGE,
+     "range_min 20.0 must be below"),
+    (["export", "--method", "contour", "--beta", "2", "--set", "beta=3", "--out", "@new"],
+     USAGE, "--beta 2.0 and --set beta=3 disagree"),
+    (["paper", "--methods", "d", "--out", "@file"], USAGE, "--out: "),
+    (["paper", "--methods", "d", "--duration", "1e9", "--out", "@new"], USAGE,
+     "--duration: must be at most"),
+    (["paper", "--methods", "d", "--seed", "-1", "--out", "@new"], USAGE, "--seed: must be"),
+    (["fly", "--tunnel", "straight", "--video", "@new.txt"], USAGE,
+     "--video: must be a .mp4 file name"),
+    (["demo", "--out", ""], USAGE, "--out: an empty path"),
+    (["train-cnn", "--data", "@missing", "--out", "@new"], USAGE,
+     "missing: no such folder (of shard_*.npz files)"),
+    (["train-cnn", "--real", "@empty", "--out", "@new"], USAGE, "empty: no PNG or JPEG images"),
 ]
 
 # --out folders another command's run or a wrong kind of entry blocks: name -> (files, folders)
@@ -212,7 +246,8 @@ BLOCKED = {"sweep_report": ({"config.json": '{"command": "sweep"}', "sweep.json"
            "eval_report": ({"evaluation.json": "{}"}, ()),
            "chunks_file": ({"chunks": ""}, ()), "sweep_json_folder": ({}, ("sweep.json",)),
            "checkpoints_file": ({"checkpoints": ""}, ()),
-           "eval_json_folder": ({}, ("evaluation.json",))}
+           "eval_json_folder": ({}, ("evaluation.json",)),
+           "paper_report": ({"paper.json": "{}"}, ())}
 _SWEEP = ["sweep", "--tunnels", "straight", "--cells", "1x1", "--episodes", "1", "--duration",
           "1", "--out"]
 _TUNE = ["tune", "--tunnels", "straight", "--budget", "4", "--population", "4", "--episodes",
@@ -231,6 +266,9 @@ OUT_CASES = [
     (["train-cnn", "--out"], "checkpoints_file", "checkpoints is a file where train-cnn"),
     (["evaluate", "@lidar_bundle", "--out"], "eval_json_folder",
      "evaluation.json is a folder where evaluate writes a file"),
+    (["paper", "--methods", "d", "--duration", "0.1", "--out"], "tune_report",
+     "holds tune's report"),
+    (_SWEEP, "paper_report", "holds paper's report"),
 ]
 
 
@@ -318,6 +356,75 @@ def test_overlay_names_are_unique():
     names = _overlay_names(paths, "depth")
     assert len(set(names)) == len(names)
     assert names[:2] == ["a_x_depth.png", "b_x_depth.png"] and names[3] == "y_depth.png"
+
+
+def test_an_overlay_never_overwrites_an_input(tmp_path):
+    """Before: x.png's overlay was written over the input x_contour.png, which was then
+    estimated (a valid record of the overlay)."""
+    frame = tunnel_frame(64, 48, yaw=0.2)
+    import imageio.v3 as iio
+
+    for name in ("x.png", "x_contour.png"):
+        iio.imwrite(tmp_path / name, frame)
+    before = (tmp_path / "x_contour.png").read_bytes()
+    paths = [tmp_path / "x.png", tmp_path / "x_contour.png"]
+    names = _overlay_names(paths, "contour", tmp_path)
+    assert "x_contour.png" not in names and len(set(names)) == 2
+    assert cli.main(["estimate", "contour", *map(str, paths), "--json", "--overlay",
+                     str(tmp_path)]) == 0
+    assert (tmp_path / "x_contour.png").read_bytes() == before
+
+
+def test_images_load_as_a_viewer_shows_them(tmp_path):
+    """A CMYK JPEG was read from its C, M, Y planes (an inverted frame: a valid turn the
+    wrong way), the EXIF orientation was ignored, and grey + alpha was refused."""
+    from PIL import Image
+
+    from jaxheading.io import load_image
+
+    frame = tunnel_frame(64, 48, yaw=0.3)
+    rgb = Image.fromarray(frame)
+    rgb.save(tmp_path / "rgb.png")
+    rgb.convert("CMYK").save(tmp_path / "cmyk.jpg", quality=100)
+    exif = Image.Exif()
+    exif[0x0112] = 3  # rotated 180 degrees
+    rgb.save(tmp_path / "turned.jpg", exif=exif, quality=100)
+    rgb.save(tmp_path / "plain.jpg", quality=100)
+    rgb.convert("LA").save(tmp_path / "grey_alpha.png")
+    assert np.abs(load_image(tmp_path / "cmyk.jpg").astype(int) - frame).mean() < 3
+    np.testing.assert_array_equal(load_image(tmp_path / "turned.jpg"),
+                                  load_image(tmp_path / "plain.jpg")[::-1, ::-1])
+    grey = np.asarray(rgb.convert("L"))
+    np.testing.assert_array_equal(load_image(tmp_path / "grey_alpha.png"),
+                                  np.repeat(grey[..., None], 3, -1))
+
+
+def test_real_images_method_a_finds_nothing_in_are_left_out_and_bad_ones_named(tmp_path):
+    """Before: a constant frame (method a: valid=False) was labelled 0.5 and trained on."""
+    import imageio.v3 as iio
+
+    from jaxheading.train.cnn_data import label_folder
+
+    iio.imwrite(tmp_path / "a_frame.png", tunnel_frame(64, 48, yaw=0.2))
+    iio.imwrite(tmp_path / "b_flat.png", np.full((48, 64, 3), 90, np.uint8))
+    said = []
+    real = label_folder(tmp_path, 64, log=said.append)
+    assert len(real["label"]) == 1 and "b_flat.png" in said[0]
+    (tmp_path / "c_broken.png").write_bytes(b"\x89PNG junk")
+    with pytest.raises(ValueError, match="c_broken.png"):
+        label_folder(tmp_path, 64, log=said.append)
+
+
+def test_a_train_cnn_run_is_its_frames_too(tmp_path):
+    """Before: a resume with other --data trained its next epochs on them, as one run."""
+    from jaxheading.train.cnn_train import _source_content
+
+    for name, seed in (("d1", 1), ("d2", 2)):
+        (tmp_path / name).mkdir()
+        np.savez(tmp_path / name / "shard_00000.npz", x=np.random.default_rng(seed).random(4))
+    one, two = (_source_content(tmp_path / n, None) for n in ("d1", "d2"))
+    assert one != two and one == _source_content(tmp_path / "d1", None)
+    assert _source_content(None, None) == {}
 
 
 def test_memory_check_refuses_what_cannot_fit(monkeypatch):
