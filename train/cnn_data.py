@@ -251,7 +251,7 @@ def label_folder(folder, size: int = LABEL_SIZE, progress=None, log=print) -> di
     out, said in `log`; ValueError naming the file that cannot be read, or when no image
     is left.
     """
-    from jaxheading.io import load_image
+    from jaxheading.io import InputError, load_image
 
     paths = image_paths(folder)
     label = jax.jit(lambda im: (preprocess(im, INPUT_SIZE), *paper_label(im, size, True)))
@@ -259,8 +259,8 @@ def label_folder(folder, size: int = LABEL_SIZE, progress=None, log=print) -> di
     for path in paths:
         try:
             image = load_image(path)
-        except (ValueError, OSError) as err:
-            raise ValueError(f"{path}: {err}") from None
+        except (ValueError, OSError) as err:  # an InputError: a data error, named
+            raise InputError(f"{path}: {err}") from None
         if image.ndim == 2:
             image = np.repeat(image[..., None], 3, axis=-1)
         x, y, valid = label(jnp.asarray(image[..., :3]))

@@ -200,6 +200,7 @@ def cmd_train_cnn(args) -> int:
     from jaxheading import __version__
     from jaxheading.cnn import CnnParams
     from jaxheading.export import export_bundle
+    from jaxheading.io import InputError
     from jaxheading.train import cnn_train
 
     out = Path(args.out)
@@ -214,6 +215,8 @@ def cmd_train_cnn(args) -> int:
         result = cnn_train.train(settings, out, lambda kind, n: bars[kind].update(n),
                                  log=tqdm.write, data_dir=args.data, real_dir=args.real,
                                  max_seconds=budget)
+    except InputError as err:  # a file the run reads (a --real image): a data error
+        failure = CliError(None, err, code=DATA)
     except ValueError as err:
         failure = CliError("train-cnn", err)
     except cnn_train.TrainingDiverged as err:

@@ -415,6 +415,19 @@ def test_real_images_method_a_finds_nothing_in_are_left_out_and_bad_ones_named(t
         label_folder(tmp_path, 64, log=said.append)
 
 
+@pytest.mark.slow  # renders the held-out frames first: minutes on the 2-core CPU
+def test_an_unreadable_real_image_is_a_data_error_naming_it(tmp_path, capsys):
+    real = tmp_path / "real"
+    real.mkdir()
+    (real / "broken.png").write_bytes(b"\x89PNG junk")
+    rc = cli.main(["train-cnn", "--real", str(real), "--label", "paper", "--epochs", "1",
+                   "--steps", "1", "--batch", "2", "--eval-images", "2", "--tunnels", "1",
+                   "--test-tunnels", "1", "--render", "32x32", "--widths", "4", "--dense", "8",
+                   "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "broken.png" in err and err.count("\n") == 1, err
+
+
 def test_a_train_cnn_run_is_its_frames_too(tmp_path):
     """Before: a resume with other --data trained its next epochs on them, as one run."""
     from jaxheading.train.cnn_train import _source_content
