@@ -115,6 +115,9 @@ class Family:
         if self.generator not in ("ranges", "random"):
             raise ValueError(f"bad tunnel family: generator must be 'ranges' or 'random', "
                              f"got {self.generator!r}")
+        if self.generator == "random" and self.ranges:  # they would be dropped unread
+            raise ValueError("bad tunnel family: generator 'random' draws random:SEED and "
+                             "takes no ranges; give generator 'ranges' to use them")
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"bad tunnel family: name must be a non-empty string, "
                              f"got {self.name!r}")
@@ -323,6 +326,14 @@ def family_to_dict(family: Family) -> dict:
             "train_seeds": list(family.train_seeds),
             "heldout_seeds": list(family.heldout_seeds), "generator": family.generator,
             "mirror": family.mirror}
+
+
+def member_name(text: str, seed: int) -> str:
+    """How to fly tunnel `seed` of the family `text` again (`fly --tunnel`): random:SEED for
+    random:A-B, PRESET:SEED for a preset, "seed SEED of FILE" for a family file."""
+    if random_family(text) is not None:
+        return f"random:{seed}"
+    return f"{text}:{seed}" if text in FAMILIES else f"seed {seed} of {text}"
 
 
 def random_family(text: str) -> Family | None:

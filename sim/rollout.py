@@ -152,8 +152,9 @@ class FlightConfig:
 def check_start(world, config: FlightConfig, tunnel: Tunnel | None = None) -> None:
     """ValueError unless every start (start_s + start_spread at most) lies before the finish
     (FINISH_MARGIN short of the end) of `tunnel`, or of each tunnel of a stack (None: the
-    world's own): a start past it would count as through the tunnel at once. Traced
-    lengths or starts (under jit) go unchecked."""
+    world's own), and its altitude below the ceiling: a start past the finish would count
+    as through the tunnel at once, one above the ceiling as a crash. Traced lengths or
+    starts (under jit) go unchecked."""
     length = world.meta.length if tunnel is None else tunnel.length
     last = config.start_s + config.start_spread
     if isinstance(length, jax.core.Tracer) or not is_plain_number(last):
@@ -163,6 +164,14 @@ def check_start(world, config: FlightConfig, tunnel: Tunnel | None = None) -> No
         raise ValueError(f"FlightConfig.start_s + start_spread ({last:g} m) must lie before "
                          f"the finish, {FINISH_MARGIN:g} m short of the end of the "
                          f"{shortest:g} m tunnel")
+    # and inside its cross-section: above the ceiling every drone crashed at the first tick
+    height = world.meta.height if tunnel is None else tunnel.arrays.height
+    if is_plain_number(config.altitude) and not isinstance(height, jax.core.Tracer):
+        lowest = float(np.min(np.asarray(height)))
+        if not config.altitude < lowest - MAV_RADIUS:
+            raise ValueError(f"FlightConfig.altitude ({config.altitude:g} m) must lie below "
+                             f"the ceiling of the {lowest:g} m high tunnel, less the MAV's "
+                             f"{MAV_RADIUS:g} m radius")
 
 
 @pytree_dataclass

@@ -201,8 +201,7 @@ def run_tune(s: dict, say=print) -> dict:
     world = train.world
     config = _config(s, max(train.duration, held.duration))
     prov = report.provenance(_tunnels_record(s, train, family), s["seed"])
-    report.write_json(out / "config.json", {"command": "tune", **{k: v for k, v in s.items()
-                                                                 if k != "cells_shape"}})
+    config_record = {"command": "tune", **{k: v for k, v in s.items() if k != "cells_shape"}}
     start = time.perf_counter()
     episodes = s["eval_episodes"]
     check = runner_for(world, config, train, episodes)  # validation: train tunnels, new keys
@@ -272,6 +271,12 @@ def run_tune(s: dict, say=print) -> dict:
                "bins": {k: v.bins for k, v in judged.items()}, "worst_tunnels": worst,
                "cvar_episodes": worst_count(episodes), "seconds": elapsed,
                "provenance": prov}
+    # the whole report at the end, config.json with it: a re-run into a tune's folder that
+    # is interrupted leaves the old report as it was, not its config over the old results
+    stale = out / "robustness.png"
+    if family is None and stale.exists():
+        stale.unlink()  # an earlier run on a family made it; this one makes none
+    report.write_json(out / "config.json", config_record)
     report.write_json(out / "summary.json", summary)
     report.write_csv(out / "history.csv", history)
     for name, ev in judged.items():
@@ -298,11 +303,8 @@ def run_tune(s: dict, say=print) -> dict:
 
 
 def _member_name(s: dict, family, seed: int) -> str:
-    """How to fly a family's tunnel again: `FAMILY:SEED` for a preset family."""
-    if family is None:
-        return s["tunnels"]
-    return f"{family.name}:{seed}" if s["tunnels"] in families.FAMILIES else \
-        f"seed {seed} of {s['tunnels']}"
+    """How to fly a family's tunnel again (`sim.families.member_name`)."""
+    return s["tunnels"] if family is None else families.member_name(s["tunnels"], seed)
 
 
 def run_sweep_report(s: dict, say=print, process_index: int = 0,

@@ -36,6 +36,11 @@ def _experiment_settings(args, defaults: dict) -> dict:
             raise CliError(where, f"expected a JSON object of settings (a report's "
                            f"config.json), got a {type(settings).__name__}")
         settings.pop("command", None)
+        nulls = sorted(k for k, v in settings.items()
+                       if v is None and k in defaults and defaults[k] is not None)
+        if nulls:  # else dropped, and the default flown without a word
+            raise CliError(where, f"{nulls[0]} is null; give a value, or leave the key out "
+                           f"for the default {defaults[nulls[0]]!r}")
     for key in defaults:
         value = getattr(args, key, None)
         if value is not None:

@@ -272,8 +272,12 @@ def cmd_evaluate(args) -> int:
         print(f"{bundle.method} bundle {args.bundle} on {where}:")
         print(comparison_table(named))
         ev = named["bundle"]
+        from jaxheading.sim.families import is_family, member_name
+
+        name = ((lambda seed: member_name(tunnels, seed)) if is_family(tunnels) else
+                (lambda seed: tunnels))
         print("worst tunnels: " + ", ".join(
-            f"{tunnels}:{r['seed']} (cost {r['cost']:.2f})" for r in ev.worst()))
+            f"{name(r['seed'])} (cost {r['cost']:.2f})" for r in ev.worst()))
     if args.out:
         out = Path(args.out)
         report.write_json(out / "evaluation.json", record)

@@ -23,7 +23,7 @@ import struct
 
 import numpy as np
 
-from jaxheading.runtime.conventions import MAX_BEAMS, MAX_PIXELS
+from jaxheading.runtime.conventions import FLT_MIN, MAX_BEAMS, MAX_PIXELS
 
 __all__ = ["laserscan_arrays", "image_array", "compressed_image_array", "beam_array",
            "check_numbers", "check_sweep", "real_number", "IMAGE_ENCODINGS", "MAX_BEAMS",
@@ -133,7 +133,11 @@ def check_sweep(angle_min: float, increment: float, beams: int, kind: str = "sca
     a non-zero increment, a start within one turn of 0 and at most one turn in all (its
     last beam may repeat its first). Past that the angles wrap onto beams they are not:
     a 100 rad increment scatters the ranges round the circle and still looked valid."""
-    if not (math.isfinite(angle_min) and math.isfinite(increment)) or increment == 0:
+    # judged in float32 too, as the angles are computed: 1e-300 is a zero increment there,
+    # and a subnormal one (1e-45) counts as 0 (`conventions.flush_subnormal`)
+    with np.errstate(over="ignore", under="ignore"):
+        as_f32 = np.float32(angle_min), np.float32(increment)
+    if not (np.isfinite(as_f32[0]) and np.isfinite(as_f32[1])) or abs(as_f32[1]) < FLT_MIN:
         raise ValueError(f"{kind} angle_min {angle_min} and angle_increment {increment} "
                          f"must be finite, the increment non-zero")
     turn = 2 * math.pi
@@ -161,6 +165,8 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
       MAX_BEAMS ranges, or angles that are no sweep (`check_sweep`).
     """
     kind = "LaserScan"
+    if not isinstance(clockwise, (bool, np.bool_)):  # the string "false" is truthy
+        raise TypeError(f"clockwise must be True or False, got {clockwise!r}")
     ranges = beam_array(_field(msg, "ranges", kind), f"{kind} ranges")
     angle_min = real_number(_field(msg, "angle_min", kind), f"{kind} angle_min")
     increment = real_number(_field(msg, "angle_increment", kind), f"{kind} angle_increment")
@@ -187,7 +193,10 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
 def _as_bytes(data, kind: str) -> np.ndarray:
     """The data field as a flat uint8 array (bytes, bytearray, list, array.array, ndarray)."""
     if isinstance(data, (bytes, bytearray, memoryview)):
-        return np.frombuffer(data, dtype=np.uint8)
+        try:
+            return np.frombuffer(data, dtype=np.uint8)
+        except (BufferError, ValueError):  # a strided memoryview has no flat buffer
+            raise TypeError(f"{kind} data must be one contiguous buffer of bytes") from None
     try:
         array = np.asarray(data)
     except (TypeError, ValueError):
@@ -279,8 +288,12 @@ def _decode(data: bytes) -> np.ndarray:
         raise ImportError("decoding a CompressedImage needs OpenCV (pip install "
                           "opencv-python-headless) or imageio (pip install imageio); "
                           "neither is installed") from None
-    try:
-        return np.asarray(iio.imread(data))
+    try:  # as OpenCV reads them: CMYK and palettes as RGB, grey + alpha and 1-bit as grey
+        mode = iio.immeta(data, plugin="pillow").get("mode")
+        wanted = ("RGB" if mode in ("CMYK", "P", "PA", "YCbCr", "LAB", "HSV") else
+                  "L" if mode in ("LA", "1") else None)
+        return np.asarray(iio.imread(data, plugin="pillow", mode=wanted) if wanted
+                          else iio.imread(data))
     except Exception as err:  # imageio's plugins raise many types for bad data
         raise ValueError(f"CompressedImage data could not be decoded ({err})") from None
 

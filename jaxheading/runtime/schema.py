@@ -147,6 +147,22 @@ def _non_negative(value) -> float:
     return value
 
 
+def _distance(value) -> float:
+    """A lidar range limit, m: within a 2D lidar's reach (`conventions.MAX_RANGE`), as the
+    limits a message sends are (past it, float32 sums of the ranges overflow)."""
+    value = _non_negative(value)
+    if not value <= conventions.MAX_RANGE:
+        raise SettingError(f"a number in [0, {conventions.MAX_RANGE:g}] m")
+    return value
+
+
+def _reach(value) -> float:
+    value = _positive(value)
+    if not value <= conventions.MAX_RANGE:
+        raise SettingError(f"a number in (0, {conventions.MAX_RANGE:g}] m")
+    return value
+
+
 def _fraction(value) -> float:
     value = _real(value)
     if not 0 < value <= 1:
@@ -194,6 +210,8 @@ _HOLDS = {
     _yaw_rate: lambda v: (v >= conventions.FLT_MIN) & (v <= LIMITS["yaw_rate"]),
     _non_negative: lambda v: (v >= 0) & (v <= _FLOAT32_MAX),
     _fraction: lambda v: (v > 0) & (v <= 1),
+    _distance: lambda v: (v >= 0) & (v <= conventions.MAX_RANGE),
+    _reach: lambda v: (v >= conventions.FLT_MIN) & (v <= conventions.MAX_RANGE),
     _sector: lambda lo, hi: ((lo < hi) & (-math.pi - _SECTOR_SLACK <= lo)
                              & (hi <= math.pi + _SECTOR_SLACK)),
 }
@@ -487,9 +505,9 @@ _LIDAR = Method(
         Setting("right_sector", (-math.pi / 2, -math.pi / 4), "rad", "[lo, hi] CCW from +x",
                 _sector),
         Setting("range_min", PAPER.range_min, "m", "closer returns are excluded (RPLidar A2)",
-                _non_negative),
+                _distance),
         Setting("range_max", PAPER.range_max, "m", "farther returns count as open space",
-                _positive),
+                _reach),
         _gain_rate(),
         Setting("median_window", 5, "beams", "median filter over neighbouring beams (paper "
                 "4.4; odd, 1 = off)", lambda v: _odd(v, LIMITS["window"]), static=True),

@@ -63,6 +63,8 @@ def d(tmp_path_factory):
     for key, value in {"seed": "x", "episodes": 2.5, "estimator": [1], "tunnel": 5,
                        "method": ["lidar"], "duration": True, "out": 3}.items():
         (d / f"config_{key}.json").write_text(json.dumps({"command": "tune", key: value}))
+    (d / "config_null.json").write_text(json.dumps({"command": "sweep", "tunnels": "straight",
+                                                    "seed": None, "weights": None}))
     (d / "big_field.csv").write_text("angle,range\n" + "1" * 200000 + ",2\n")
     angles = tunnel_scan(64)[1].tolist()
     (d / "text_angles.json").write_text(json.dumps({"ranges": [2.0] * 64,
@@ -237,6 +239,8 @@ CASES = [
     (["train-cnn", "--data", "@missing", "--out", "@new"], USAGE,
      "missing: no such folder (of shard_*.npz files)"),
     (["train-cnn", "--real", "@empty", "--out", "@new"], USAGE, "empty: no PNG or JPEG images"),
+    (["sweep", "--config", "@config_null.json", "--out", "@new"], USAGE,
+     "seed is null; give a value"),  # a null default-less key was dropped; weights may be
 ]
 
 # --out folders another command's run or a wrong kind of entry blocks: name -> (files, folders)
@@ -569,3 +573,27 @@ def test_fly_reports_the_duration_it_flew(d, monkeypatch, capsys):
         assert cli.main(["fly", "--tunnel", str(tiny), "--drones", "1", "--duration", asked,
                          "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["duration"] == flown
+
+
+def test_a_familys_member_is_named_as_fly_takes_it():
+    from jaxheading.sim.families import member_name
+
+    assert member_name("random:0-3", 4) == "random:4"  # was random:0-3:4, which fly refuses
+    assert member_name("mixed", 7) == "mixed:7"
+    assert member_name("f.json", 2) == "seed 2 of f.json"
+    from jaxheading.sim.families import parse_member
+    from jaxheading.sim.tunnel import parse_tunnel
+
+    parse_tunnel("random:4")  # what fly --tunnel reads: both
+    assert parse_member("mixed:7") is not None
+
+
+def test_a_random_family_with_ranges_is_refused(tmp_path):
+    """Before: generator "random" took ranges and dropped them, unread."""
+    from jaxheading.sim.families import load_family
+
+    path = tmp_path / "f.json"
+    path.write_text(json.dumps({"generator": "random", "ranges": {"width": [2.0, 2.0]},
+                                "train_seeds": [0, 10], "heldout_seeds": [10, 20]}))
+    with pytest.raises(ValueError, match="takes no ranges"):
+        load_family(str(path))

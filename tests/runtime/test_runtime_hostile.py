@@ -41,6 +41,7 @@ from jaxheading.runtime import (
     laserscan_arrays,
 )
 from jaxheading.runtime import estimators as rt
+from jaxheading.runtime.bundle import BundleError, write_bundle
 from jaxheading.runtime.conventions import FLT_MIN, MAX_BEAMS, MAX_PIXELS, MAX_RANGE
 from jaxheading.synthetic import tunnel_frame, tunnel_scan
 
@@ -902,3 +903,67 @@ def test_long_sequences_are_refused_before_they_are_converted():
     assert peak < 1 << 20
     assert lidar.step_laserscan({**_msg(list(ranges)), "intensities": []}).valid  # still fine
     assert lidar.step_scan(tuple(ranges), range(len(ranges))) is not None
+
+
+# ------------------------------------------------------------------ the fourth probe round
+
+
+@pytest.mark.parametrize("mode", ["CMYK", "LA", "1", "P"])
+def test_compressed_images_decode_alike_with_or_without_opencv(mode, monkeypatch):
+    """Without OpenCV, a CMYK JPEG was read from its C, M, Y planes (a valid turn the wrong
+    way), grey + alpha came back with 2 channels and 1-bit as bools, both refused."""
+    import io
+    import sys
+
+    from PIL import Image
+
+    frame = _frame()
+    image = Image.fromarray(frame).convert(mode)
+    data = io.BytesIO()
+    image.save(data, "JPEG" if mode == "CMYK" else "PNG", **({"quality": 100}
+                                                             if mode == "CMYK" else {}))
+    msg = {"format": "jpeg" if mode == "CMYK" else "png", "data": data.getvalue()}
+    want = np.asarray(image.convert("RGB" if mode in ("CMYK", "P") else "L"))
+    monkeypatch.setitem(sys.modules, "cv2", None)
+    got = compressed_image_array(msg)
+    tolerance = 3 if mode == "CMYK" else 0  # Pillow's and the JPEG's own CMYK rounding
+    assert got.shape == want.shape and np.abs(got.astype(int) - want).max() <= tolerance
+    assert RUNTIMES["contour"].step_image_msg(msg).valid
+
+
+def test_a_strided_memoryview_is_a_type_error():
+    strided = np.zeros((24, 64), np.uint8)[:, ::2]
+    with pytest.raises(TypeError, match="one contiguous buffer"):
+        RUNTIMES["contour"].step_image_msg({"encoding": "mono8", "height": 24, "width": 32,
+                                            "step": 32, "data": memoryview(strided)})
+
+
+@pytest.mark.parametrize("increment", [1e-45, 1e-300, -1e-300, 1e-39])
+def test_an_increment_that_is_zero_in_float32_is_refused(increment):
+    """Before: every beam at one angle, and a valid 0.955 rad/s command."""
+    msg = dict(angle_min=1.0, angle_increment=increment, ranges=np.full(360, 3.0, np.float32),
+               range_min=0.1, range_max=12.0)
+    with pytest.raises(ValueError, match="the increment non-zero"):
+        RUNTIMES["lidar"].step_laserscan(msg)
+    with pytest.raises(ValueError, match="the increment non-zero"):
+        jh.lidar_heading_laserscan(jh.LidarParams(), msg["ranges"], 1.0, increment)
+
+
+def test_clockwise_must_be_a_bool():
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    msg = dict(angle_min=-math.pi, angle_increment=float(angles[1] - angles[0]),
+               ranges=np.full(360, 3.0, np.float32), range_min=0.1, range_max=12.0)
+    with pytest.raises(TypeError, match="clockwise must be True or False"):
+        RUNTIMES["lidar"].step_laserscan(msg, clockwise="false")
+
+
+@pytest.mark.parametrize("limits", [{"range_max": 3.4e38}, {"range_max": 1e30},
+                                    {"range_min": 2e4}])
+def test_range_limits_past_a_lidars_reach_are_refused(limits, tmp_path):
+    """Before: a bundle with range_max 3.4e38 loaded, and every scan overflowed to invalid
+    (1e30: valid). The limits are held to MAX_RANGE, as a message's are."""
+    assert all(v > MAX_RANGE for v in limits.values())
+    with pytest.raises(ValueError, match="10000"):
+        jh.LidarParams(**limits)
+    with pytest.raises(BundleError, match="10000"):
+        write_bundle(tmp_path / "b", "lidar", {**default_estimator("lidar"), **limits})

@@ -509,6 +509,16 @@ def test_tree_maps_build_pytrees_without_the_constructors_checks():
         FlightConfig().replace(altitude=0.0)
 
 
+def test_a_start_above_the_ceiling_is_refused(straight):
+    """Before: altitude 10 m in a 3 m tunnel flew, and every drone crashed at 0.01 s."""
+    from jaxheading.sim import rollout as ro
+
+    keys = jax.random.split(jax.random.key(0), 2)
+    with pytest.raises(ValueError, match="FlightConfig.altitude .* must lie below the ceiling"):
+        ro.fly_chunked(straight, FlightConfig(duration=1.0, altitude=10.0), jh.LidarParams(),
+                       keys)
+
+
 def test_a_start_past_the_finish_is_refused_before_anything_compiles(straight, monkeypatch):
     """start_s beyond the 40 m straight tunnel was clipped to its end: success at once."""
     from jaxheading.sim import rollout as ro
