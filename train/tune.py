@@ -13,8 +13,8 @@ import numpy as np
 
 from jaxheading import methods
 from jaxheading.params import params_from_settings, settings_of
+from jaxheading.sim import bank as _bank
 from jaxheading.sim import families
-from jaxheading.sim.bank import make_bank, single_bank
 from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.train import report, space
@@ -119,11 +119,13 @@ def _banks(s: dict, train_tunnels: int):
     of that tunnel twice and no family (held out means new episodes in it)."""
     text = s["tunnels"]
     if not families.is_family(text):
-        bank = single_bank(parse_tunnel(text))
+        bank = _bank.single_bank(parse_tunnel(text))
         return bank, bank, None
     family = families.load_family(text)
-    train = make_bank(family, families.seeds(family, "train", train_tunnels))
-    held = make_bank(family, families.seeds(family, "heldout", s.get("eval_tunnels", 1)))
+    # through the module, not names bound at import: a test that swaps `make_bank` for a
+    # while must not leave its stand-in here for the rest of the process
+    train = _bank.make_bank(family, families.seeds(family, "train", train_tunnels))
+    held = _bank.make_bank(family, families.seeds(family, "heldout", s.get("eval_tunnels", 1)))
     return train, held, family
 
 
