@@ -90,10 +90,10 @@ def _image_rgb(image, encoding: str | None) -> np.ndarray:
         raise ValueError(f"unknown encoding {encoding!r}; use one of "
                          f"{', '.join(ros.IMAGE_ENCODINGS)} (or None to infer)")
     want, order = ros.IMAGE_ENCODINGS[encoding]
-    if channels == 1:
-        return image  # grey is grey whatever the encoding says
-    if channels != want:
+    if channels != want:  # either way: a grey frame sent as rgba8 is a wiring error too
         raise ValueError(f"a {encoding} image has {want} channel(s), got shape {image.shape}")
+    if channels == 1:
+        return image
     return np.ascontiguousarray(image[..., list(order)])
 
 

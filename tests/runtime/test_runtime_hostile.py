@@ -967,3 +967,14 @@ def test_range_limits_past_a_lidars_reach_are_refused(limits, tmp_path):
         jh.LidarParams(**limits)
     with pytest.raises(BundleError, match="10000"):
         write_bundle(tmp_path / "b", "lidar", {**default_estimator("lidar"), **limits})
+
+
+@pytest.mark.parametrize("encoding", ["rgba8", "bgr8", "rgb8"])
+def test_a_grey_frame_under_a_colour_encoding_is_refused(encoding):
+    """Before: refused one way (rgb8 on a colour frame of 4 channels), ignored the other."""
+    grey = _frame()[..., 0]
+    with pytest.raises(ValueError, match=f"a {encoding} image has"):
+        RUNTIMES["contour"].step_image(grey, encoding=encoding)
+    with pytest.raises(ValueError, match=f"a {encoding} image has"):
+        RUNTIMES["contour"].step_image(grey[..., None], encoding=encoding)
+    assert RUNTIMES["contour"].step_image(grey, encoding="mono8").valid
