@@ -35,7 +35,7 @@ PIXEL_SLACK = 0.5 / 255
 def usable_pixels(image, xp):
     """Per pixel of a float frame, judged in float32: finite and in [0, 1] up to
     PIXEL_SLACK."""
-    x = image.astype(xp.float32)
+    x = xp.asarray(image, xp.float32)  # no copy of a float32 frame
     return xp.isfinite(x) & (x >= -PIXEL_SLACK) & (x <= 1 + PIXEL_SLACK)
 
 

@@ -83,11 +83,10 @@ def _usable_image(image):
     reported invalid."""
     if image.dtype == np.uint8:
         return image, True
-    usable = bool(conventions.usable_pixels(image, np).all())
+    if conventions.usable_pixels(image, np).all():  # the common case: one pass
+        return image, True
     finite = np.isfinite(image)
-    if finite.all():
-        return image, usable
-    return np.where(finite, image, image.dtype.type(0)), usable
+    return (image if finite.all() else np.where(finite, image, image.dtype.type(0))), False
 
 
 def grey_levels(image) -> np.ndarray:
