@@ -18,6 +18,15 @@ inputs already on the device, at float32 and at bfloat16 (`TrainSettings.precisi
                     (`jax.jit(donate_argnums=(0, 1))`: updated in place)
   grad P            the loss and its gradient alone (no optimizer update)
   forward P         the loss alone
+  loop P host pool  the training loop's steps as `train` dispatched them before: each
+                    step's batch gathered from a pool in host memory and sent to the
+                    device, the donated step called without waiting, `--chain` steps per
+                    timed call and one wait at its end
+  loop P            the same with the pool on the device (`train` now, where it fits):
+                    each step takes the indices of its batch (`make_step(pooled=True)`)
+
+Every row above the loops waits for each step's loss, so it counts the host's dispatch
+of every step; the loops overlap it with the device's work, as `train` does.
 
 "before", "pooled" and the step as it is start from the same parameters and batch; their
 losses and updated parameters differ by rounding (another summation order). Timing:
@@ -70,6 +79,28 @@ def threaded_call(exe, params, opt_state, arg_sets):
     return call
 
 
+def loop_call(step, params, opt_state, pool, batch: int, chain: int, on_device: bool):
+    """`chain` steps of a training loop on `pool` (x, y, w), each call's state fed to the
+    next, batches drawn as `train` draws them, then one wait for the last loss."""
+    rng = np.random.default_rng(0)
+    state = {"params": params, "opt_state": opt_state}
+    held = jax.device_put(pool) if on_device else None
+    key = jax.random.key(1)
+
+    def call():
+        for _ in range(chain):
+            pick = rng.integers(0, len(pool[0]), batch)
+            if on_device:
+                args = (held, jax.device_put(pick.astype(np.int32)), key)
+            else:
+                args = (*jax.device_put(tuple(a[pick] for a in pool)), key)
+            state["params"], state["opt_state"], loss = step(
+                state["params"], state["opt_state"], *args)
+        return jax.block_until_ready(loss)
+
+    return call
+
+
 def steps(batch: int) -> dict:
     """name -> (jitted fn of (params, opt_state, x, y, w, key), the settings)."""
     out = {}
@@ -104,6 +135,8 @@ def main(argv=None):
     parser.add_argument("--smoke", action="store_true", help="batch 4, short timing (CPU)")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--min-time", type=float, default=1.0)
+    parser.add_argument("--chain", type=int, default=20,
+                        help="steps per timed call of the loop rows (one wait at the end)")
     add_output_args(parser)
     args = parser.parse_args(argv)
     batch = 4 if args.smoke else args.batch
@@ -137,6 +170,27 @@ def main(argv=None):
         if name in args.profile.split(","):
             rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
+    pool_size = max(4 * batch, 1024)
+    pool = (rng.random((pool_size, s, s, 1), np.float32),
+            rng.uniform(0.05, 0.95, pool_size).astype(np.float32),
+            np.ones(pool_size, np.float32))
+    for precision in ("float32", "bfloat16"):
+        loop_settings = TrainSettings(batch=batch, precision=precision)
+        graphdef = nnx.graphdef(cnn.HeadingCNN(loop_settings.arch, rngs=nnx.Rngs(0)))
+        for name, on_device in (("host pool", False), ("", True)):
+            name = f"loop {'f32' if precision == 'float32' else 'bf16'} {name}".rstrip()
+            step = make_step(graphdef, make_optimizer(loop_settings), loop_settings,
+                             donate=True, pooled=on_device)
+            call = loop_call(step, *jax.tree.map(jnp.copy, (params, opt_state)), pool, batch,
+                             args.chain, on_device)
+            call()  # compiles
+            t = time_calls(call, min_time, 3)
+            per_step = t["median_s"] / args.chain
+            rows.append({"name": name, "batch": batch, "median_s": per_step,
+                         "reps": t["reps"] * args.chain, "images_per_s": batch / per_step})
+            if name in args.profile.split(","):
+                rows[-1]["kernels"] = kernel_profile(call, 1, profile_dir(args.out, name))
+            progress(json.dumps(rows[-1]))
     agree = {}
     for short in ("f32", "bf16"):
         for base in ("before", "pooled"):

@@ -67,6 +67,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
+from jaxheading.memory import free_bytes
 from jaxheading.runtime.schema import CNN_LABELS, CNN_PRECISIONS, PAPER
 from jaxheading.sim import families as _families
 from jaxheading.sim.tunnel import read_json_object
@@ -227,6 +228,16 @@ def _mesh():
     return Mesh(np.array(jax.devices()), ("batch",))
 
 
+def pool_fits_devices(nbytes: int, mesh=None, share: float = 0.5) -> bool:
+    """Whether a training pool of `nbytes` takes at most `share` of the free memory of each
+    device of the mesh (False where that is unknown): then it lives there whole, and each
+    step gathers its batch there. On an H100 the host's gather and transfer of each batch
+    held the bfloat16 loop to 34k images/s, against 118k from a pool on the device
+    (BENCHMARKS.md, "a pool on the device")."""
+    frees = [free_bytes(d) for d in (mesh or _mesh()).devices.flat]
+    return all(f is not None and nbytes <= share * f for f in frees)
+
+
 def replicate(tree, mesh=None):
     """Place `tree` (parameters, optimizer state) whole on every device of the mesh."""
     return jax.device_put(tree, NamedSharding(mesh or _mesh(), PartitionSpec()))
@@ -246,10 +257,12 @@ def _step_graphdef(graphdef, settings: TrainSettings):
 
 
 def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=None,
-              donate: bool = False):
+              donate: bool = False, pooled: bool = False):
     """The jitted train step; give it `replicate`d params and optimizer state.
 
-    Pool mode: step(params, opt_state, x, y, w, key) with x, y (target), w (weight) a batch;
+    Batch mode: step(params, opt_state, x, y, w, key) with x, y (target), w (weight) a batch;
+    pooled: step(params, opt_state, (x, y, w), pick, key) takes the batch `pick` (int32
+    indices) of a pool held on the device, so no batch crosses from the host each step;
     stream mode (`tunnels` given): step(params, opt_state, key) renders its own batch.
     Returns (params, opt_state, loss), the first two replicated like the inputs, so every
     step after the first hits the same compiled program. `graphdef` is the float32
@@ -278,6 +291,9 @@ def make_step(graphdef, optimizer, settings: TrainSettings, tunnels=None, mesh=N
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
+    if pooled:
+        return jit(lambda params, opt_state, pool, pick, key: update(
+            params, opt_state, *(a[pick] for a in pool), key))
     if tunnels is None:
         return jit(update)
 
@@ -564,11 +580,15 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
 
     # donated: the loop keeps only what each step returns, so the update goes in place
     # (BENCHMARKS.md, "a donated CNN step")
-    step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh,
-                     donate=True)
     batch_sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    on_device = None  # the pool's (x, y, w) on every device, where they fit
     if pool is not None:
         pool_y, pool_w = (np.asarray(a) for a in targets(settings, pool))
+        if pool_fits_devices(pool["x"].nbytes + pool_y.nbytes + pool_w.nbytes, mesh):
+            on_device = replicate((pool["x"], pool_y, pool_w), mesh)
+    step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh,
+                     donate=True, pooled=on_device is not None)
+    replicated = NamedSharding(mesh, PartitionSpec())
     train_s, epoch_s = 0.0, []
     for epoch in range(start + 1, settings.epochs + 1):
         t_epoch = time.perf_counter()
@@ -582,9 +602,13 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
                 params, opt_state, loss = step(params, opt_state, k_step)
             else:
                 pick = rng.integers(0, len(pool["x"]), settings.batch)
-                x, y, w = jax.device_put((pool["x"][pick], pool_y[pick], pool_w[pick]),
-                                         batch_sharding)
-                params, opt_state, loss = step(params, opt_state, x, y, w, k_step)
+                if on_device is not None:  # a gather on the device: 1 KB crosses, not a batch
+                    pick = jax.device_put(pick.astype(np.int32), replicated)
+                    params, opt_state, loss = step(params, opt_state, on_device, pick, k_step)
+                else:
+                    x, y, w = jax.device_put((pool["x"][pick], pool_y[pick], pool_w[pick]),
+                                             batch_sharding)
+                    params, opt_state, loss = step(params, opt_state, x, y, w, k_step)
             losses.append(loss)
             if progress:
                 progress("step", 1)

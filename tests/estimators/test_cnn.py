@@ -113,6 +113,36 @@ def test_a_donated_step_equals_the_plain_one_and_takes_its_inputs():
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_pooled_step_equals_the_step_on_the_batch_it_picks():
+    # train() keeps a pool that fits on the device and gathers there; the host used to
+    arch = Architecture(widths=(4, 8), dense=8)
+    settings = cnn_train.TrainSettings(arch=arch)
+    graphdef, params = nnx.split(HeadingCNN(arch, rngs=nnx.Rngs(0)))
+    optimizer = cnn_train.make_optimizer(settings)
+    rng = np.random.default_rng(4)
+    pool = (rng.random((20, 128, 128, 1), np.float32),
+            rng.uniform(0.2, 0.8, 20).astype(np.float32), (np.arange(20) % 3 > 0) * 1.0)
+    pick = np.array([19, 3, 3, 0, 7, 12, 5, 19])
+    state = (params, optimizer.init(params))
+    plain = cnn_train.make_step(graphdef, optimizer, settings)
+    pooled = cnn_train.make_step(graphdef, optimizer, settings, pooled=True, donate=True)
+    want = jax.device_get(plain(*state, *(a[pick] for a in pool), jax.random.key(3)))
+    on_device = cnn_train.replicate(pool)
+    got = jax.device_get(pooled(*jax.tree.map(jnp.copy, state), on_device,
+                                jnp.asarray(pick, jnp.int32), jax.random.key(3)))
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    assert not any(a.is_deleted() for a in on_device)  # the pool is not donated
+
+
+def test_a_pool_goes_on_the_device_only_where_it_fits(monkeypatch):
+    monkeypatch.setattr(cnn_train, "free_bytes", lambda device: 1000)
+    assert cnn_train.pool_fits_devices(500)
+    assert not cnn_train.pool_fits_devices(501)
+    monkeypatch.setattr(cnn_train, "free_bytes", lambda device: None)  # unknown: the host
+    assert not cnn_train.pool_fits_devices(1)
+
+
 # label (i) also trains in test_tiny_training_lowers_the_loss_on_a_toy_set (the default)
 @pytest.mark.parametrize("label", [pytest.param(label, marks=pytest.mark.slow)
                                    if label == "paper" else label for label in cnn_train.LABELS])
