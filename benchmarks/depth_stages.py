@@ -1,44 +1,37 @@
-"""Where method a spends, stage by stage, and the before/after of its K-means labels.
+"""Where method a spends, stage by stage, and the before/after of its rank form.
 
     python -m benchmarks.depth_stages [--smoke] [--size 640x480] [--batch 2048]
 
-Each row is a prefix of `jaxheading.depth.depth_heading` (default params) on uint8 RGB
-tunnel frames already on the device, ending in a per-image sum so that nothing but the
-prefix is computed; a stage's cost is its row's time less the row before:
+Each row is a prefix of method a on uint8 RGB tunnel frames already on the device, as
+`jaxheading.depth._depth_levels` runs it on a GPU (default params), ending in a per-image sum so
+that nothing but the prefix is computed; a stage's cost is its row's time less the row
+before:
 
-  dark          the dark channel (min over RGB, patch x patch min filter)
-  + airlight    and the airlight as method a finds it in uint8 frames: from the uint8
-                dark channel's levels, by counts, and the maxima on the uint8 frame
-                (`depth._airlight_levels`)
-  + depth       and the transmission's second dark channel, eq. 1 and eq. 2
-  + closing     and the grey closing
-  + kmeans      and the K-means (the whole method but the centroid)
-  full argmin   `depth_heading` with the K-means labels by an argmin (as it was)
-  full topk     `depth_heading` with the airlight by lax.top_k (as on 2026-12-21)
-  full histogram  with the airlight from a scattered 256-bin histogram of the dark
-                channel's levels, and masked maxima over (H, W, 3) of the float frame
-                (as on 2026-12-22)
-  full counts   with the airlight by counts on int32 levels, its maxima in one reduction,
-                and the K-means sums over an `(n, k)` comparison (as on 2026-12-22 noon)
-  full          `depth_heading` as it is: the labels by `_nearest`, one sum per cluster,
-                and the airlight by counts on uint8 levels
+  dark          the dark channel's uint8 levels (min over RGB, patch x patch min filter)
+  + airlight    and the airlight from those levels (`depth._airlight_levels` on a GPU)
+  + ranks       and each pixel's rank among the values of the second dark channel, and
+                its patch x patch min filter
+  + closing     and the grey closing of the ranks
+  + histogram   and the histogram of the closed ranks
+  + kmeans      and Lloyd's steps on it (the whole method but the centroid)
+  full pixels   `depth._depth_pixels` on the uint8 frame: method a as it was, with the
+                float32 maps and K-means steps over every pixel
+  full int32    `depth._depth_levels` with the ranks in int32, as a CPU runs it
+  full          `depth_heading` as it is (the ranks in uint16 on a GPU)
 
-The full rows must give identical outputs, but "full counts": its K-means sums add in
-another order, and may differ in the last bits. Timing: median of
-repeated calls after one untimed warm-up, each ending in block_until_ready; inputs rotate
-over three batches.
+"full pixels" and "full" agree to float32 rounding (their sums add in other orders):
+the script prints the largest differences. Timing: median of repeated calls after one
+untimed warm-up, each ending in block_until_ready; inputs rotate over three batches.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from unittest import mock
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from benchmarks._timing import (
     add_output_args,
@@ -52,90 +45,32 @@ from benchmarks._timing import (
 )
 from benchmarks.estimators import tunnel_frames
 from jaxheading import depth
-from jaxheading._image import as_float, level_histogram
+from jaxheading._image import level_histogram
 
 P = depth.DepthParams()
 
 
-def _float_frame(frame, fraction):
-    h, w, _ = frame.shape
-    return as_float(frame), max(1, int(round(fraction * h * w)))
-
-
-def airlight_topk(frame, dark, fraction):
-    """The airlight by lax.top_k, maxima of the float frame (as on 2026-12-21)."""
-    x, n_top = _float_frame(frame, fraction)
-    return x.reshape(-1, x.shape[-1])[lax.top_k(dark.ravel(), n_top)[1]].max(0)
-
-
-def airlight_histogram(frame, dark, fraction):
-    """The airlight from a scattered 256-bin histogram of the dark channel's levels, and
-    masked maxima over (H, W, 3) of the float frame (as on 2026-12-22)."""
-    x, n_top = _float_frame(frame, fraction)
-    levels = jnp.round(dark * 255.0).astype(jnp.int32)
-    hist = level_histogram(levels)
-    at_least = jnp.cumsum(hist[::-1])[::-1]
-    t = jnp.max(jnp.where(at_least >= n_top, jnp.arange(256), 0))
-    wanted = n_top - (at_least[t] - hist[t])
-    tie = levels == t
-    per_row = tie.sum(1, dtype=jnp.int32)
-    before = jnp.cumsum(per_row) - per_row
-    whole = before + per_row <= wanted
-    last = jnp.argmin(whole)
-    row_tie = tie[last]
-    rank = jnp.cumsum(row_tie) - row_tie
-    left = jnp.where(whole[last], 0, wanted - before[last])
-    masked_max = lambda values, take: jnp.max(
-        jnp.where(take[..., None], values, -jnp.inf), axis=tuple(range(take.ndim)))
-    return jnp.maximum(masked_max(x, (levels > t) | (tie & whole[:, None])),
-                       masked_max(x[last], row_tie & (rank < left)))
-
-
-def kmeans_broadcast(values, k, iterations):
-    """`depth.kmeans_1d` with each step's sums over an `(n, k)` comparison (as it was)."""
-    values = jnp.asarray(values, jnp.float32).ravel()
-    lo, hi = values.min(), values.max()
-    centres = lo + (hi - lo) * (jnp.arange(k, dtype=jnp.float32) + 0.5) / k
-
-    def step(centres, _):
-        mine = depth._nearest(values, centres)[:, None] == jnp.arange(k)
-        count = mine.sum(0, dtype=jnp.float32)
-        total = jnp.where(mine, values[:, None], 0.0).sum(0)
-        return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
-
-    centres, _ = lax.scan(step, centres, None, length=iterations)
-    return centres, depth._nearest(values, centres)
-
-
-def airlight_counts(frame, dark, fraction):
-    """The airlight by counts on int32 levels, its maxima in one reduction (as it was)."""
-    n_top = max(1, int(round(fraction * frame.shape[0] * frame.shape[1])))
-    levels = jnp.round(dark * 255.0).astype(jnp.int32)
-    one_pass = lambda f, take: jnp.where(jnp.repeat(take, f.shape[-1], axis=1),
-                                         f.reshape(f.shape[0], -1), jnp.uint8(0)
-                                         ).max(0).reshape(-1, f.shape[-1]).max(0)
-    with mock.patch.object(depth, "_masked_max", one_pass):
-        return as_float(depth._airlight_levels(frame, levels, n_top))
-
-
 def _prefix(stop: str):
-    """Method a up to and including `stop`, then a sum (per image)."""
-    def fn(image):
-        x = as_float(image)
-        dark = depth.dark_channel(x, P.patch)
+    """Method a as `_depth_levels` runs it, up to and including `stop`, then a sum."""
+    def fn(frame):
+        levels = depth._min_filter(frame.min(-1), P.patch)
         if stop == "dark":
-            return dark.sum()
-        light = jnp.maximum(depth._airlight(image, dark, P.airlight_fraction), 1e-3)
+            return levels.sum(dtype=jnp.int32)
+        light = jnp.maximum(depth._airlight(frame, levels, P.airlight_fraction), 1e-3)
         if stop == "airlight":
             return light.sum()
-        t = jnp.clip(1.0 - P.omega * depth.dark_channel(x / light, P.patch), P.t_min, 1.0)
-        d = -jnp.log(t) / P.scattering
-        if stop == "depth":
-            return d.sum()
-        closed = depth.grey_closing(d, P.closing_size)
+        ranked, rank_of = depth._ranks(light, jnp.uint16)
+        dark = depth._min_filter(depth._pixel_ranks(frame, rank_of), P.patch)
+        if stop == "ranks":
+            return dark.sum()
+        closed = depth.grey_closing(dark, P.closing_size)
         if stop == "closing":
             return closed.sum()
-        centres, labels = depth.kmeans_1d(closed, P.k, P.iterations)
+        counts = level_histogram(closed, ranked.size)
+        if stop == "histogram":
+            return counts.sum()
+        centres, labels = depth.kmeans_1d(depth._depth_of(P, ranked), P.k, P.iterations,
+                                          counts)
         return centres.sum() + labels.sum()
     return jax.vmap(fn)
 
@@ -143,30 +78,24 @@ def _prefix(stop: str):
 def pipelines() -> dict:
     """name -> (fn, input kind 'rgb')."""
     out = {f"{'+ ' if s != 'dark' else ''}{s}": (_prefix(s), "rgb")
-           for s in ("dark", "airlight", "depth", "closing", "kmeans")}
+           for s in ("dark", "airlight", "ranks", "closing", "histogram", "kmeans")}
+    out["full pixels"] = (jax.vmap(lambda x: depth._depth_pixels(P, x, jnp.asarray(True))),
+                          "rgb")
 
-    def full_argmin(x):  # the K-means labels by an argmin, as it was
-        nearest = lambda v, c: jnp.argmin(jnp.abs(v[:, None] - c[None, :]), axis=1)
-        with mock.patch.object(depth, "_nearest", nearest):
-            return depth.depth_heading(P, x)
-
-    def with_airlight(airlight):
-        def fn(x):
-            with mock.patch.object(depth, "_airlight", airlight):
-                return depth.depth_heading(P, x)
-        return fn
-
-    out["full argmin"] = (full_argmin, "rgb")
-    out["full topk"] = (with_airlight(airlight_topk), "rgb")
-    out["full histogram"] = (with_airlight(airlight_histogram), "rgb")
-    def as_at_noon(x):
-        with mock.patch.object(depth, "kmeans_1d", kmeans_broadcast), \
-             mock.patch.object(depth, "_cluster_sizes", lambda labels, k: (
-                 labels[:, None] == jnp.arange(k)).sum(0, dtype=jnp.int32)):
-            return with_airlight(airlight_counts)(x)
-
-    out["full counts"] = (as_at_noon, "rgb")
+    out["full int32"] = (jax.vmap(lambda x: depth._depth_levels(P, x, jnp.asarray(True))),
+                         "rgb")
     out["full"] = (lambda x: depth.depth_heading(P, x), "rgb")
+    return out
+
+
+def differences(a, b) -> dict:
+    """The largest differences of two DepthResults (batches), per field."""
+    out = {}
+    for name in ("sx", "sy", "yaw_rate", "centres", "depth", "closed"):
+        x, y = (np.asarray(getattr(r, name), np.float64) for r in (a, b))
+        out[name] = float(np.abs(x - y).max())
+    out["valid_differs"] = int((np.asarray(a.valid) != np.asarray(b.valid)).sum())
+    out["mask_pixels_differ"] = int((np.asarray(a.mask) != np.asarray(b.mask)).sum())
     return out
 
 
@@ -208,14 +137,11 @@ def main(argv=None):
         if name in args.profile.split(","):
             rows[-1]["kernels"] = kernel_profile(call, 5, profile_dir(args.out, name))
         progress(json.dumps(rows[-1]))
-    pairs = {"kmeans": ("full argmin", "full"), "airlight": ("full topk", "full"),
-             "airlight counts": ("full histogram", "full"), "noon": ("full counts", "full")}
-    same = {k: all(np.array_equal(a, b) for a, b in zip(
-                jax.tree.leaves(results[x]), jax.tree.leaves(results[y]), strict=True))
-            for k, (x, y) in pairs.items() if x in results and y in results}
+    same = {f"{x} vs full": differences(results[x], results["full"])
+            for x in results if x.startswith("full ") and "full" in results}
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"machine": env, "rows": rows, "identical": same}, f, indent=1)
+            json.dump({"machine": env, "rows": rows, "differences": same}, f, indent=1)
     print(f"\n{env['jax_device_kind']}, jax {env['jax']}, {env['date_utc']} UTC, "
           f"{w}x{h}, batch {batch}\n")
     print("| row | images/s | us per image | stage, us per image |\n|---|---:|---:|---:|")
@@ -225,7 +151,7 @@ def main(argv=None):
         stage = f"{us - last:.2f}" if r["name"].startswith(("dark", "+ ")) else ""
         last = us if stage else last
         print(f"| {r['name']} | {r['images_per_s']:,.0f} | {us:.2f} | {stage} |")
-    print("\nidentical: " + json.dumps(same))
+    print("\nlargest differences: " + json.dumps(same))
     print_profiles(rows)
 
 

@@ -23,9 +23,6 @@ box. Per (size, batch) this times, on uint8 RGB tunnel frames already on the dev
                  they were
   full xla       `contour_heading(mode="paper")` with the XLA labelling and areas
   full kernel    `contour_heading(mode="paper")` with the kernel's
-  depth before   method a (`depth_heading`) with its K-means cluster sizes counted by one
-                 scatter-add per pixel into K bins, as it was
-  depth after    method a as it is (sizes by comparison and sum)
 
 With --loop-batch B it also flies method b's closed loop (mjolkudd, 160x120 camera at
 20 Hz, 2 s episodes, B drones) with the XLA labelling and with the kernel: drone-steps/s.
@@ -59,7 +56,7 @@ from benchmarks._timing import (
     time_calls,
 )
 from benchmarks.estimators import tunnel_frames
-from jaxheading import contour, depth, label_kernel
+from jaxheading import contour, label_kernel
 from jaxheading._image import grey_levels
 
 PAPER = contour.ContourParams(mode="paper")
@@ -185,13 +182,6 @@ def pipelines(roots=()):
         out[f"roots b{block} w{warps}"] = (jax.jit(jax.vmap(partial(
             label_kernel.block_roots, interpret=jax.default_backend() != "gpu",
             block=block, warps=warps))), "mask")
-    def depth_before(x):  # method a with its cluster sizes counted by a scatter-add, as it was
-        sizes = lambda labels, k: jnp.zeros(k, jnp.int32).at[labels].add(1)
-        with mock.patch.object(depth, "_cluster_sizes", sizes):
-            return depth.depth_heading(depth.DepthParams(), x)
-
-    out["depth before"] = (jax.jit(depth_before), "rgb")
-    out["depth after"] = (jax.jit(lambda x: depth.depth_heading(depth.DepthParams(), x)), "rgb")
     out["full before"] = (jax.jit(full_before), "rgb")
     def full(kernel):
         def fn(x):
@@ -311,16 +301,6 @@ def main(argv=None):
             for name in [n for n in results if n.startswith("full ") and n != "full before"]:
                 same[name] = all(np.array_equal(getattr(results[name], f), getattr(fb, f))
                                  for f in ("sx", "sy", "box", "area", "mask", "threshold"))
-            if "depth after" in results:
-                da, db = results["depth after"], results["depth before"]
-                same["depth"] = all(np.array_equal(getattr(da, f), getattr(db, f))
-                                    for f in ("sx", "sy", "mask", "centres"))
-                if not same["depth"]:  # float sums may run in another order elsewhere
-                    same["depth_max_abs_diff"] = {
-                        f: float(np.abs(np.asarray(getattr(da, f), np.float64)
-                                        - np.asarray(getattr(db, f), np.float64)).max())
-                        for f in ("sx", "sy", "mask", "centres")}
-                    same["depth_mask_pixels_differing"] = int((da.mask != db.mask).sum())
             for name in [n for n in results if n.startswith("otsu ") and n != "otsu before"]:
                 same[name] = bool(np.array_equal(results[name], results["otsu before"]))
             rows.append({"size": f"{w}x{h}", "batch": batch, "identical": same})

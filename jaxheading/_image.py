@@ -108,14 +108,20 @@ def pixel_grid(height: int, width: int):
     return xs, ys
 
 
-def level_histogram(levels):
-    """256-bin histogram of `(H, W)` integer levels 0..255, counted per image row and then
-    summed (method b).
+def level_histogram(levels, bins: int = 256):
+    """`bins`-bin histogram of `(H, W)` integer levels 0..bins-1, int32, counted per image
+    row and then summed (method b's grey levels, method a's ranks).
 
-    One bin per level and row: a dark frame puts ~100k pixels into a few levels, and a
-    GPU applies atomic adds on one address one after another; split by rows, each address
-    gets at most W. On an H100 this made the histogram 9.7x faster at 640x480.
+    On a GPU, one bin per level and row: a dark frame puts ~100k pixels into a few levels,
+    and a GPU applies atomic adds on one address one after another; split by rows, each
+    address gets at most W. On an H100 this made the histogram 9.7x faster at 640x480. A
+    CPU adds one after another anyway, and there the H x bins zeros and their sum cost
+    more than the adds (one histogram of 768 bins took method a at 160x120 from 1.36 to
+    0.85 ms a frame on 2 cores).
     """
-    h = levels.shape[0]
-    rows = jnp.broadcast_to(jnp.arange(h)[:, None], levels.shape)
-    return jnp.zeros((h, 256), jnp.int32).at[rows, levels].add(1).sum(0)
+    def by_rows():
+        rows = jnp.broadcast_to(jnp.arange(levels.shape[0])[:, None], levels.shape)
+        return jnp.zeros((levels.shape[0], bins), jnp.int32).at[rows, levels].add(1).sum(0)
+
+    whole = lambda: jnp.zeros(bins, jnp.int32).at[levels.ravel()].add(1)
+    return jax.lax.platform_dependent(cuda=by_rows, default=whole)

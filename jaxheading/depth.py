@@ -7,6 +7,9 @@
       -> grey closing of D -> 1-D K-means on its values (fixed K and iterations)
       -> the cluster of minimum mean (the farthest) -> centroid of its pixels (sx, sy)
 
+A uint8 frame runs the same steps on the ranks of the values its maps can take, and the
+K-means on their histogram (`_depth_levels`): the same result, faster.
+
 Orientation in a self-lit tunnel (far = dark). In daylight haze, airlight grows with
 distance, so D grows with distance and far reads bright. Underground the only light is
 the MAV's own LEDs: returned light falls off with distance, far pixels are black, their
@@ -25,6 +28,7 @@ from jax import lax
 from jaxheading import rate as _rate
 from jaxheading._image import (
     as_float,
+    level_histogram,
     map_images,
     pixel_grid,
     split_batch,
@@ -80,12 +84,19 @@ def _window_reduce(x, size: int, op, init):
     return x
 
 
+def _extreme(dtype, high: bool):
+    if jnp.issubdtype(dtype, jnp.floating):
+        return jnp.array(jnp.inf if high else -jnp.inf, dtype)
+    info = jnp.iinfo(dtype)
+    return jnp.array(info.max if high else info.min, dtype)
+
+
 def _min_filter(x, size: int):
-    return _window_reduce(x, size, lax.min, jnp.inf)
+    return _window_reduce(x, size, lax.min, _extreme(x.dtype, high=True))
 
 
 def _max_filter(x, size: int):
-    return _window_reduce(x, size, lax.max, -jnp.inf)
+    return _window_reduce(x, size, lax.max, _extreme(x.dtype, high=False))
 
 
 def dark_channel(image, patch: int = 15):
@@ -99,24 +110,34 @@ def dark_channel(image, patch: int = 15):
 
 
 def grey_closing(x, size: int):
-    """Grey closing (dilation then erosion) by a flat square; equals scipy's grey_closing."""
-    return _min_filter(_max_filter(jnp.asarray(x, jnp.float32), size), size)
+    """Grey closing (dilation then erosion) by a flat square; equals scipy's grey_closing.
+    In float32, or in `x`'s integer dtype."""
+    x = jnp.asarray(x)
+    x = x if jnp.issubdtype(x.dtype, jnp.integer) else x.astype(jnp.float32)
+    return _min_filter(_max_filter(x, size), size)
 
 
-def kmeans_1d(values, k: int, iterations: int):
+def kmeans_1d(values, k: int, iterations: int, counts=None):
     """Lloyd's K-means on a flat array of scalars; deterministic.
 
     Init: centres evenly spaced at the (j + 0.5) / k points of [min, max]. Each iteration
     assigns to the nearest centre (ties to the lower index) and moves every non-empty
     cluster to its mean; an empty cluster keeps its centre.
-    Returns (centres (k,), labels (n,) int32).
+    `counts` (int32, as `values`): how many times each value occurs, for the bins of a
+    histogram; a value counted 0 times takes no part. Returns (centres (k,), labels (n,)
+    int32).
     """
     values = jnp.asarray(values, jnp.float32).ravel()
-    lo, hi = values.min(), values.max()
+    if counts is None:
+        lo, hi = values.min(), values.max()
+    else:
+        counts = jnp.asarray(counts, jnp.int32).ravel()
+        lo = jnp.where(counts > 0, values, jnp.inf).min()
+        hi = jnp.where(counts > 0, values, -jnp.inf).max()
     centres = lo + (hi - lo) * (jnp.arange(k, dtype=jnp.float32) + 0.5) / k
 
     def step(centres, _):
-        count, total = _cluster_sums(_nearest(values, centres), k, values)
+        count, total = _cluster_sums(_nearest(values, centres), k, values, counts)
         count = count.astype(jnp.float32)
         return jnp.where(count > 0, total / jnp.maximum(count, 1.0), centres), None
 
@@ -139,47 +160,52 @@ def _nearest(values, centres):
     return label
 
 
-def _cluster_sums(labels, k: int, values=None):
+def _cluster_sums(labels, k: int, values=None, counts=None):
     """Per cluster j < k: the count of `labels == j`, `(k,)` int32, and the float32 sum of
-    `values` there, `(k,)` (None without `values`).
+    `values` there, `(k,)` (None without `values`); each label and value taken `counts`
+    times where given.
 
     One sum per cluster: a sum over an `(n, k)` comparison read the pixels once per
     cluster (on an H100; on a 2-core CPU it was 1.5x slower too), and a scatter-add into
     k bins queues each bin's atomic updates one after another on a GPU. Float32 adds, not
     a matmul: by default JAX may run a float32 matmul in TF32 on a GPU."""
-    count = jnp.stack([(labels == j).sum(dtype=jnp.int32) for j in range(k)])
+    if counts is None:
+        count = jnp.stack([(labels == j).sum(dtype=jnp.int32) for j in range(k)])
+    else:
+        count = jnp.stack([jnp.where(labels == j, counts, 0).sum() for j in range(k)])
     if values is None:
         return count, None
+    if counts is not None:
+        values = values * counts.astype(jnp.float32)
     return count, jnp.stack([jnp.where(labels == j, values, 0.0).sum() for j in range(k)])
 
 
-def _cluster_sizes(labels, k: int):
+def _cluster_sizes(labels, k: int, counts=None):
     """Pixels per cluster, `(k,)` int32 (`_cluster_sums`' counts)."""
-    return _cluster_sums(labels, k)[0]
+    return _cluster_sums(labels, k, counts=counts)[0]
 
 
 def _airlight(frame, dark, fraction: float):
     """l per channel, float32: the brightest value of each channel among the top `fraction`
-    pixels of the dark channel `dark` (float32 `(H, W)`), lax.top_k's choice of them (the
-    n_top largest, ties to the lower raster index).
+    pixels of the dark channel `dark` `(H, W)`, lax.top_k's choice of them (the n_top
+    largest, ties to the lower raster index).
 
-    `frame` is `(H, W, C)`, uint8 as it came or float in [0, 1]. A uint8 frame's dark
-    channel holds only the 256 values u / 255, so on a GPU `_airlight_levels` finds the
-    same pixels without a sort, and takes their maxima in uint8 (1 byte a value, not 4;
-    the conversion is monotone, so the max converts to the same float). On a CPU top_k
-    stays: its sort is cheap there (2.5 ms per 640x480 frame on 2 cores)."""
+    `frame` is `(H, W, C)`, uint8 as it came with `dark` its uint8 levels, or float in
+    [0, 1] with `dark` float32. A uint8 dark channel holds only 256 levels, so on a GPU
+    `_airlight_levels` finds the same pixels without a sort, and takes their maxima in
+    uint8 (1 byte a value, not 4; the conversion is monotone, so the max converts to the
+    same float). On a CPU top_k stays: its sort is cheap there (2.5 ms per 640x480 frame
+    on 2 cores)."""
     h, w, c = frame.shape
     n_top = max(1, int(round(fraction * h * w)))
 
-    def by_sort():
-        _, top = lax.top_k(dark.ravel(), n_top)
+    def by_sort():  # in float32: XLA's CPU top_k is 100x slower on integers
+        _, top = lax.top_k(dark.ravel().astype(jnp.float32), n_top)
         return frame.reshape(-1, c)[top].max(0)
 
     if frame.dtype != jnp.uint8:
         return by_sort()
-    # the levels in uint8: each of the 8 counts below reads them again (4 bytes each was
-    # a quarter of the airlight's time on an H100)
-    levels = lambda: _airlight_levels(frame, jnp.round(dark * 255.0).astype(jnp.uint8), n_top)
+    levels = lambda: _airlight_levels(frame, dark, n_top)
     return as_float(lax.platform_dependent(cuda=levels, default=by_sort))
 
 
@@ -228,10 +254,22 @@ def _masked_max(frame, take):
 
 def _depth_core(params: DepthParams, image) -> DepthResult:
     raw, usable = usable_image(image)
-    image = as_float(raw)  # (H, W, C)
-    h, w, _ = image.shape
-    frame = raw.reshape(image.shape) if raw.dtype == jnp.uint8 else image  # uint8 as it came
+    if raw.dtype != jnp.uint8:
+        return _depth_pixels(params, as_float(raw), usable)
+    frame = raw.reshape(raw.shape[:2] + (-1,))
+    # ranks in uint16 on a GPU (6% faster there than int32); a CPU's uint16 window
+    # reductions ran 1.6x slower than its int32 ones
+    in_dtype = lambda dtype: lambda: _depth_levels(params, frame, usable, dtype)
+    return lax.platform_dependent(cuda=in_dtype(jnp.uint16), default=in_dtype(jnp.int32))
+
+
+def _depth_pixels(params: DepthParams, frame, usable) -> DepthResult:
+    """Method a as the module doc writes it, on a float `(H, W, C)` frame in [0, 1] (or a
+    uint8 one: then the airlight is found on its levels, as `_depth_levels` finds it)."""
+    image = as_float(frame)
     dark = dark_channel(image, params.patch)
+    if frame.dtype == jnp.uint8:  # back to the exact levels: dark = level / 255
+        dark = jnp.round(dark * 255.0).astype(jnp.uint8)
     light = jnp.maximum(_airlight(frame, dark, params.airlight_fraction), 1e-3)
     transmission = 1.0 - params.omega * dark_channel(image / light, params.patch)
     transmission = jnp.clip(transmission, params.t_min, 1.0)
@@ -240,10 +278,66 @@ def _depth_core(params: DepthParams, image) -> DepthResult:
     centres, labels = kmeans_1d(closed, params.k, params.iterations)
     counts = _cluster_sizes(labels, params.k)
     far = jnp.argmin(jnp.where(counts > 0, centres, jnp.inf))
-    mask = (labels == far).reshape(h, w)
+    contrast = (closed.max() > closed.min()) & usable
+    return _result(params, depth, closed, labels.reshape(closed.shape) == far, centres, light,
+                   contrast)
+
+
+def _depth_levels(params: DepthParams, frame, usable, rank_dtype=jnp.int32) -> DepthResult:
+    """Method a on a uint8 `(H, W, C)` frame, computed on the ranks of the values its maps
+    can take, and its K-means on their histogram.
+
+    The second dark channel takes at most 256 C values, level u of channel c over l_c, and
+    eq. 1 and 2 map them to depths by a non-decreasing function. So each pixel carries the
+    rank of its value among those (`rank_dtype`), the min filters and the closing run on ranks
+    (the min or max of depths is the depth of the min or max rank), and Lloyd's steps run
+    on the 256 C bins of the closed map's ranks: one pass over the pixels for the
+    histogram, instead of one per iteration over float32 maps (BENCHMARKS.md, "method a on
+    ranks"). The depths are made non-decreasing in rank by a running maximum, which only
+    changes a depth where float32's log is not monotone. The same maps and centres as
+    `_depth_pixels` to float32 rounding (the sums add in another order)."""
+    levels = _min_filter(frame.min(-1), params.patch)  # the dark channel, as uint8 levels
+    light = jnp.maximum(_airlight(frame, levels, params.airlight_fraction), 1e-3)
+    ranked, rank_of = _ranks(light, rank_dtype)
+    dark = _min_filter(_pixel_ranks(frame, rank_of), params.patch)
+    depth_of = _depth_of(params, ranked)
+    closed = grey_closing(dark, params.closing_size)
+    counts = level_histogram(closed, ranked.size)
+    centres, labels = kmeans_1d(depth_of, params.k, params.iterations, counts)
+    sizes = _cluster_sizes(labels, params.k, counts)
+    far = jnp.argmin(jnp.where(sizes > 0, centres, jnp.inf))
+    present = counts > 0
+    contrast = ((jnp.where(present, depth_of, -jnp.inf).max()
+                 > jnp.where(present, depth_of, jnp.inf).min()) & usable)
+    return _result(params, depth_of[dark], depth_of[closed], (labels == far)[closed], centres,
+                   light, contrast)
+
+
+def _ranks(light, dtype=jnp.int32):
+    """The 256 C values u / 255 / l_c the second dark channel can take, ascending, and the
+    rank of each in `dtype`, `(C * 256,)` indexed by 256 c + u."""
+    values = ((jnp.arange(256, dtype=jnp.float32) / 255.0)[None, :] / light[:, None]).ravel()
+    order = jnp.argsort(values)
+    n = values.size
+    return values[order], jnp.zeros(n, dtype).at[order].set(jnp.arange(n, dtype=dtype))
+
+
+def _pixel_ranks(frame, rank_of):
+    """`(H, W)`: the rank of each pixel's least value over l, the least of its channels'."""
+    return rank_of[frame.astype(jnp.int32) + 256 * jnp.arange(frame.shape[-1])].min(-1)
+
+
+def _depth_of(params: DepthParams, ranked):
+    """Eq. 1 and eq. 2 on the ranked values; non-decreasing (see `_depth_levels`)."""
+    transmission = jnp.clip(1.0 - params.omega * ranked, params.t_min, 1.0)
+    return lax.cummax(-jnp.log(transmission) / params.scattering)
+
+
+def _result(params: DepthParams, depth, closed, mask, centres, light, contrast) -> DepthResult:
+    """The far cluster's centroid, the rate and the result."""
+    h, w = mask.shape
     xs, ys = pixel_grid(h, w)
     n = jnp.maximum(mask.sum(), 1).astype(jnp.float32)
-    contrast = (closed.max() > closed.min()) & usable
     sx = jnp.where(contrast, (xs * mask).sum() / n, w / 2.0)
     sy = jnp.where(contrast, (ys * mask).sum() / n, h / 2.0)
     alpha = w if params.alpha is None else params.alpha

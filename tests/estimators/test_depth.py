@@ -163,6 +163,42 @@ def test_depth_equals_numpy_dcp(fx, params):
                                                    size=(params.closing_size,) * 2))
 
 
+def _uint8_frames():
+    rng = np.random.default_rng(8)
+    grey = tunnel_uint8(60, 80, 0.6, 0.4, seed=2)[..., 1]
+    return {"tunnel": tunnel_uint8(60, 80, 0.3, 0.5, seed=5),
+            "grey": grey,  # one channel: 256 candidate values
+            "grey as RGB": np.dstack([grey] * 3),  # three equal channels: ties in the ranks
+            "three levels": (rng.integers(0, 3, (60, 80, 3)) * 120).astype(np.uint8),
+            "near black": rng.integers(0, 3, (60, 80, 3)).astype(np.uint8),  # l at 1e-3
+            "noise": rng.integers(0, 256, (60, 80, 3)).astype(np.uint8)}
+
+
+@pytest.mark.parametrize("kind", list(_uint8_frames()))
+@pytest.mark.parametrize("params", [DepthParams(), DepthParams(patch=5, closing_size=9, k=4,
+                                                               omega=0.8, t_min=0.05)])
+def test_a_uint8_frame_on_ranks_equals_the_numpy_references(kind, params):
+    # uint8 frames run on ranks and a histogram (`_depth_levels`): check every map against
+    # eqs. 1-2 in NumPy, scipy's closing and a float64 Lloyd's over every pixel
+    img = _uint8_frames()[kind]
+    r = depth_jit(params, img)
+    depth_ref, airlight = dcp_depth_reference(np.asarray(as_float(jnp.asarray(img))), params)
+    np.testing.assert_array_equal(np.asarray(r.airlight), airlight)
+    np.testing.assert_allclose(np.asarray(r.depth), depth_ref, rtol=0, atol=1e-5)
+    closed = np.asarray(r.closed)
+    size = (params.closing_size,) * 2
+    np.testing.assert_array_equal(closed, ndi.grey_closing(np.asarray(r.depth), size=size))
+    assert bool(r.valid) == (closed.max() > closed.min())
+    if not r.valid:
+        return
+    centres, labels = kmeans_reference(closed, params.k, params.iterations)
+    # empty clusters keep their init, which the reference takes from the same min and max
+    np.testing.assert_allclose(np.asarray(r.centres), centres, rtol=1e-5, atol=1e-6)
+    sizes = np.bincount(labels, minlength=params.k)
+    far = np.argmin(np.where(sizes > 0, centres, np.inf))
+    np.testing.assert_array_equal(np.asarray(r.mask), (labels == far).reshape(closed.shape))
+
+
 @pytest.mark.parametrize("h,w", [(120, 160), (480, 640)])
 @pytest.mark.parametrize("fx", [0.25, 0.75])
 def test_far_region_side_and_sign(h, w, fx):
@@ -357,7 +393,10 @@ def test_the_airlight_equals_a_stable_sort_even_with_ties(kind):
         dark = dark_channel(x, patch)
         for fraction in (0.001, 0.05, 0.3, 1.0):
             want = _airlight_reference(np.asarray(x), np.asarray(dark), fraction)
-            got = jax.jit(depth._airlight, static_argnums=2)(jnp.asarray(img), dark, fraction)
+            # a uint8 frame comes with its dark channel's uint8 levels
+            given = (dark if img.dtype != np.uint8
+                     else jnp.round(dark * 255).astype(jnp.uint8))
+            got = jax.jit(depth._airlight, static_argnums=2)(jnp.asarray(img), given, fraction)
             np.testing.assert_array_equal(got, want, err_msg=f"fraction {fraction}")
             if img.dtype == np.uint8:  # and by the levels, as a GPU takes uint8 frames
                 n_top = max(1, int(round(fraction * dark.size)))
