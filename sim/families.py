@@ -330,10 +330,10 @@ def family_to_dict(family: Family) -> dict:
 
 def member_name(text: str, seed: int) -> str:
     """How to fly tunnel `seed` of the family `text` again (`fly --tunnel`): random:SEED for
-    random:A-B, PRESET:SEED for a preset, "seed SEED of FILE" for a family file."""
+    random:A-B, else FAMILY:SEED (a preset's name or a family file's path)."""
     if random_family(text) is not None:
         return f"random:{seed}"
-    return f"{text}:{seed}" if text in FAMILIES else f"seed {seed} of {text}"
+    return f"{text}:{seed}"
 
 
 def random_family(text: str) -> Family | None:
@@ -400,14 +400,15 @@ def is_family(text: str) -> bool:
 
 
 def parse_member(text: str) -> Draw | None:
-    """`FAMILY:SEED` (a preset family and one of its seeds, as reports name the worst
-    tunnels) as its Draw; None for any other text."""
-    if not isinstance(text, str) or text.count(":") != 1:
+    """`FAMILY:SEED` (a preset family or a family .json file, and one of its seeds, as
+    reports name the worst tunnels) as its Draw; None for any other text."""
+    if not isinstance(text, str) or ":" not in text:
         return None
-    name, seed = text.split(":")
-    if name not in FAMILIES:
+    name, seed = text.rsplit(":", 1)
+    in_file = name.lower().endswith(".json")
+    if name not in FAMILIES and not in_file:
         return None
     if not (seed.isdigit() and int(seed) <= LIMITS["seed"]):
         raise ValueError(f"bad tunnel {text!r}: use {name}:SEED with an integer seed in "
                          f"[0, 2**31 - 1]")
-    return draw(FAMILIES[name], int(seed))
+    return draw(load_family(name) if in_file else FAMILIES[name], int(seed))

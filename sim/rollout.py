@@ -460,8 +460,15 @@ def rollout(world, config: FlightConfig, params, key, tunnel: Tunnel | None = No
 
 
 def broadcast_params(params, n: int):
-    """`params` with every traced (scalar) setting repeated along a leading (n,) axis."""
-    return jax.tree.map(lambda g: jnp.broadcast_to(jnp.asarray(g, jnp.float32), (n,)), params)
+    """`params` with every traced (scalar) setting repeated along a leading (n,) axis;
+    ValueError for one that is neither one value nor one per drone."""
+    def per_drone(path, g):
+        g = jnp.asarray(g, jnp.float32)
+        if g.shape not in ((), (n,)):
+            raise ValueError(f"setting {jax.tree_util.keystr(path).lstrip('.')} has shape "
+                             f"{g.shape}: give one value, or one per drone ({n},) as the keys")
+        return jnp.broadcast_to(g, (n,))
+    return jax.tree_util.tree_map_with_path(per_drone, params)
 
 
 def fly(world, config: FlightConfig, params, keys, tunnels: Tunnel | None = None):

@@ -260,8 +260,9 @@ def add_tunnel(parser, positional=False):
     kwargs = {} if positional else {"default": "mjolkudd"}
     parser.add_argument(*names, metavar="T", **kwargs,
                         help="preset (mjolkudd, mine790, straight), random:SEED, a family "
-                             "member FAMILY:SEED (e.g. mixed:1000003), or a JSON file of "
-                             "generator parameters (see README)")
+                             "member FAMILY:SEED (e.g. mixed:1000003, or FILE.json:SEED for "
+                             "a family file), or a JSON file of generator parameters (see "
+                             "README)")
 
 
 def parse_tunnel(args):

@@ -575,17 +575,27 @@ def test_fly_reports_the_duration_it_flew(d, monkeypatch, capsys):
         assert json.loads(capsys.readouterr().out)["duration"] == flown
 
 
-def test_a_familys_member_is_named_as_fly_takes_it():
-    from jaxheading.sim.families import member_name
+def test_a_familys_member_is_named_as_fly_takes_it(tmp_path, capsys):
+    from jaxheading.sim.families import FAMILIES, draw, family_to_dict, member_name
 
     assert member_name("random:0-3", 4) == "random:4"  # was random:0-3:4, which fly refuses
     assert member_name("mixed", 7) == "mixed:7"
-    assert member_name("f.json", 2) == "seed 2 of f.json"
     from jaxheading.sim.families import parse_member
     from jaxheading.sim.tunnel import parse_tunnel
 
     parse_tunnel("random:4")  # what fly --tunnel reads: both
     assert parse_member("mixed:7") is not None
+    # a family file's member was "seed 2 of f.json", which fly refused
+    path = tmp_path / "my family.json"
+    path.write_text(json.dumps(family_to_dict(FAMILIES["mixed"])))
+    name = member_name(str(path), 2)
+    assert parse_member(name) == draw(FAMILIES["mixed"], 2)
+    assert cli.main(["fly", "--tunnel", name, "--drones", "1", "--duration", "0.2",
+                     "--json"]) == 0
+    capsys.readouterr()
+    for bad in (f"{path}:x", f"{tmp_path / 'none.json'}:2"):
+        assert cli.main(["fly", "--tunnel", bad, "--drones", "1", "--duration", "0.2"]) == 2
+        assert "--tunnel" in capsys.readouterr().err
 
 
 def test_a_random_family_with_ranges_is_refused(tmp_path):

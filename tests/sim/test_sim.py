@@ -13,7 +13,7 @@ from mujoco import mjx
 import jaxheading as jh
 from jaxheading.sim import tunnel as tn
 from jaxheading.sim.lidar import LidarSensor, beam_angles, lidar_scan
-from jaxheading.sim.rollout import FlightConfig, fly, rollout
+from jaxheading.sim.rollout import FlightConfig, fly, fly_chunked, rollout
 from jaxheading.sim.world import check_materials, export_xml, initial_data, make_world
 
 _forward = jax.jit(mjx.forward)
@@ -260,6 +260,19 @@ def test_lidar_method_flies_mjolkudd_and_the_flipped_sign_crashes(mjolkudd):
     flipped, _ = _one(mjolkudd, centred.replace(yaw_sign=-1.0), jh.LidarParams())
     assert bool(flipped.crashed) and not bool(flipped.success)
     assert float(flipped.progress) < 10.0
+
+
+def test_batched_gains_must_match_the_keys(mjolkudd):
+    config = FlightConfig(method="lidar", duration=1.0)
+    keys = jax.random.split(jax.random.key(3), 2)
+    three = jh.LidarParams().replace(theta_geom=jnp.array([0.5, 1.0, 1.5]))
+    for flight in (lambda: fly(mjolkudd, config, three, keys),
+                   lambda: fly_chunked(mjolkudd, config, three, keys)):
+        with pytest.raises(ValueError, match=r"theta_geom has shape \(3,\).*one per drone \(2,\)"):
+            flight()
+    two = jh.LidarParams().replace(theta_geom=jnp.array([0.5, 1.0]))  # one per drone flies
+    metrics, _ = jax.jit(lambda k: fly(mjolkudd, config, two, k))(keys)
+    assert metrics.progress.shape == (2,)
 
 
 def test_same_key_same_metrics_and_batch_equals_loop(mjolkudd):
