@@ -147,3 +147,19 @@ def test_a_value_error_from_the_run_is_one_line(monkeypatch, tmp_path, capsys):
     assert cli.main(argv) == 1
     err = capsys.readouterr().err
     assert err == "jaxheading: tune: a problem only the run sees\n"
+
+
+def test_an_interrupted_tune_leaves_the_folders_report_whole(tunnel, tmp_path, monkeypatch):
+    # config.json is written with the report at the end: a re-run stopped midway leaves the
+    # old report as it was, not the new config over the old results
+    out = tmp_path / "tune"
+    assert _tune(tunnel, out) == 0
+    before = {name: (out / name).read_bytes() for name in ("config.json", "summary.json")}
+    from jaxheading.train import evaluation
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluation, "evaluate_bank", stopped)
+    assert _tune(tunnel, out, "--seed", "5") == 130  # "tune: interrupted"
+    assert {name: (out / name).read_bytes() for name in before} == before
