@@ -162,11 +162,15 @@ class HeadingRuntime:
         return self._step(_image_rgb(image, encoding))
 
     def step_image_msg(self, msg) -> HeadingResult:
-        """A `sensor_msgs/Image` or `CompressedImage` (one with a `format` field)."""
+        """A `sensor_msgs/Image` or `CompressedImage` (one with a `format` field); one with
+        both a `format` and an `encoding` is refused (ValueError): it could be either."""
         self._need("camera", "step_image_msg")
-        is_compressed = (("format" in msg) if isinstance(msg, dict)
-                         else hasattr(msg, "format") and not hasattr(msg, "encoding"))
-        image = ros.compressed_image_array(msg) if is_compressed else ros.image_array(msg)
+        has = (msg.__contains__ if isinstance(msg, dict)
+               else lambda field: hasattr(msg, field))
+        if has("format") and has("encoding"):
+            raise ValueError("an image message with both 'format' (CompressedImage) and "
+                             "'encoding' (Image) is ambiguous: send one of the two")
+        image = ros.compressed_image_array(msg) if has("format") else ros.image_array(msg)
         return self.step_image(image)
 
     # ---------------------------------------------------------------- lidar

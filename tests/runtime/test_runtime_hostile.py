@@ -931,6 +931,16 @@ def test_compressed_images_decode_alike_with_or_without_opencv(mode, monkeypatch
     assert RUNTIMES["contour"].step_image_msg(msg).valid
 
 
+def test_an_image_message_that_could_be_either_kind_is_refused():
+    # before: a dict with both went as a CompressedImage, an object with both as an Image
+    msg = {**_image_msg(), "format": "png"}
+    obj = type("Msg", (), msg)()
+    for either in (msg, obj):
+        with pytest.raises(ValueError, match="ambiguous"):
+            RUNTIMES["contour"].step_image_msg(either)
+    assert RUNTIMES["contour"].step_image_msg(type("Msg", (), _image_msg())()).valid
+
+
 def test_a_strided_memoryview_is_a_type_error():
     strided = np.zeros((24, 64), np.uint8)[:, ::2]
     with pytest.raises(TypeError, match="one contiguous buffer"):
