@@ -311,6 +311,14 @@ def _check_provenance(provenance, where: str) -> dict:
         if not isinstance(provenance[key], str):
             raise BundleError(f"{where}: provenance.{key} must be a string, got "
                               f"{provenance[key]!r}")
+    try:  # the time a bundle was made is part of what a reader may trust
+        created = datetime.datetime.fromisoformat(provenance["created"])
+    except ValueError:
+        created = None
+    if created is None or created.tzinfo is None:
+        raise BundleError(f"{where}: provenance.created must be an ISO 8601 time with its "
+                          f"UTC offset (as 2026-12-22T16:00:00+00:00), got "
+                          f"{provenance['created'][:80]!r}")
     return provenance
 
 

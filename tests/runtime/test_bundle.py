@@ -191,6 +191,11 @@ CORRUPTIONS = {
                         "manifest.json: missing key provenance"),
     "missing created": (lambda p: _edit_manifest(p, lambda m: m["provenance"].pop("created")),
                         "manifest.json: missing key provenance.created"),
+    "created no date": (lambda p: _edit_manifest(p, _set("provenance", "created", "today")),
+                        "manifest.json: provenance.created must be an ISO 8601 time"),
+    "created no offset": (lambda p: _edit_manifest(
+        p, _set("provenance", "created", "2026-12-22T16:00:00")),
+        "manifest.json: provenance.created must be an ISO 8601 time with its UTC offset"),
     "unknown key": (lambda p: _edit_manifest(p, _set("estimator", "betta", 2.0)),
                     "manifest.json: unknown key estimator.betta for method cnn"),
     "unknown method": (lambda p: _edit_manifest(p, lambda m: m.update(method="sonar")),
