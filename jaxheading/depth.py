@@ -85,6 +85,7 @@ def _window_reduce(x, size: int, op, init):
 
 
 def _extreme(dtype, high: bool):
+    """The dtype's highest (or lowest) value: inf for floats, the integer limit else."""
     if jnp.issubdtype(dtype, jnp.floating):
         return jnp.array(jnp.inf if high else -jnp.inf, dtype)
     info = jnp.iinfo(dtype)
@@ -245,10 +246,8 @@ def _masked_max(frame, take):
     C outputs and runs slowly on a GPU (7 us per 640x480 frame on an H100). The barrier
     keeps XLA from merging the two reductions back into that one."""
     h, w, c = frame.shape
-    low = (-jnp.inf if jnp.issubdtype(frame.dtype, jnp.floating)
-           else jnp.iinfo(frame.dtype).min)
     flat = jnp.where(jnp.repeat(take, c, axis=1), frame.reshape(h, w * c),
-                     jnp.array(low, frame.dtype))
+                     _extreme(frame.dtype, high=False))
     return lax.optimization_barrier(flat.max(0)).reshape(w, c).max(0)
 
 
