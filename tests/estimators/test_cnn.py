@@ -232,17 +232,28 @@ _SHARDED = textwrap.dedent("""
     step = cnn_train.make_step(graphdef, opt, settings)
     x = jax.random.uniform(jax.random.key(1), (16, 128, 128, 1))
     y = jax.random.uniform(jax.random.key(2), (16,), minval=0.2, maxval=0.8)
-    params, state = cnn_train.replicate((params, opt.init(params)))
+    start = cnn_train.replicate((params, opt.init(params)))
+    params, state = start
     for i in range(3):
         params, state, loss = step(params, state, x, y, jnp.ones(16), jax.random.key(10 + i))
     assert len(jax.devices()) == int(sys.argv[1])
+    # the same steps from a pool held whole on every device, each taking its indices
+    pooled = cnn_train.make_step(graphdef, opt, settings, pooled=True)
+    pool = cnn_train.replicate((x, y, jnp.ones(16)))
+    pick = cnn_train.replicate(jnp.arange(16, dtype=jnp.int32))
+    p2, s2 = start
+    for i in range(3):
+        p2, s2, loss2 = pooled(p2, s2, pool, pick, jax.random.key(10 + i))
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(p2), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.savez(sys.argv[2], loss=np.asarray(loss),
              **{str(i): np.asarray(v) for i, v in enumerate(jax.tree.leaves(params))})
 """)
 
 
 def test_sharded_train_step_equals_single_device(tmp_path):
-    """Data parallel over 8 forced CPU devices: the same parameters after 3 steps."""
+    """Data parallel over 8 forced CPU devices: the same parameters after 3 steps, from a
+    batch and from a pool on every device."""
     out = {}
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     for n in (1, 8):
