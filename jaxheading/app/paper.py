@@ -20,7 +20,6 @@ whole tunnels.
 from __future__ import annotations
 
 import json
-import math
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -319,23 +318,13 @@ def _report_md(rows, cnn, notes, setup, flights) -> str:
     return "\n".join(out) + "\n"
 
 
-def _clean(value):
-    """JSON-ready: NumPy to Python, non-finite floats to None, floats rounded."""
-    import numpy as np
-
+def _rounded(value):
+    """Strict JSON data (`jsonio.plain`'s) with its floats rounded to 6 digits."""
     if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
-    if isinstance(value, (np.bool_, bool)):
-        return bool(value)
-    if isinstance(value, (np.integer, int)):
-        return int(value)
-    if isinstance(value, (np.floating, float)):
-        return round(float(value), 6) if math.isfinite(value) else None
-    return value
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return round(value, 6) if isinstance(value, float) else value
 
 
 def cmd_paper(args) -> int:
@@ -417,7 +406,7 @@ def cmd_paper(args) -> int:
                                 dt=f["dt"], metrics=f["metrics"], stats=f["stats"],
                                 per_drone=f["per_drone"]) for f in flights},
         seconds=round(time.perf_counter() - started, 1))
-    (out / "paper.json").write_text(json.dumps(_clean(record), indent=1))
+    (out / "paper.json").write_text(json.dumps(_rounded(jsonio.plain(record)), indent=1))
     (out / "report.md").write_text(_report_md(rows, cnn, notes, setup, flights))
     print("\nThe paper's statements against the simulator (criteria fixed beforehand):\n")
     print(_table_text(rows))
