@@ -588,7 +588,6 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
             on_device = replicate((pool["x"], pool_y, pool_w), mesh)
     step = make_step(graphdef, optimizer, settings, tunnels if pool is None else None, mesh,
                      donate=True, pooled=on_device is not None)
-    replicated = NamedSharding(mesh, PartitionSpec())
     train_s, epoch_s = 0.0, []
     for epoch in range(start + 1, settings.epochs + 1):
         t_epoch = time.perf_counter()
@@ -603,7 +602,7 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
             else:
                 pick = rng.integers(0, len(pool["x"]), settings.batch)
                 if on_device is not None:  # a gather on the device: 1 KB crosses, not a batch
-                    pick = jax.device_put(pick.astype(np.int32), replicated)
+                    pick = replicate(pick.astype(np.int32), mesh)
                     params, opt_state, loss = step(params, opt_state, on_device, pick, k_step)
                 else:
                     x, y, w = jax.device_put((pool["x"][pick], pool_y[pick], pool_w[pick]),
