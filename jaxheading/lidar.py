@@ -84,16 +84,25 @@ def _apply_policy(params, ranges, aimed):
 
 
 def _masked_median(values, mask, window: int):
-    """Median over a circular index window of `window` beams; excluded beams do not vote."""
+    """Median over a circular index window of `window` beams; excluded beams do not vote.
+
+    The two middle order statistics are picked by rank, not by a sort: a beam's rank in its
+    window is how many beams come before it (a smaller value, or an equal one earlier in the
+    window), with the excluded beams valued _BIG, after every voter. The window^2
+    comparisons fuse into one pass over the scan; XLA's GPU sort of 5-value rows took half
+    of the lidar closed loop's time (BENCHMARKS.md, "the lidar's median by ranks")."""
     half = window // 2
     n = values.shape[-1]
     idx = (jnp.arange(n)[:, None] + jnp.arange(-half, half + 1)[None, :]) % n
-    v, m = values[idx], mask[idx]  # (N, window)
+    m = mask[idx]  # (N, window)
+    v = jnp.where(m, values[idx], _BIG)
     count = m.sum(-1)
-    ordered = jnp.sort(jnp.where(m, v, _BIG), axis=-1)
+    slot = jnp.arange(window)
+    other, this = v[:, None, :], v[:, :, None]  # [beam, i, j]: window slot j against slot i
+    rank = ((other < this) | ((other == this) & (slot[None, :] < slot[:, None]))).sum(-1)
     lo = jnp.clip((count - 1) // 2, 0, window - 1)
     hi = jnp.clip(count // 2, 0, window - 1)
-    take = lambda k: jnp.take_along_axis(ordered, k[:, None], axis=-1)[:, 0]
+    take = lambda k: jnp.where(rank == k[:, None], v, 0.0).sum(-1)  # the one slot of rank k
     med = 0.5 * (take(lo) + take(hi))
     keep = count > 0
     return jnp.where(keep, med, 0.0), keep

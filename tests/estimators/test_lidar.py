@@ -156,21 +156,29 @@ def test_median_filter_removes_a_spike_and_fills_a_dropout():
     assert abs(float(lidar(PAPER, spiky, a).yaw_rate) - clean) > 1e-3
 
 
-def test_median_matches_numpy_nanmedian():
-    rng = np.random.default_rng(3)
+@pytest.mark.parametrize("window, levels", [(3, None), (5, None), (5, 3), (9, 4), (99, 7)])
+def test_median_matches_numpy_nanmedian(window, levels):
+    # levels: ranges drawn from so few values that most windows hold ties
+    rng = np.random.default_rng(window)
     from jaxheading.lidar import _masked_median
 
-    v = rng.uniform(0.2, 10, 64).astype(np.float32)
-    m = rng.random(64) > 0.3
-    got, keep = jax.jit(lambda v, m: _masked_median(v, m, 5))(v, m)
-    idx = (np.arange(64)[:, None] + np.arange(-2, 3)[None]) % 64
-    window = np.where(m[idx], v[idx], np.nan)
+    n = 3 * window + 64
+    v = rng.uniform(0.2, 10, n).astype(np.float32)
+    if levels is not None:
+        v = rng.integers(1, levels + 1, n).astype(np.float32)
+    m = rng.random(n) > 0.3
+    m[40:40 + window] = False  # one window with no voter at all
+    got, keep = jax.jit(lambda v, m: _masked_median(v, m, window))(v, m)
+    half = window // 2
+    idx = (np.arange(n)[:, None] + np.arange(-half, half + 1)[None]) % n
+    window_values = np.where(m[idx], v[idx], np.nan)
     with warnings.catch_warnings():  # all-NaN windows warn; they are compared via `keep`
         warnings.simplefilter("ignore", RuntimeWarning)
-        want = np.nanmedian(window, axis=1)
+        want = np.nanmedian(window_values, axis=1)
+    assert np.array_equal(np.asarray(keep), ~np.isnan(want)) and not np.asarray(keep).all()
     np.testing.assert_allclose(np.asarray(got)[np.asarray(keep)], want[np.asarray(keep)],
                                rtol=1e-6)  # float32 mean of two middles
-    assert np.array_equal(np.asarray(keep), ~np.isnan(want))
+    assert np.all(np.asarray(got)[~np.asarray(keep)] == 0.0)
 
 
 def test_gradient_finite_and_matches_finite_differences():
