@@ -1,5 +1,6 @@
 """The MJX tunnel world: geometry, MAV, lidar against MuJoCo's C API, and the closed loop."""
 
+import copy
 import json
 import math
 
@@ -232,6 +233,52 @@ def test_lidar_noise_and_dropouts(mjolkudd):
     ok = valid & (reported > 0)
     rel = reported[ok] / truth[ok] - 1
     assert abs(rel.mean()) < 1e-3 and rel.std() == pytest.approx(0.01, rel=0.1)
+
+
+# ---------------------------------------------------------------- physics vs mj_step
+
+
+def test_mjx_step_of_the_mav_equals_mujoco_c_mj_step():
+    """The MAV's physics, 150 steps of random thrust and torques (actuator lags included),
+    against MuJoCo C in float64: with the sparse mass-matrix factorisation the world uses,
+    and with MJX's dense one."""
+    from jaxheading.sim.world import _mav_model
+
+    model = _mav_model()
+    assert model.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
+    rng = np.random.default_rng(7)
+    lo, hi = model.actuator_ctrlrange.T
+    ctrls = rng.uniform(lo, hi, (150, model.nu))
+    data = mujoco.MjData(model)
+    data.qpos[:3] = (1.0, 0.2, 1.0)
+    data.qpos[3:7] = (math.cos(0.3), 0.1, 0.0, math.sin(0.3)) / np.linalg.norm(
+        (math.cos(0.3), 0.1, 0.0, math.sin(0.3)))
+    data.qvel[:] = rng.uniform(-0.5, 0.5, model.nv)
+    start = (data.qpos.copy(), data.qvel.copy())
+    want = []
+    for u in ctrls:
+        data.ctrl[:] = u
+        mujoco.mj_step(model, data)
+        want.append(np.concatenate([data.qpos, data.qvel, data.act]))
+
+    dense = copy.copy(model)  # its mass matrix factored densely by MJX
+    dense.opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+    got = {}
+    for name, m in (("sparse", model), ("dense", dense)):
+        mx = mjx.put_model(m)
+        d = mjx.make_data(mx).replace(qpos=jnp.asarray(start[0], jnp.float32),
+                                      qvel=jnp.asarray(start[1], jnp.float32))
+
+        def step(d, u, mx=mx):
+            d = mjx.step(mx, d.replace(ctrl=u))
+            return d, jnp.concatenate([d.qpos, d.qvel, d.act])
+
+        _, got[name] = jax.jit(lambda d, c, step=step: jax.lax.scan(step, d, c))(
+            d, jnp.asarray(ctrls, jnp.float32))
+    want = np.array(want)
+    assert np.abs(want[-1, :3] - start[0][:3]).max() > 0.1  # the MAV went somewhere
+    for name in ("sparse", "dense"):  # float32 against float64: 7e-5 here on a CPU
+        np.testing.assert_allclose(np.asarray(got[name]), want, atol=2e-4, err_msg=name)
 
 
 # ---------------------------------------------------------------- flight
