@@ -23,7 +23,6 @@ with contextlib.redirect_stdout(sys.stderr):  # mujoco.mjx prints "Failed to imp
     from mujoco import mjx
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
@@ -74,8 +73,11 @@ def main(argv=None):
         if args.physics:
             data = jax.jit(jax.vmap(lambda k: init_state(world, config, k).d))(keys)
             step = jax.vmap(lambda d: mjx.step(world.mx, d))
-            physics = jax.jit(lambda d: lax.scan(lambda d, _: (step(d), None), d, None,
-                                                 length=steps)[0].qpos.sum())
+
+            def physics(d, step=step):
+                return lax.scan(lambda d, _: (step(d), None), d, None, length=steps)[0]
+
+            physics = jax.jit(lambda d, physics=physics: physics(d).qpos.sum())
             timed("mjx.step alone", physics, data, batch)
     if args.profile:
         keys = make_keys(0, args.profile)

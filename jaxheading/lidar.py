@@ -83,26 +83,35 @@ def _apply_policy(params, ranges, aimed):
     return r, usable
 
 
+_RANKED_WINDOW = 15  # windows up to this many beams pick their median by ranks, wider by a sort
+
+
 def _masked_median(values, mask, window: int):
     """Median over a circular index window of `window` beams; excluded beams do not vote.
 
-    The two middle order statistics are picked by rank, not by a sort: a beam's rank in its
-    window is how many beams come before it (a smaller value, or an equal one earlier in the
-    window), with the excluded beams valued _BIG, after every voter. The window^2
-    comparisons fuse into one pass over the scan; XLA's GPU sort of 5-value rows took half
-    of the lidar closed loop's time (BENCHMARKS.md, "the lidar's median by ranks")."""
+    The window's slots are the scan rolled by -half..half beams, excluded beams valued _BIG
+    (after every voter). Up to `_RANKED_WINDOW` beams the two middle order statistics are
+    picked by rank, not by a sort: a slot's rank is how many slots come before it (a
+    smaller value, or an equal one in an earlier slot), window^2 elementwise comparisons
+    that fuse with the rest of the scan. On an H100 this ran the lidar closed loop at
+    50.8 M drone-steps/s, against 24 M with XLA's GPU sort of 5-value rows and 38.8 M with
+    the same ranks over a gathered (beams, window, window) array (BENCHMARKS.md, "the
+    lidar's median by ranks")."""
     half = window // 2
-    n = values.shape[-1]
-    idx = (jnp.arange(n)[:, None] + jnp.arange(-half, half + 1)[None, :]) % n
-    m = mask[idx]  # (N, window)
-    v = jnp.where(m, values[idx], _BIG)
-    count = m.sum(-1)
-    slot = jnp.arange(window)
-    other, this = v[:, None, :], v[:, :, None]  # [beam, i, j]: window slot j against slot i
-    rank = ((other < this) | ((other == this) & (slot[None, :] < slot[:, None]))).sum(-1)
+    slots = range(-half, half + 1)
+    voting = [jnp.roll(mask, -k, axis=-1) for k in slots]
+    v = [jnp.where(jnp.roll(mask, -k, axis=-1), jnp.roll(values, -k, axis=-1), _BIG)
+         for k in slots]
+    count = sum(m.astype(jnp.int32) for m in voting)
     lo = jnp.clip((count - 1) // 2, 0, window - 1)
     hi = jnp.clip(count // 2, 0, window - 1)
-    take = lambda k: jnp.where(rank == k[:, None], v, 0.0).sum(-1)  # the one slot of rank k
+    if window <= _RANKED_WINDOW:
+        rank = [sum(((v[j] <= v[i]) if j < i else (v[j] < v[i])).astype(jnp.int32)
+                    for j in range(window) if j != i) for i in range(window)]
+        take = lambda k: sum(jnp.where(r == k, x, 0.0) for r, x in zip(rank, v, strict=True))
+    else:
+        ordered = jnp.sort(jnp.stack(v, axis=-1), axis=-1)
+        take = lambda k: jnp.take_along_axis(ordered, k[..., None], axis=-1)[..., 0]
     med = 0.5 * (take(lo) + take(hi))
     keep = count > 0
     return jnp.where(keep, med, 0.0), keep

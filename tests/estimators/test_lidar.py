@@ -156,7 +156,8 @@ def test_median_filter_removes_a_spike_and_fills_a_dropout():
     assert abs(float(lidar(PAPER, spiky, a).yaw_rate) - clean) > 1e-3
 
 
-@pytest.mark.parametrize("window, levels", [(3, None), (5, None), (5, 3), (9, 4), (99, 7)])
+@pytest.mark.parametrize("window, levels", [(3, None), (5, None), (5, 3), (9, 4), (15, 5), (17, 5),
+                                           (99, 7)])  # by ranks up to 15 beams, then a sort
 def test_median_matches_numpy_nanmedian(window, levels):
     # levels: ranges drawn from so few values that most windows hold ties
     rng = np.random.default_rng(window)
