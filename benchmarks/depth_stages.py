@@ -18,6 +18,9 @@ before:
                 float32 maps and K-means steps over every pixel
   full int32    `depth._depth_levels` with the ranks in int32, as a CPU runs it
   full          `depth_heading` as it is (the ranks in uint16 on a GPU)
+  window reduce_window, window parts
+                one patch x patch min filter of uint16 ranks by `lax.reduce_window` and
+                by `depth._window_parts` (a GPU's way for 8 and 16 bits): equal outputs
 
 "full pixels" and "full" agree to float32 rounding (their sums add in other orders):
 the script prints the largest differences. Timing: median of repeated calls after one
@@ -32,6 +35,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from benchmarks._timing import (
     add_output_args,
@@ -85,6 +89,11 @@ def pipelines() -> dict:
     out["full int32"] = (jax.vmap(lambda x: depth._depth_levels(P, x, jnp.asarray(True))),
                          "rgb")
     out["full"] = (lambda x: depth.depth_heading(P, x), "rgb")
+    # one 15-wide min filter (both axes) over uint16 ranks, each way `depth` can run it
+    for name, form in (("window reduce_window", depth._window_xla),
+                       ("window parts", depth._window_parts)):
+        out[name] = (jax.vmap(lambda r, form=form: form(
+            r, P.patch, lax.min, depth._extreme(r.dtype, high=True))), "ranks")
     return out
 
 
@@ -118,7 +127,9 @@ def main(argv=None):
     pool = np.ascontiguousarray(np.concatenate([base, base[:, :, ::-1]]))
     rng = np.random.default_rng(0)
     rgb = [jax.device_put(pool[rng.integers(0, len(pool), batch)]) for _ in range(3)]
-    inputs = {"rgb": [(x,) for x in rgb]}
+    ranks = [jax.device_put(rng.integers(0, 768, (batch, h, w)).astype(np.uint16))
+             for _ in range(3)]
+    inputs = {"rgb": [(x,) for x in rgb], "ranks": [(x,) for x in ranks]}
     rows, results = [], {}
     chosen = {k: v for k, v in pipelines().items()
               if not args.rows or k.startswith(tuple(args.rows.split(",")))}
@@ -139,6 +150,9 @@ def main(argv=None):
         progress(json.dumps(rows[-1]))
     same = {f"{x} vs full": differences(results[x], results["full"])
             for x in results if x.startswith("full ") and "full" in results}
+    if {"window parts", "window reduce_window"} <= set(results):
+        same["window parts equal reduce_window"] = bool(np.array_equal(
+            results["window parts"], results["window reduce_window"]))
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"machine": env, "rows": rows, "differences": same}, f, indent=1)

@@ -21,6 +21,9 @@ than as metric depth. The paper picks the cluster of minimum mean intensity as t
 
 from __future__ import annotations
 
+import functools
+import math
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -70,17 +73,48 @@ def _window_reduce(x, size: int, op, init):
     """Separable size x size window reduction over the clipped window (edge = nearest).
 
     For min and max filters this equals scipy.ndimage's default mode='reflect': the
-    reflected samples already lie inside the clipped window.
+    reflected samples already lie inside the clipped window. On a GPU, values of 8 or 16
+    bits (method a's uint8 levels and uint16 ranks) go by `_window_parts`; the rest, and a
+    CPU, by `lax.reduce_window`. For two 15-wide passes over 2048 uint16 640x480 maps the
+    parts took 3.5 ms against reduce_window's 6.4 on an H200. On a 2-core CPU they were
+    faster for uint8 (0.5-0.8 against 2.9 ms for 8 frames) but slower for int32, and
+    method a at 160x120 ran 8% slower with them, so a CPU keeps reduce_window.
     """
     if size == 1:
         return x
-    pad = size // 2
+    if jnp.dtype(x.dtype).itemsize > 2:
+        return _window_xla(x, size, op, init)
+    return lax.platform_dependent(cuda=lambda: _window_parts(x, size, op, init),
+                                  default=lambda: _window_xla(x, size, op, init))
+
+
+def _window_xla(x, size: int, op, init):
+    """`_window_reduce` by `lax.reduce_window`, one axis after the other."""
     for axis in (0, 1):
-        dims = [1, 1]
-        dims[axis] = size
-        padding = [(0, 0), (0, 0)]
-        padding[axis] = (pad, pad)
+        dims, padding = [1, 1], [(0, 0), (0, 0)]
+        dims[axis], padding[axis] = size, (size // 2, size // 2)
         x = lax.reduce_window(x, init, op, tuple(dims), (1, 1), padding)
+    return x
+
+
+def _window_parts(x, size: int, op, init):
+    """`_window_reduce` along each axis in two steps: windows of `part` ~ sqrt(size) values,
+    kept in memory, then the reduction of those at offsets 0, part, 2 part, ... and
+    size - part, whose union is the window (min and max do not mind the overlap). A value
+    is read part + size / part times instead of size: 8 for 15."""
+    part = max(1, round(math.sqrt(size)))
+    offsets = sorted({*range(0, size - part + 1, part), size - part})
+    for axis in (0, 1):
+        n = x.shape[axis]
+        edges = [(0, 0, 0)] * x.ndim
+        edges[axis] = (size // 2, size // 2, 0)
+        padded = lax.pad(x, init, edges)
+        take = lambda y, start, length, axis=axis: lax.slice_in_dim(y, start, start + length,
+                                                                   axis=axis)
+        length = n + size - part
+        parts = functools.reduce(op, [take(padded, k, length) for k in range(part)])
+        parts = lax.optimization_barrier(parts)  # read `part` times below, not recomputed
+        x = functools.reduce(op, [take(parts, k, n) for k in offsets])
     return x
 
 

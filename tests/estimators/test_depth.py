@@ -40,7 +40,7 @@ def tunnel_uint8(*args, **kwargs):
 # --------------------------------------------------------------------------- filters
 
 
-@pytest.mark.parametrize("patch", [1, 3, 15])
+@pytest.mark.parametrize("patch", [1, 3, 7, 13, 15, 99])  # the filter splits 7 as 3 + 1 + 3
 @pytest.mark.parametrize("shape", [(48, 64, 3), (37, 29), (10, 12, 3)])
 def test_dark_channel_equals_scipy(patch, shape):
     rng = np.random.default_rng(patch * 100 + shape[0])
@@ -52,14 +52,34 @@ def test_dark_channel_equals_scipy(patch, shape):
     np.testing.assert_array_equal(got, expected)  # exact: a min of the same float32 values
 
 
-@pytest.mark.parametrize("size", [3, 5, 15])
+@pytest.mark.parametrize("size", [3, 5, 9, 13, 15])
 @pytest.mark.parametrize("shape", [(48, 64), (9, 11)])
-def test_grey_closing_equals_scipy(size, shape):
+@pytest.mark.parametrize("dtype", [np.float32, np.uint16])
+def test_grey_closing_equals_scipy(size, shape, dtype):
     rng = np.random.default_rng(size + shape[1])
     x = rng.random(shape, dtype=np.float32)
+    if dtype == np.uint16:  # the ranks of method a's uint8 path
+        x = (x * 767).astype(np.uint16)
     expected = ndi.grey_closing(x, size=(size, size))
     got = np.asarray(jax.jit(grey_closing, static_argnums=1)(x, size))
-    np.testing.assert_array_equal(got, expected)  # exact: max then min of float32 values
+    assert got.dtype == dtype
+    np.testing.assert_array_equal(got, expected)  # exact: max then min of the same values
+
+
+@pytest.mark.parametrize("size", [3, 5, 7, 13, 15, 99])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_the_gpu_window_in_parts_equals_scipy(size, dtype):
+    # a CPU runs lax.reduce_window; a GPU runs 8- and 16-bit maps in parts: called here
+    from jaxheading.depth import _extreme, _window_parts
+
+    rng = np.random.default_rng(size)
+    x = rng.integers(0, np.iinfo(dtype).max, (37, 50)).astype(dtype)
+    for op, high, ref in ((jax.lax.min, True, ndi.minimum_filter),
+                          (jax.lax.max, False, ndi.maximum_filter)):
+        got = jax.jit(lambda x, op=op, high=high: _window_parts(
+            x, size, op, _extreme(x.dtype, high)))(x)
+        assert got.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(got), ref(x, size=size))
 
 
 # --------------------------------------------------------------------------- K-means
