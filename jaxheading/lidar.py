@@ -100,8 +100,8 @@ def _masked_median(values, mask, window: int):
     half = window // 2
     slots = range(-half, half + 1)
     voting = [jnp.roll(mask, -k, axis=-1) for k in slots]
-    v = [jnp.where(jnp.roll(mask, -k, axis=-1), jnp.roll(values, -k, axis=-1), _BIG)
-         for k in slots]
+    v = [jnp.where(m, jnp.roll(values, -k, axis=-1), _BIG)
+         for m, k in zip(voting, slots, strict=True)]
     count = sum(m.astype(jnp.int32) for m in voting)
     lo = jnp.clip((count - 1) // 2, 0, window - 1)
     hi = jnp.clip(count // 2, 0, window - 1)

@@ -72,10 +72,10 @@ def build_world_spec(spec: TunnelSpec | None) -> mujoco.MjSpec:
     mj.add_material(name="mav").rgba = [0.1, 0.1, 0.1, 1.0]
     mj.option.timestep = TIMESTEP
     mj.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
-    # The free joint's 6x6 mass matrix factored by MJX's sparse LDL (a few fused
-    # elementwise ops) rather than a batched dense Cholesky, which on a GPU took half of
-    # mjx.step's time (BENCHMARKS.md, "the lidar's median by ranks"); MuJoCo C solves the
-    # same system either way.
+    # The free joint's 6x6 mass matrix factored by MJX's sparse LDL (gathers and
+    # scatter-adds over its stored entries), not cuSOLVER's batched dense Cholesky: on a
+    # GPU mjx.step went from 106 to 82 ms per 200 steps of 65,536 drones (BENCHMARKS.md,
+    # "the lidar's median by ranks"). MuJoCo C solves the same system either way.
     mj.option.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
     mj.option.gravity = [0.0, 0.0, -9.81]
     _add_mav(mj)
