@@ -109,8 +109,8 @@ def pixel_grid(height: int, width: int):
 
 
 def level_histogram(levels, bins: int = 256):
-    """`bins`-bin histogram of `(H, W)` integer levels 0..bins-1, int32, counted per image
-    row and then summed (method b's grey levels, method a's ranks).
+    """`bins`-bin histogram of `(H, W)` integer levels 0..bins-1, int32 (method b's grey
+    levels, method a's ranks): `histogram_by_rows` on a GPU, `histogram_whole` elsewhere.
 
     On a GPU, one bin per level and row: a dark frame puts ~100k pixels into a few levels,
     and a GPU applies atomic adds on one address one after another; split by rows, each
@@ -119,9 +119,24 @@ def level_histogram(levels, bins: int = 256):
     more than the adds (one histogram of 768 bins took method a at 160x120 from 1.36 to
     0.85 ms a frame on 2 cores).
     """
-    def by_rows():
-        rows = jnp.broadcast_to(jnp.arange(levels.shape[0])[:, None], levels.shape)
-        return jnp.zeros((levels.shape[0], bins), jnp.int32).at[rows, levels].add(1).sum(0)
+    return jax.lax.platform_dependent(levels, cuda=lambda x: histogram_by_rows(x, bins),
+                                      default=lambda x: histogram_whole(x, bins))
 
-    whole = lambda: jnp.zeros(bins, jnp.int32).at[levels.ravel()].add(1)
-    return jax.lax.platform_dependent(cuda=by_rows, default=whole)
+
+def histogram_whole(levels, bins: int):
+    """`level_histogram` as one scatter-add of ones into `bins` counts."""
+    return jnp.zeros(bins, jnp.int32).at[levels.ravel()].add(1)
+
+
+def histogram_by_rows(levels, bins: int):
+    """`level_histogram` counted per image row and then summed. The row is the scatter's
+    batching dimension, so no (row, level) index array is written: on a GPU that array was
+    a concatenate of 8 bytes per pixel that cost a third of the scatter."""
+    counts = jax.lax.scatter_add(
+        jnp.zeros((levels.shape[0], bins), jnp.int32),
+        levels[..., None].astype(jnp.int32), jnp.ones(levels.shape, jnp.int32),
+        jax.lax.ScatterDimensionNumbers(
+            update_window_dims=(), inserted_window_dims=(1,), scatter_dims_to_operand_dims=(1,),
+            operand_batching_dims=(0,), scatter_indices_batching_dims=(0,)),
+        mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+    return counts.sum(0)

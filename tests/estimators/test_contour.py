@@ -18,7 +18,14 @@ import skimage.data
 from skimage.filters import threshold_otsu
 
 import jaxheading
-from jaxheading import ContourParams, contour, contour_heading, label_components, moore_boundary
+from jaxheading import (
+    ContourParams,
+    _image,
+    contour,
+    contour_heading,
+    label_components,
+    moore_boundary,
+)
 from jaxheading import label_kernel as label_kernel_module
 from jaxheading._image import grey_levels
 
@@ -153,15 +160,22 @@ def test_otsu_single_level_returns_that_level():
     assert int(otsu_jit(im)) == int(threshold_otsu(im)) == 93
 
 
+@pytest.mark.parametrize("form", ["level_histogram", "histogram_by_rows", "histogram_whole"])
 @pytest.mark.parametrize("kind", ["uniform", "dark", "one level", "one row"])
-def test_the_histogram_equals_numpy_bincount(kind):
+def test_the_histogram_equals_numpy_bincount(kind, form):
+    """Each form of the histogram (a GPU's by rows, a CPU's whole), batched as the
+    estimators batch it, against numpy's bincount; 768 bins as method a's ranks."""
     rng = np.random.default_rng(7)
-    levels = {"uniform": rng.integers(0, 256, (48, 64)),
-              "dark": np.minimum(rng.geometric(0.3, (48, 64)) - 1, 255),  # a few hot bins
-              "one level": np.full((48, 64), 255),
-              "one row": rng.integers(0, 256, (1, 640))}[kind]
-    expected = np.bincount(levels.ravel(), minlength=256)
-    np.testing.assert_array_equal(contour._histogram(jnp.asarray(levels, jnp.int32)), expected)
+    levels = {"uniform": rng.integers(0, 768, (3, 48, 64)),
+              "dark": np.minimum(rng.geometric(0.3, (3, 48, 64)) - 1, 767),  # a few hot bins
+              "one level": np.full((3, 48, 64), 767),
+              "one row": rng.integers(0, 768, (3, 1, 640))}[kind]
+    expected = np.stack([np.bincount(x.ravel(), minlength=768) for x in levels])
+    histogram = getattr(_image, form)
+    got = jax.jit(jax.vmap(lambda x: histogram(x, 768)))(jnp.asarray(levels, jnp.uint16))
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(contour._histogram(jnp.asarray(levels[0] % 256, jnp.int32)),
+                                  np.bincount(levels[0].ravel() % 256, minlength=256))
 
 
 # --------------------------------------------------------------------------- grey conversion
