@@ -68,7 +68,7 @@ import numpy as np
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.lidar import sensor_pose
-from jaxheading.sim.rays import EXACT, scene_normals, scene_of, trace_scene
+from jaxheading.sim.rays import EXACT, narrow_matmul, scene_normals, scene_of, trace_scene
 from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
 __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear", "expose",
@@ -172,8 +172,8 @@ def _albedo_texture(params: CameraParams, points):
     """Relative albedo (N,) at world points (N, 3): mean 1, std `texture`, >= 0.05."""
     vecs, amp, phase = _WAVES
     k = 2 * jnp.pi / jnp.maximum(params.texture_size, 1e-3)
-    phases = k * jnp.matmul(points, vecs.T, precision=EXACT) + phase
-    waves = jnp.matmul(jnp.sin(phases), amp, precision=EXACT)
+    phases = k * narrow_matmul(points, vecs.T) + phase
+    waves = jnp.sum(jnp.sin(phases) * amp, axis=-1)
     return jnp.maximum(1.0 + params.texture * waves, 0.05)
 
 
@@ -186,8 +186,8 @@ def _wall_albedo(params: CameraParams, points):
     vecs, amp, phase = _WET
     k = 2 * jnp.pi / jnp.maximum(params.wet_size, 1e-3)
     shifted = points + jnp.asarray(params.wet_offset, jnp.float32)
-    phases = k * jnp.matmul(shifted, vecs.T, precision=EXACT) + phase
-    blotch = jnp.matmul(jnp.sin(phases), amp, precision=EXACT)
+    phases = k * narrow_matmul(shifted, vecs.T) + phase
+    blotch = jnp.sum(jnp.sin(phases) * amp, axis=-1)
     wet = 1.0 - params.wet * _smoothstep(blotch - 0.5)
     return _albedo_texture(params, points) * strata * wet * params.albedo_scale
 
@@ -219,7 +219,7 @@ def render_scene_linear(scene, params: CameraParams, qpos, fov=None):
     may be traced; None: `params.fov`). Unbatched: vmap over poses and scenes."""
     shape = (params.height, params.width)
     origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
-    dirs = jnp.matmul(pixel_rays(params, fov).reshape(-1, 3), rot.T, precision=EXACT)
+    dirs = narrow_matmul(pixel_rays(params, fov).reshape(-1, 3), rot.T)
     t, col, hit = trace_scene(scene, origin, dirs)
     points = origin + t[:, None] * dirs
     normals = scene_normals(scene, col, points, dirs)

@@ -20,7 +20,7 @@ from mujoco import mjx
 from jaxheading.pytree import check_in_range, is_plain_number, pytree_dataclass, static_field
 from jaxheading.runtime.conventions import MAX_BEAMS, MAX_RANGE
 from jaxheading.runtime.schema import PAPER
-from jaxheading.sim.rays import EXACT, scene_of, trace_scene
+from jaxheading.sim.rays import EXACT, narrow_matmul, scene_of, trace_scene
 
 __all__ = ["LidarSensor", "beam_angles", "lidar_scan", "lidar_scan_scene", "sensor_pose"]
 
@@ -98,7 +98,7 @@ def lidar_scan_scene(scene, sensor: LidarSensor, qpos, key):
     body_dirs = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros_like(angles)], -1)
     # a return past 1.5 x range_max reads in range only with a -33% range error (33 sigma
     # at the default 1% noise): the cast stops there
-    rng, _, hit = trace_scene(scene, origin, jnp.matmul(body_dirs, rot.T, precision=EXACT),
+    rng, _, hit = trace_scene(scene, origin, narrow_matmul(body_dirs, rot.T),
                               _CUTOFF * sensor.range_max)
     truth = jnp.where(hit, rng, jnp.inf)
     k_noise, k_drop = jax.random.split(key)

@@ -63,12 +63,23 @@ from jaxheading.sim import ray_kernel
 from jaxheading.sim.tunnel import WALL_GROUP
 
 __all__ = ["Scene", "scene_of", "stack_scenes", "scene_size", "cast_scene", "trace_scene",
-           "scene_normals", "cast_rays", "trace_rays", "CELL", "REACH", "COVER_MARGIN", "EXACT"]
+           "scene_normals", "cast_rays", "trace_rays", "CELL", "REACH", "COVER_MARGIN", "EXACT",
+           "narrow_matmul"]
 
 # The precision of every geometric dot and einsum: by default a GPU runs float32 matmuls in
 # TF32 (10-bit mantissa), which puts ~0.3 m into a box-local origin 600 m down a tunnel and
 # let the culled cast skip geometry on an H100 (30 m errors in BENCHMARKS.md, "Ray casting").
 EXACT = lax.Precision.HIGHEST
+
+
+def narrow_matmul(a, b):
+    """`a (..., k) @ b (k, m)` for a small k (3: points, directions), as k multiply-adds in
+    float32. A GPU runs such a dot as a GEMM kernel of its own (at `EXACT`, a slow one), and
+    the products it writes cannot fuse with the sines or tests that read them."""
+    out = a[..., 0, None] * b[0]
+    for i in range(1, b.shape[0]):
+        out = out + a[..., i, None] * b[i]
+    return out
 
 _EPS = 1e-12
 _BOX, _CAPSULE = int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE)
