@@ -12,6 +12,8 @@ to exactly 0.5.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -108,16 +110,23 @@ def pixel_grid(height: int, width: int):
     return xs, ys
 
 
+# image rows that count into one set of bins on a GPU: of 1, 2 and 8, 8 was the fastest
+# on dark and on uniform 640x480 frames (BENCHMARKS.md, "the camera loop without GEMMs")
+ROWS_PER_COUNT = 8
+_FLAT_INDEX_LIMIT = 2**31  # a flat scatter index is int32
+
+
 def level_histogram(levels, bins: int = 256):
     """`bins`-bin histogram of `(H, W)` integer levels 0..bins-1, int32 (method b's grey
-    levels, method a's ranks): `histogram_by_rows` on a GPU, `histogram_whole` elsewhere.
+    levels, method a's ranks); levels outside 0..bins-1 are not counted.
+    `histogram_by_rows` on a GPU, `histogram_whole` elsewhere.
 
-    On a GPU, one bin per level and row: a dark frame puts ~100k pixels into a few levels,
-    and a GPU applies atomic adds on one address one after another; split by rows, each
-    address gets at most W. On an H100 this made the histogram 9.7x faster at 640x480. A
-    CPU adds one after another anyway, and there the H x bins zeros and their sum cost
-    more than the adds (one histogram of 768 bins took method a at 160x120 from 1.36 to
-    0.85 ms a frame on 2 cores).
+    On a GPU, bins of their own for every few rows: a dark frame puts ~100k pixels into a
+    few levels, and a GPU applies atomic adds on one address one after another; split by
+    rows, each address gets at most ROWS_PER_COUNT x W. On an H100 one set per row made the
+    histogram 9.7x faster at 640x480. A CPU adds one after another anyway, and there the
+    zeros and their sum cost more than the adds (one histogram of 768 bins took method a at
+    160x120 from 1.36 to 0.85 ms a frame on 2 cores).
     """
     return jax.lax.platform_dependent(levels, cuda=lambda x: histogram_by_rows(x, bins),
                                       default=lambda x: histogram_whole(x, bins))
@@ -128,15 +137,50 @@ def histogram_whole(levels, bins: int):
     return jnp.zeros(bins, jnp.int32).at[levels.ravel()].add(1)
 
 
-def histogram_by_rows(levels, bins: int):
-    """`level_histogram` counted per image row and then summed. The row is the scatter's
-    batching dimension, so no (row, level) index array is written: on a GPU that array was
-    a concatenate of 8 bytes per pixel that cost a third of the scatter."""
+def histogram_by_rows(levels, bins: int, rows: int = ROWS_PER_COUNT):
+    """`level_histogram` counted into bins of their own per `rows` image rows, then summed.
+
+    Under `jax.vmap` the whole batch is one scatter at a flat index, (image, row group)
+    x bins + level. A vmapped scatter would instead have the image and the row as batching
+    dimensions, which XLA turns into a written (image, row, level) index array of 12 bytes a
+    pixel: on an H200 that form took 19.6 ms for 2048 dark 640x480 frames, this one 6.1."""
+    return _rows_histogram(bins, rows)(levels)
+
+
+@functools.cache
+def _rows_histogram(bins: int, rows: int):
+    @jax.custom_batching.custom_vmap
+    def histogram(levels):
+        return _flat_counts(levels[None], bins, rows)[0]
+
+    @histogram.def_vmap
+    def _batched(axis_size, in_batched, levels):
+        if not in_batched[0]:
+            return histogram(levels), False
+        return _flat_counts(levels, bins, rows), True
+
+    return histogram
+
+
+def _flat_counts(levels, bins: int, rows: int):
+    """`(B, H, W)` levels -> `(B, bins)` counts, by one scatter-add at a flat int32 index
+    (image by image where the batch's index would pass int32)."""
+    b, h, _ = levels.shape
+    if b * -(-h // rows) * bins >= _FLAT_INDEX_LIMIT:
+        return jax.vmap(lambda x: _scatter_counts(x[None], bins, rows)[0])(levels)
+    return _scatter_counts(levels, bins, rows)
+
+
+def _scatter_counts(levels, bins: int, rows: int):
+    b, h, _ = levels.shape
+    groups = -(-h // rows)
+    group = (jax.lax.broadcasted_iota(jnp.int32, levels.shape, 0) * groups
+             + jax.lax.broadcasted_iota(jnp.int32, levels.shape, 1) // rows)
+    level = levels.astype(jnp.int32)
+    index = jnp.where((level >= 0) & (level < bins), group * bins + level, -1)  # -1: dropped
     counts = jax.lax.scatter_add(
-        jnp.zeros((levels.shape[0], bins), jnp.int32),
-        levels[..., None].astype(jnp.int32), jnp.ones(levels.shape, jnp.int32),
-        jax.lax.ScatterDimensionNumbers(
-            update_window_dims=(), inserted_window_dims=(1,), scatter_dims_to_operand_dims=(1,),
-            operand_batching_dims=(0,), scatter_indices_batching_dims=(0,)),
+        jnp.zeros(b * groups * bins, jnp.int32), index[..., None], jnp.ones(index.shape, jnp.int32),
+        jax.lax.ScatterDimensionNumbers(update_window_dims=(), inserted_window_dims=(0,),
+                                        scatter_dims_to_operand_dims=(0,)),
         mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
-    return counts.sum(0)
+    return counts.reshape(b, groups, bins).sum(1)

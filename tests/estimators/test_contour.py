@@ -161,21 +161,38 @@ def test_otsu_single_level_returns_that_level():
 
 
 @pytest.mark.parametrize("form", ["level_histogram", "histogram_by_rows", "histogram_whole"])
-@pytest.mark.parametrize("kind", ["uniform", "dark", "one level", "one row"])
+@pytest.mark.parametrize("kind", ["uniform", "dark", "one level", "one row", "odd rows",
+                                  "past the last bin"])
 def test_the_histogram_equals_numpy_bincount(kind, form):
-    """Each form of the histogram (a GPU's by rows, a CPU's whole), batched as the
-    estimators batch it, against numpy's bincount; 768 bins as method a's ranks."""
+    """Each form of the histogram (a GPU's by rows, a CPU's whole), unbatched and batched
+    as the estimators batch it, against numpy's bincount; 768 bins as method a's ranks.
+    Levels past the last bin are not counted."""
     rng = np.random.default_rng(7)
     levels = {"uniform": rng.integers(0, 768, (3, 48, 64)),
               "dark": np.minimum(rng.geometric(0.3, (3, 48, 64)) - 1, 767),  # a few hot bins
               "one level": np.full((3, 48, 64), 767),
-              "one row": rng.integers(0, 768, (3, 1, 640))}[kind]
-    expected = np.stack([np.bincount(x.ravel(), minlength=768) for x in levels])
+              "one row": rng.integers(0, 768, (3, 1, 640)),
+              "odd rows": rng.integers(0, 768, (3, 13, 20)),  # not a multiple of the groups
+              "past the last bin": rng.integers(700, 800, (3, 16, 24))}[kind]
+    expected = np.stack([np.bincount(x.ravel(), minlength=800)[:768] for x in levels])
     histogram = getattr(_image, form)
-    got = jax.jit(jax.vmap(lambda x: histogram(x, 768)))(jnp.asarray(levels, jnp.uint16))
-    np.testing.assert_array_equal(got, expected)
-    np.testing.assert_array_equal(contour._histogram(jnp.asarray(levels[0] % 256, jnp.int32)),
-                                  np.bincount(levels[0].ravel() % 256, minlength=256))
+    batched = jax.jit(jax.vmap(lambda x: histogram(x, 768)))(jnp.asarray(levels, jnp.uint16))
+    np.testing.assert_array_equal(batched, expected)
+    one = jax.jit(lambda x: histogram(x, 768))(jnp.asarray(levels[1], jnp.int32))
+    np.testing.assert_array_equal(one, expected[1])
+
+
+@pytest.mark.parametrize("rows", [1, 2, 8, 64])
+def test_the_histogram_by_rows_in_groups_and_past_int32(rows, monkeypatch):
+    """Any rows per set of bins; and a batch whose flat index would pass int32 counts image
+    by image (here made small by pretending int32 ends at 2^12)."""
+    levels = np.random.default_rng(rows).integers(0, 256, (4, 30, 17))
+    monkeypatch.setattr(_image, "_FLAT_INDEX_LIMIT", 2**12)
+    expected = np.stack([np.bincount(x.ravel(), minlength=256) for x in levels])
+    by_rows = jax.vmap(lambda x: _image.histogram_by_rows(x, 256, rows))
+    np.testing.assert_array_equal(by_rows(jnp.asarray(levels, jnp.uint8)), expected)
+    np.testing.assert_array_equal(jax.vmap(by_rows)(jnp.asarray(levels[None], jnp.uint8))[0],
+                                  expected)
 
 
 # --------------------------------------------------------------------------- grey conversion
