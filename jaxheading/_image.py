@@ -111,7 +111,7 @@ def pixel_grid(height: int, width: int):
 
 
 # image rows that count into one set of bins on a GPU: of 1, 2 and 8, 8 was the fastest
-# on dark and on uniform 640x480 frames (BENCHMARKS.md, "the camera loop without GEMMs")
+# on dark and on uniform 640x480 frames (BENCHMARKS.md, "the histogram as one flat scatter")
 ROWS_PER_COUNT = 8
 _FLAT_INDEX_LIMIT = 2**31  # a flat scatter index is int32
 
