@@ -56,15 +56,8 @@ def forms(bins: int) -> dict:
 
 def closed_ranks(frames):
     """Method a's closed rank maps of uint8 frames, as `depth._depth_levels` makes them."""
-    p = DepthParams()
-
-    def one(frame):
-        levels = depth._min_filter(frame.min(-1), p.patch)
-        light = jnp.maximum(depth._airlight(frame, levels, p.airlight_fraction), 1e-3)
-        _, rank_of = depth._ranks(light, jnp.uint16)
-        return depth.grey_closing(depth._min_filter(depth._pixel_ranks(frame, rank_of),
-                                                    p.patch), p.closing_size)
-    return jax.jit(jax.vmap(one))(frames)
+    return jax.jit(jax.vmap(lambda f: depth._closed_ranks(DepthParams(), f, jnp.uint16)[3]))(
+        frames)
 
 
 def main(argv=None):

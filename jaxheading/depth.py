@@ -329,12 +329,8 @@ def _depth_levels(params: DepthParams, frame, usable, rank_dtype=jnp.int32) -> D
     ranks"). The depths are made non-decreasing in rank by a running maximum, which only
     changes a depth where float32's log is not monotone. The same maps and centres as
     `_depth_pixels` to float32 rounding (the sums add in another order)."""
-    levels = _min_filter(frame.min(-1), params.patch)  # the dark channel, as uint8 levels
-    light = jnp.maximum(_airlight(frame, levels, params.airlight_fraction), 1e-3)
-    ranked, rank_of = _ranks(light, rank_dtype)
-    dark = _min_filter(_pixel_ranks(frame, rank_of), params.patch)
+    light, ranked, dark, closed = _closed_ranks(params, frame, rank_dtype)
     depth_of = _depth_of(params, ranked)
-    closed = grey_closing(dark, params.closing_size)
     counts = level_histogram(closed, ranked.size)
     centres, labels = kmeans_1d(depth_of, params.k, params.iterations, counts)
     sizes = _cluster_sizes(labels, params.k, counts)
@@ -344,6 +340,16 @@ def _depth_levels(params: DepthParams, frame, usable, rank_dtype=jnp.int32) -> D
                  > jnp.where(present, depth_of, jnp.inf).min()) & usable)
     return _result(params, depth_of[dark], depth_of[closed], (labels == far)[closed], centres,
                    light, contrast)
+
+
+def _closed_ranks(params: DepthParams, frame, rank_dtype=jnp.int32):
+    """Method a's maps on ranks, up to the closing: (airlight (C,), the ranked values
+    (256 C,), the second dark channel's ranks and their closing, `(H, W)` each)."""
+    levels = _min_filter(frame.min(-1), params.patch)  # the dark channel, as uint8 levels
+    light = jnp.maximum(_airlight(frame, levels, params.airlight_fraction), 1e-3)
+    ranked, rank_of = _ranks(light, rank_dtype)
+    dark = _min_filter(_pixel_ranks(frame, rank_of), params.patch)
+    return light, ranked, dark, grey_closing(dark, params.closing_size)
 
 
 def _ranks(light, dtype=jnp.int32):
