@@ -331,3 +331,18 @@ def test_every_geometric_dot_is_exact_float32():
         assert dots, f"{name}: no dot found, so this test checks nothing there"
         highest = (jax.lax.Precision.HIGHEST, jax.lax.Precision.HIGHEST)
         assert all(p == highest for p in dots), f"{name}: {dots}"
+
+
+@pytest.mark.parametrize("m", [1, 3, 20])
+def test_narrow_matmul_equals_a_float64_matmul(m):
+    """The multiply-adds that replace 3-wide GEMMs (pixel rays, texture phases) equal
+    NumPy's float64 product to float32 rounding, at the coordinates of a 2 km tunnel,
+    batched as the sensors batch them."""
+    rng = np.random.default_rng(m)
+    a = (rng.standard_normal((4, 50, 3)) * [2000.0, 5.0, 3.0]).astype(np.float32)
+    b = rng.standard_normal((3, m)).astype(np.float32)
+    want = a.astype(np.float64) @ b.astype(np.float64)
+    got = jax.jit(jax.vmap(lambda x: rays.narrow_matmul(x, b)))(a)
+    scale = np.abs(a.astype(np.float64)) @ np.abs(b.astype(np.float64))
+    assert got.shape == want.shape and got.dtype == jnp.float32
+    assert np.all(np.abs(np.asarray(got, np.float64) - want) <= 4 * 2**-24 * scale)
