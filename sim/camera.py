@@ -68,7 +68,7 @@ import numpy as np
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.lidar import sensor_pose
-from jaxheading.sim.rays import EXACT, narrow_matmul, scene_normals, scene_of, trace_scene
+from jaxheading.sim.rays import narrow_matmul, scene_normals, scene_of, trace_scene
 from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
 __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear", "expose",
@@ -198,18 +198,25 @@ def _smoothstep(x):
 
 
 def _irradiance(params: CameraParams, leds, axis, points, normals):
-    """E (N,) in W/m^2 at surface points (N, 3) with normals (N, 3) from LEDs (K, 3)."""
-    w = leds[None, :, :] - points[:, None, :]  # (N, K, 3) point -> LED
-    r2 = jnp.maximum(jnp.sum(w * w, -1), 1e-6)
-    to_led = w / jnp.sqrt(r2)[..., None]
-    cos_inc = jnp.maximum(jnp.sum(normals[:, None, :] * to_led, -1), 0.0)
+    """E (N,) in W/m^2 at surface points (N, 3) with normals (N, 3) from LEDs (K, 3).
+    Per LED and component (K and 3 are tiny), so XLA fuses it into one pass."""
     cos_edge = jnp.cos(params.led_cone)
-    off_axis = -jnp.matmul(to_led, axis, precision=EXACT)
-    edge = _smoothstep((off_axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
-    # edge ** falloff as edge * edge ** (falloff - 1): exp(0) = 1 makes falloff 1 exact, and
-    # the log of a clamped edge keeps d/dfalloff finite where the cone is 0
-    cone = edge * jnp.exp((params.led_falloff - 1.0) * jnp.log(jnp.maximum(edge, _EPS)))
-    return jnp.sum(params.led_power * cone * cos_inc / r2, axis=-1)
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    normal = [normals[:, i] for i in range(3)]
+    total = 0.0
+    for led in leds:
+        w = [led[i] - points[:, i] for i in range(3)]  # point -> LED
+        r2 = jnp.maximum(dot(w, w), 1e-6)
+        norm = jnp.sqrt(r2)
+        to_led = [c / norm for c in w]
+        cos_inc = jnp.maximum(dot(normal, to_led), 0.0)
+        off_axis = -dot(to_led, axis)
+        edge = _smoothstep((off_axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
+        # edge ** falloff as edge * edge ** (falloff - 1): exp(0) = 1 makes falloff 1
+        # exact, and the log of a clamped edge keeps d/dfalloff finite where the cone is 0
+        cone = edge * jnp.exp((params.led_falloff - 1.0) * jnp.log(jnp.maximum(edge, _EPS)))
+        total = total + params.led_power * cone * cos_inc / r2
+    return total
 
 
 def render_scene_linear(scene, params: CameraParams, qpos, fov=None):

@@ -457,38 +457,45 @@ def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=N
     return best, jnp.where(jnp.isinf(best), -1, col)
 
 
-def _safe_normalize(v, fallback):
-    """v / |v| row-wise; rows shorter than 1e-6 become `fallback` (already unit)."""
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = n2 > _EPS
-    v = jnp.where(ok, v, fallback)
-    return v / jnp.sqrt(jnp.where(ok, n2, 1.0))
+def _rows_times(rot, v, transpose=False):
+    """(rot @ v) or (rot^T @ v) per row, rot (N, 3, 3) and v (N, 3), as three lists of
+    multiply-adds: a batched 3x3 product is a GEMM-like dot on a GPU, whose outputs cannot
+    fuse with the selects around them."""
+    r = (lambda i, j: rot[:, j, i]) if transpose else (lambda i, j: rot[:, i, j])
+    return [r(i, 0) * v[0] + r(i, 1) * v[1] + r(i, 2) * v[2] for i in range(3)]
 
 
 def scene_normals(s: Scene, col, points, dirs):
     """World unit normals (N, 3) of scene columns `col` (N,) (>= 0) at surface `points`,
-    facing `-dirs`. Box: the face whose |p_local| / half_size is largest; capsule:
-    radial from the axis segment."""
+    facing `-dirs`. Box: the axis of the face whose |p_local| / half_size is largest (ties:
+    the lower axis); capsule: radial from the axis segment; each then turned to face the
+    ray. Written per component, without reductions, so XLA fuses it whole."""
     n_box = s.box_pos.shape[0]
     is_box = col < n_box
     b = jnp.clip(col, 0, n_box - 1)
-    rot_b = s.box_rot[b]
-    local_b = jnp.einsum("nji,nj->ni", rot_b, points - s.box_pos[b], precision=EXACT)
-    half = s.box_half[b]
-    face = jnp.argmax(jnp.abs(local_b) / jnp.where(half > 0, half, 1.0), axis=-1)
-    side = jnp.where(jnp.take_along_axis(local_b, face[:, None], -1) >= 0, 1.0, -1.0)
-    n_box_local = jax.nn.one_hot(face, 3, dtype=points.dtype) * side
-    normal = jnp.einsum("nij,nj->ni", rot_b, n_box_local, precision=EXACT)
+    rot_b, half = s.box_rot[b], s.box_half[b]
+    rel = points - s.box_pos[b]
+    local = _rows_times(rot_b, [rel[:, k] for k in range(3)], transpose=True)
+    reach = [jnp.abs(local[a]) / jnp.where(half[:, a] > 0, half[:, a], 1.0) for a in range(3)]
+    on_x = (reach[0] >= reach[1]) & (reach[0] >= reach[2])
+    on_y = ~on_x & (reach[1] >= reach[2])
+    face = lambda x, y, z: jnp.where(on_x, x, jnp.where(on_y, y, z))
+    normal = [face(rot_b[:, i, 0], rot_b[:, i, 1], rot_b[:, i, 2]) for i in range(3)]
     if s.cap_pos.shape[0]:
         c = jnp.clip(col - n_box, 0, s.cap_pos.shape[0] - 1)
         rot_c = s.cap_rot[c]
-        local_c = jnp.einsum("nji,nj->ni", rot_c, points - s.cap_pos[c], precision=EXACT)
-        axial = jnp.clip(local_c[:, 2], -s.cap_size[c, 1], s.cap_size[c, 1])
-        radial = local_c - axial[:, None] * jnp.array([0.0, 0.0, 1.0])
-        cap_normal = jnp.einsum("nij,nj->ni", rot_c, radial, precision=EXACT)
-        normal = jnp.where(is_box[:, None], normal, cap_normal)
-    normal = _safe_normalize(normal, -dirs)
-    return jnp.where(jnp.sum(normal * dirs, -1, keepdims=True) > 0, -normal, normal)
+        rel = points - s.cap_pos[c]
+        local = _rows_times(rot_c, [rel[:, k] for k in range(3)], transpose=True)
+        local[2] = local[2] - jnp.clip(local[2], -s.cap_size[c, 1], s.cap_size[c, 1])
+        cap_normal = _rows_times(rot_c, local)
+        normal = [jnp.where(is_box, n, m) for n, m in zip(normal, cap_normal, strict=True)]
+    # unit length; a degenerate one (a point on a capsule's axis) faces the ray
+    n2 = normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]
+    ok = n2 > _EPS
+    norm = jnp.sqrt(jnp.where(ok, n2, 1.0))
+    normal = [jnp.where(ok, n / norm, -dirs[:, i]) for i, n in enumerate(normal)]
+    facing = normal[0] * dirs[:, 0] + normal[1] * dirs[:, 1] + normal[2] * dirs[:, 2]
+    return jnp.stack([jnp.where(facing > 0, -n, n) for n in normal], axis=-1)
 
 
 def trace_scene(s: Scene, origin, directions, max_distance=float("inf")):
@@ -501,9 +508,10 @@ def trace_scene(s: Scene, origin, directions, max_distance=float("inf")):
     t_s = jnp.where(hit, dist, 1.0)
     p_s = o_s + t_s[:, None] * v_s
     n_s = lax.stop_gradient(scene_normals(s, c, p_s, v_s))
-    nv = jnp.sum(n_s * directions, -1)
+    dot = lambda a: n_s[:, 0] * a[:, 0] + n_s[:, 1] * a[:, 1] + n_s[:, 2] * a[:, 2]
+    nv = dot(directions)
     nv = jnp.where(jnp.abs(nv) > 1e-6, nv, -1e-6)
-    t_lin = jnp.sum(n_s * (p_s - origin), -1) / nv
+    t_lin = dot(p_s - origin) / nv
     return t_s + (t_lin - lax.stop_gradient(t_lin)), c, hit
 
 

@@ -101,6 +101,37 @@ def test_the_pallas_box_kernel_casts_equal_mj_ray(world):
     _assert_casts_equal_mj_ray(world, rays.scene_of(world), origins, dirs, 96, "pallas")
 
 
+def test_scene_normals_equal_mj_ray_normals(world):
+    """The surface normals that shade the camera's pixels and give the range its gradient,
+    at the cast's hits, against the normal MuJoCo's C mj_ray reports for the same ray
+    (float64): boxes' faces and capsules' sides, clutter included."""
+    origins, dirs = _rays(world, np.random.default_rng(3), n_origins=6, per=120)
+    scene = rays.scene_of(world)
+    o, v = jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32)
+    dist, col = jax.jit(jax.vmap(lambda a, b: rays.cast_scene(scene, a, b[None])))(o, v)
+    dist, col = np.asarray(dist)[:, 0], np.asarray(col)[:, 0]
+    hit = col >= 0
+    points = o + jnp.asarray(np.where(hit, dist, 1.0))[:, None] * v
+    got = np.asarray(jax.jit(rays.scene_normals)(scene, jnp.asarray(np.maximum(col, 0)),
+                                                  points, v))
+    model, data = world.model, mujoco.MjData(world.model)
+    mujoco.mj_forward(model, data)
+    groups = np.array([i == tn.WALL_GROUP for i in range(6)], np.uint8)
+    gid, normal, same, caps = np.zeros(1, np.int32), np.zeros(3), 0, 0
+    for k in np.nonzero(hit)[0]:
+        mujoco.mj_ray(model, data, origins[k], dirs[k], groups, 1, world.mav_body, gid, normal)
+        if gid[0] != scene.geom[col[k]]:  # a coplanar neighbour at a seam: another normal
+            continue
+        same += 1
+        caps += col[k] >= scene.box_pos.shape[0]
+        np.testing.assert_allclose(got[k], normal, atol=2e-3)
+    np.testing.assert_allclose(np.linalg.norm(got[hit], axis=-1), 1.0, atol=1e-6)
+    assert np.all(np.sum(got[hit] * dirs[hit], -1) <= 0)  # facing the ray
+    assert same > 0.95 * hit.sum()
+    if world.spec.clutter:
+        assert caps > 0  # pipes (capsules) among the hits
+
+
 def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
     """Rays at box corners (on the bounding spheres) from up to 500 m away, one box and a
     block of rays at one of its corners per cast, so a wrongly skipped box is a lost hit:
