@@ -77,6 +77,9 @@ def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
 BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "xla": None,
     "pallas (32 rays / 1 warp)": {},
+    "pallas, every box's sphere (no groups)": {"group": 1},
+    "pallas, groups of 4": {"group": 4},
+    "pallas, groups of 16": {"group": 16},
     "pallas, no sphere skip": {"skip": False},
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},

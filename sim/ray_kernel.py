@@ -7,8 +7,13 @@ a block of `BLOCK` rays of one cast, one box at a time, carrying (nearest distan
 position). Before the slab test it tests the box's bounding sphere (with a margin): when
 no ray of the block meets the sphere closer than its best hit so far, the block skips the
 box. Camera pixels and neighbouring lidar beams are coherent, so a block skips much of a
-list. (Sorting each cast's list nearest first, to end the walk early, cost more than it
-saved: BENCHMARKS.md.)
+list. The list is walked in groups of `GROUP` consecutive boxes (neighbours along the
+tunnel), each with a sphere around its boxes' spheres: a group no ray meets before its
+best hit is skipped whole, so the boxes behind the sensor and beyond the walls it sees
+cost one test per group, not per box. A box inside a skipped group could not have passed
+its own sphere test, so the grouped walk runs the same slab tests in the same order and
+gives the same bits. (Sorting each cast's list nearest first, to end the walk early,
+cost more than it saved: BENCHMARKS.md.)
 
 The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
 distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
@@ -28,7 +33,7 @@ from jax.experimental.pallas import triton as pl_triton
 
 from jaxheading._kernels import KERNELS, dispatch, kernel_setting
 
-__all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS"]
+__all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS", "GROUP"]
 
 # "auto" (the kernel on a GPU), "xla" or "pallas": jaxheading._kernels
 RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
@@ -36,6 +41,8 @@ RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
 # fastest on an H200 for lidar scans and camera frames in a 30 m tunnel (at 600 m, 64 rays
 # and 2 warps: BENCHMARKS.md)
 BLOCK, WARPS = 32, 1
+# boxes per group of the two-level walk (1: every box's sphere is tested)
+GROUP = 8
 # growth of a bounding sphere, relative and in m: far above the test's rounding (module doc)
 _SPHERE_SLACK = (1e-4, 1e-3)
 
@@ -55,11 +62,31 @@ def _box_params(pos, rot, half, live, origin, precision):
     radius (negative for a dead box: never met)."""
     rel = pos - origin
     local_o = jnp.einsum("kji,kj->ki", rot, -rel, precision=precision)
-    radius = jnp.linalg.norm(half, axis=-1) * (1 + _SPHERE_SLACK[0]) + _SPHERE_SLACK[1]
-    r2 = jnp.where(live, radius * radius, -1.0)
+    r2 = jnp.where(live, _slack(jnp.linalg.norm(half, axis=-1)) ** 2, -1.0)
     return jnp.concatenate(
         [local_o, rot.reshape(-1, 9), half, live[:, None].astype(jnp.float32), rel,
          r2[:, None]], axis=-1).T
+
+
+def _slack(radius):
+    return radius * (1 + _SPHERE_SLACK[0]) + _SPHERE_SLACK[1]
+
+
+def _group_params(params, group):
+    """`params` padded with dead boxes to whole groups of `group`, and (4, G) per group:
+    the centre from the origin (3) and the squared radius of a sphere holding its live
+    boxes' spheres (negative when none is live)."""
+    n = params.shape[1]
+    padded = -(-n // group) * group
+    dead = jnp.zeros((20, padded - n), params.dtype).at[19].set(-1.0)
+    params = jnp.concatenate([params, dead], axis=1)
+    centre, r2 = params[16:19].reshape(3, -1, group), params[19].reshape(-1, group)
+    live = r2 >= 0
+    count = jnp.maximum(jnp.sum(live, -1), 1)
+    mid = jnp.sum(jnp.where(live, centre, 0.0), -1) / count
+    reach = jnp.linalg.norm(centre - mid[..., None], axis=0) + jnp.sqrt(jnp.maximum(r2, 0.0))
+    radius = _slack(jnp.max(jnp.where(live, reach, 0.0), -1))
+    return params, jnp.concatenate([mid, jnp.where(live.any(-1), radius**2, -1.0)[None]])
 
 
 def safe_divisor(v):
@@ -68,7 +95,7 @@ def safe_divisor(v):
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
-def _kernel(dx_ref, dy_ref, dz_ref, p_ref, t_ref, c_ref, *, n_boxes, skip):
+def _kernel(dx_ref, dy_ref, dz_ref, p_ref, g_ref, t_ref, c_ref, *, n_groups, group, skip):
     dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
 
     def slab(i, best, col):
@@ -86,56 +113,68 @@ def _kernel(dx_ref, dy_ref, dz_ref, p_ref, t_ref, c_ref, *, n_boxes, skip):
         better = (far >= jnp.maximum(near, 0.0)) & (p(15) > 0) & (t < best)
         return jnp.where(better, t, best), jnp.where(better, i, col)
 
-    def body(i, carry):
-        best, col = carry
-        if not skip:
-            return slab(i, best, col)
-        # the bounding sphere, from the closest approach (exact to ~|c| x 1e-7 m, where
-        # r^2 - |c|^2 + (c.d)^2 cancels ~|c|^2 x 1e-7 m^2 away: 0.01 m^2 at 300 m, and on a
-        # GPU skipped real hits): does any ray meet it, ahead, before its best hit so far?
-        cx, cy, cz = p_ref[16, i], p_ref[17, i], p_ref[18, i]
+    def met(ref, row, col, best):
+        """Does any ray of the block meet the sphere of centre ref[row:row + 3, col] (from
+        the origin) and squared radius ref[row + 3, col] ahead, before its best hit so far?
+        From the closest approach (exact to ~|c| x 1e-7 m, where r^2 - |c|^2 + (c.d)^2
+        cancels ~|c|^2 x 1e-7 m^2 away: 0.01 m^2 at 300 m, and on a GPU skipped real
+        hits)."""
+        cx, cy, cz = ref[row, col], ref[row + 1, col], ref[row + 2, col]
         cd = dx * cx + dy * cy + dz * cz
         mx, my, mz = cx - cd * dx, cy - cd * dy, cz - cd * dz
-        h2 = p_ref[19, i] - (mx * mx + my * my + mz * mz)
+        h2 = ref[row + 3, col] - (mx * mx + my * my + mz * mz)
         root = jnp.sqrt(jnp.maximum(h2, 0.0))
         meets = (h2 >= 0) & (cd + root >= 0) & (cd - root < best)
-        any_meets = jnp.max(meets.astype(jnp.int32)) > 0  # Triton lowers no reduce_or
-        return lax.cond(any_meets, lambda: slab(i, best, col), lambda: (best, col))
+        return jnp.max(meets.astype(jnp.int32)) > 0  # Triton lowers no reduce_or
+
+    def box(i, carry):
+        if not skip:
+            return slab(i, *carry)
+        return lax.cond(met(p_ref, 16, i, carry[0]), lambda: slab(i, *carry),
+                        lambda: carry)
+
+    def walk_group(g, carry):
+        boxes = lambda: lax.fori_loop(0, group, lambda j, c: box(g * group + j, c), carry)
+        if not skip or group == 1:
+            return boxes()
+        return lax.cond(met(g_ref, 0, g, carry[0]), boxes, lambda: carry)
 
     init = (jnp.full(dx.shape, jnp.inf, jnp.float32), jnp.zeros(dx.shape, jnp.int32))
-    best, col = lax.fori_loop(0, n_boxes, body, init)
+    best, col = lax.fori_loop(0, n_groups, walk_group, init)
     t_ref[...] = best
     c_ref[...] = col
 
 
-@functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip"))
-def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True):
-    n, n_boxes = dirs.shape[0], params.shape[1]
+@functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip", "group"))
+def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GROUP):
+    params, groups = _group_params(params, group)
+    n, n_groups = dirs.shape[0], groups.shape[1]
     padded = -(-n // block) * block
     d = jnp.pad(dirs, ((0, padded - n), (0, 0)), constant_values=1.0)
     ray = pl.BlockSpec((block,), lambda b: (b,))
-    whole = pl.BlockSpec(params.shape, lambda b: (0, 0))
+    whole = lambda a: pl.BlockSpec(a.shape, lambda b: (0, 0))
     t, c = pl.pallas_call(
-        functools.partial(_kernel, n_boxes=n_boxes, skip=skip),
+        functools.partial(_kernel, n_groups=n_groups, group=group, skip=skip),
         grid=(padded // block,),
-        in_specs=[ray, ray, ray, whole],
+        in_specs=[ray, ray, ray, whole(params), whole(groups)],
         out_specs=[ray, ray],
         out_shape=[jax.ShapeDtypeStruct((padded,), jnp.float32),
                    jax.ShapeDtypeStruct((padded,), jnp.int32)],
         interpret=interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),  # Triton, not Mosaic
-    )(d[:, 0], d[:, 1], d[:, 2], params)
+    )(d[:, 0], d[:, 1], d[:, 2], params, groups)
     return t[:n], c[:n]
 
 
 def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
-               block=BLOCK, warps=WARPS, skip=True):
+               block=BLOCK, warps=WARPS, skip=True, group=GROUP):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
     all rays), walked in list order. `interpret` None: Pallas's interpreter unless the
     default backend is a GPU (`nearest_box` decides per platform instead). `block`,
-    `warps` and `skip` (the sphere test) are there for `benchmarks.raycast` to compare."""
+    `warps`, `skip` (the sphere tests) and `group` are there for `benchmarks.raycast` to
+    compare."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     params = _box_params(pos, rot, half, live, origin, precision)
-    return _run(params, dirs, interpret, block, warps, skip)
+    return _run(params, dirs, interpret, block, warps, skip, group)

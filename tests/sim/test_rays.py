@@ -179,6 +179,44 @@ def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
         np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-5)
 
 
+def test_the_grouped_walk_gives_the_flat_walks_bits(world):
+    """The kernel's two-level walk (groups of boxes skipped by one sphere) against the walk
+    that tests every box's sphere (group 1) and against no skip at all: the same distances
+    and list positions to the bit, from poses all along the tunnel, for camera frames and
+    a list that is not a whole number of groups; and every group's sphere holds its boxes'
+    spheres."""
+    from jaxheading.sim import ray_kernel
+    from jaxheading.sim.camera import CameraParams, pixel_rays
+    from jaxheading.sim.lidar import sensor_pose
+    from jaxheading.sim.truth import random_pose
+    from jaxheading.sim.world import CAMERA_OFFSET
+
+    scene = rays.scene_of(world)
+    boxes = scene.wide_boxes[rays.scene_size(world)[2] // 2][:-3]  # not whole groups
+    box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
+           scene.live[boxes])
+    body = pixel_rays(CameraParams(width=32, height=24)).reshape(-1, 3)
+    qpos = jax.vmap(lambda k: random_pose(world, k))(jax.random.split(jax.random.key(1), 6))
+    origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
+    dirs = jnp.einsum("nj,bij->bni", body, rot)
+    run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
+        lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
+    grouped, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
+    assert ray_kernel.GROUP > 1 and len(boxes) % ray_kernel.GROUP
+    assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
+    for a, b, c in zip(grouped, flat, plain, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    params, spheres = ray_kernel._group_params(
+        ray_kernel._box_params(*box, origin[0], rays.EXACT), ray_kernel.GROUP)
+    centre, r2 = np.asarray(params[16:19]), np.asarray(params[19])
+    g = np.arange(centre.shape[1]) // ray_kernel.GROUP
+    live = r2 >= 0
+    gap = np.linalg.norm(centre - np.asarray(spheres[:3])[:, g], axis=0) + np.sqrt(r2 * live)
+    assert np.all(gap[live] <= np.sqrt(np.asarray(spheres[3])[g][live]))
+    assert np.all((np.asarray(spheres[3]) < 0) == ~live.reshape(-1, ray_kernel.GROUP).any(1))
+
+
 @pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
                     "Triton kernel (the CPU runs it interpreted, above)")
 def test_the_compiled_kernel_keeps_every_hit_from_anywhere_in_a_long_tunnel():
