@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxheading.runtime import conventions
+from jaxheading.runtime.resize import area_taps
 
 # BT.601 luma in 15-bit fixed point, as OpenCV >= 5 computes cv2.COLOR_RGB2GRAY on uint8
 # (0.299, 0.587, 0.114) * 2^15. OpenCV 4 used 14 bits and differs by +-1 on ~0.3% of colours.
@@ -184,3 +185,20 @@ def _scatter_counts(levels, bins: int, rows: int):
                                         scatter_dims_to_operand_dims=(0,)),
         mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
     return counts.reshape(b, groups, bins).sum(1)
+
+
+def area_resize(x, height: int, width: int):
+    """(H, W, ...) float -> (height, width, ...) by area averaging: `runtime.resize`'s
+    weights, applied as their bands (a few multiply-adds per output pixel, rows then
+    columns) rather than as dense matmuls, which a GPU runs as GEMMs over mostly zeros
+    (BENCHMARKS.md). Equal to the dense form to float32 rounding; differentiable in x."""
+    for axis, size in ((0, height), (1, width)):
+        index, tap = area_taps(x.shape[axis], size)
+        shape = (size,) + (1,) * (x.ndim - 1 - axis)  # broadcast over the later axes
+        out = None
+        for k in range(index.shape[1]):
+            term = jnp.take(x, jnp.asarray(index[:, k]), axis=axis) * jnp.asarray(
+                tap[:, k]).reshape(shape)
+            out = term if out is None else out + term
+        x = out
+    return x

@@ -30,11 +30,10 @@ import numpy as np
 from flax import nnx
 
 from jaxheading import rate as _rate
-from jaxheading._image import grey_levels, map_images, split_batch, usable_image
+from jaxheading._image import area_resize, grey_levels, map_images, split_batch, usable_image
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import jsonio, schema
-from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import ARCH_DEFAULT
 
 __all__ = ["Architecture", "HeadingCNN", "CnnParams", "CnnResult", "preprocess",
@@ -188,11 +187,7 @@ def preprocess(image, size: int = INPUT_SIZE):
 def preprocess_grey(grey, size: int = INPUT_SIZE):
     """(H, W) float grey levels in [0, 255] -> (size, size, 1) float32 in [0, 1]: the area
     resize alone, differentiable (the surrogate path of the gradient tuners uses it)."""
-    rows = jnp.asarray(area_weights(grey.shape[0], size))
-    cols = jnp.asarray(area_weights(grey.shape[1], size))
-    hi = jax.lax.Precision.HIGHEST  # keep the float32 resize exact on every backend
-    small = jnp.matmul(jnp.matmul(rows, grey, precision=hi), cols.T, precision=hi)
-    return (small / 255.0)[..., None]
+    return (area_resize(grey, size, size) / 255.0)[..., None]
 
 
 def _cnn_core(params: CnnParams, model: HeadingCNN, image) -> CnnResult:

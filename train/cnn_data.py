@@ -35,9 +35,9 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 import jaxheading as jh
+from jaxheading._image import area_resize
 from jaxheading.cnn import INPUT_SIZE, preprocess
 from jaxheading.runtime.conventions import MAX_PIXELS
-from jaxheading.runtime.resize import area_weights
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.camera import CameraParams, render_scene
 from jaxheading.sim.randomise import Randomisation, render_randomised
@@ -117,11 +117,7 @@ def tunnel_set(seeds, family: str = "") -> TunnelSet:
 
 def _resize_rgb(image, size: int):
     """(H, W, 3) uint8 -> (size, size, 3) uint8, area-resized like the paper's dataset."""
-    rows = jnp.asarray(area_weights(image.shape[0], size))
-    cols = jnp.asarray(area_weights(image.shape[1], size))
-    hi = jax.lax.Precision.HIGHEST
-    small = jnp.einsum("ih,hwc,jw->ijc", rows, image.astype(jnp.float32), cols, precision=hi)
-    return jnp.round(small).astype(jnp.uint8)
+    return jnp.round(area_resize(image.astype(jnp.float32), size, size)).astype(jnp.uint8)
 
 
 def paper_label(image, size: int = LABEL_SIZE, with_valid: bool = False):

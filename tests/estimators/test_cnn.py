@@ -64,6 +64,32 @@ def test_preprocess_equals_opencv_grey_and_area_resize():
     np.testing.assert_allclose(ours, ref, atol=2e-6)
 
 
+@pytest.mark.parametrize("before, after", [((480, 640), (512, 512)), ((480, 640), (128, 128)),
+                                           ((120, 160), (128, 128)), ((7, 3), (3, 7)),
+                                           ((1, 5), (4, 1)), ((5, 5), (5, 5))])
+def test_area_resize_by_bands_equals_the_dense_weights(before, after):
+    """`_image.area_resize` (the weights' bands as multiply-adds) against the dense
+    `area_weights` products in float64, shrinking, enlarging and both at once, with a
+    channel axis; against OpenCV's INTER_AREA where it shrinks; and its gradient against
+    the dense transpose A^T G B."""
+    from jaxheading._image import area_resize
+    from jaxheading.runtime.resize import area_weights
+
+    rng = np.random.default_rng(sum(before + after))
+    x = (rng.random(before + (3,)) * 255).astype(np.float32)
+    rows, cols = (area_weights(n, m).astype(np.float64) for n, m in zip(before, after, strict=True))
+    want = np.einsum("jw,iwc->ijc", cols, np.einsum("ih,hwc->iwc", rows, x.astype(np.float64)))
+    got = np.asarray(jax.jit(lambda a: area_resize(a, *after))(x))
+    assert got.shape == after + (3,)
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-7 * 255)
+    if after[0] <= before[0] and after[1] <= before[1]:
+        ref = cv2.resize(x, after[::-1], interpolation=cv2.INTER_AREA)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=4e-7 * 255)
+    g = rng.standard_normal(after).astype(np.float32)
+    grad = np.asarray(jax.grad(lambda a: jnp.sum(area_resize(a, *after) * g))(x[..., 0]))
+    np.testing.assert_allclose(grad, rows.T @ g @ cols, rtol=0, atol=1e-6)
+
+
 def test_dropout_only_with_a_key_and_heading_sign():
     model = HeadingCNN(TINY, rngs=nnx.Rngs(0))
     x = jnp.full((4, 128, 128, 1), 0.5)
