@@ -179,6 +179,23 @@ def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
         np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-5)
 
 
+def _camera_casts(world, scene, boxes, size, poses, seed):
+    """The listed `boxes` (arrays as `rays._box_hits` takes them) and camera frames of
+    `size` (W, H) from `poses` random poses along the tunnel: (box, origins, directions)."""
+    from jaxheading.sim.camera import CameraParams, pixel_rays
+    from jaxheading.sim.lidar import sensor_pose
+    from jaxheading.sim.truth import random_pose
+    from jaxheading.sim.world import CAMERA_OFFSET
+
+    box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
+           scene.live[boxes])
+    body = pixel_rays(CameraParams(width=size[0], height=size[1])).reshape(-1, 3)
+    keys = jax.random.split(jax.random.key(seed), poses)
+    qpos = jax.vmap(lambda k: random_pose(world, k))(keys)
+    origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
+    return box, origin, jnp.einsum("nj,bij->bni", body, rot)
+
+
 def test_the_grouped_walk_gives_the_flat_walks_bits(world):
     """The kernel's two-level walk (groups of boxes skipped by one sphere) against the walk
     that tests every box's sphere (group 1) and against no skip at all: the same distances
@@ -186,19 +203,10 @@ def test_the_grouped_walk_gives_the_flat_walks_bits(world):
     a list that is not a whole number of groups; and every group's sphere holds its boxes'
     spheres."""
     from jaxheading.sim import ray_kernel
-    from jaxheading.sim.camera import CameraParams, pixel_rays
-    from jaxheading.sim.lidar import sensor_pose
-    from jaxheading.sim.truth import random_pose
-    from jaxheading.sim.world import CAMERA_OFFSET
 
     scene = rays.scene_of(world)
     boxes = scene.wide_boxes[rays.scene_size(world)[2] // 2][:-3]  # not whole groups
-    box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
-           scene.live[boxes])
-    body = pixel_rays(CameraParams(width=32, height=24)).reshape(-1, 3)
-    qpos = jax.vmap(lambda k: random_pose(world, k))(jax.random.split(jax.random.key(1), 6))
-    origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
-    dirs = jnp.einsum("nj,bij->bni", body, rot)
+    box, origin, dirs = _camera_casts(world, scene, boxes, (32, 24), 6, seed=1)
     run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
         lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
     grouped, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
@@ -223,20 +231,11 @@ def test_the_compiled_kernel_keeps_every_hit_from_anywhere_in_a_long_tunnel():
     """On a GPU: the middle cell's list cast from random poses all along 600 m (up to 300 m
     away), as benchmarks.raycast --box-test does, where the first sphere test lost hits."""
     from jaxheading.sim import ray_kernel
-    from jaxheading.sim.camera import CameraParams, pixel_rays
-    from jaxheading.sim.lidar import sensor_pose
-    from jaxheading.sim.truth import random_pose
-    from jaxheading.sim.world import CAMERA_OFFSET
 
     world = make_world(LONG)
     scene = rays.scene_of(world)
     boxes = scene.cell_boxes[rays.scene_size(world)[2] // 2]
-    box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
-           scene.live[boxes])
-    body = pixel_rays(CameraParams(width=80, height=60)).reshape(-1, 3)
-    qpos = jax.vmap(lambda k: random_pose(world, k))(jax.random.split(jax.random.key(0), 64))
-    origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
-    dirs = jnp.einsum("nj,bij->bni", body, rot)
+    box, origin, dirs = _camera_casts(world, scene, boxes, (80, 60), 64, seed=0)
     xla = jax.jit(jax.vmap(lambda o, v: rays._nearest(rays._box_hits(*box, o, v))[0]))
     kernel = jax.jit(jax.vmap(lambda o, v: ray_kernel.cast_boxes(
         *box, o, v, rays.EXACT, interpret=False)[0]))
