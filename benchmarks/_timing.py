@@ -119,6 +119,14 @@ def kernel_profile(call, calls: int, out_dir, top: int = 12) -> list[dict]:
              "launches_per_call": count[k] / calls, "device": bool(on_device)} for k in ranked]
 
 
+def print_kernel_table(rows, title: str) -> None:
+    """`kernel_profile`'s rows as a Markdown list under `title` (stdout)."""
+    print(f"\n{title}: device time by kernel (us per call, share, launches per call)\n")
+    for r in rows:
+        print(f"- {r['us_per_call']:10.0f} {100 * r['share']:5.1f}% "
+              f"x{r['launches_per_call']:.0f}  {r['kernel'][:90]}")
+
+
 def rotating_call(exe, arg_sets):
     """A call of `exe` on the next of `arg_sets` (tuples of arguments) each time, ending in
     block_until_ready: repeated calls then do not find their inputs in the L2 cache."""

@@ -19,7 +19,7 @@ import time
 
 import jax
 
-from benchmarks._timing import kernel_profile, machine, progress, time_calls
+from benchmarks._timing import kernel_profile, machine, print_kernel_table, progress, time_calls
 
 
 def main(argv=None):
@@ -57,11 +57,8 @@ def main(argv=None):
     if args.profile:
         rows = kernel_profile(lambda: jax.block_until_ready(draw(keys[1])), 2, args.out,
                               top=30)
-        print(f"\nsample_batch, {batch} frames of {width}x{height}, chunk {chunks[-1]}: "
-              "device time by kernel (us per call, share, launches per call)\n")
-        for r in rows:
-            print(f"- {r['us_per_call']:10.0f} {100 * r['share']:5.1f}% "
-                  f"x{r['launches_per_call']:.0f}  {r['kernel'][:90]}")
+        print_kernel_table(rows, f"sample_batch, {batch} frames of {width}x{height}, "
+                                 f"chunk {chunks[-1]}")
 
 
 if __name__ == "__main__":

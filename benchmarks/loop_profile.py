@@ -26,7 +26,7 @@ import jax
 import numpy as np
 from jax import lax
 
-from benchmarks._timing import kernel_profile, time_calls
+from benchmarks._timing import kernel_profile, print_kernel_table, time_calls
 from benchmarks.sim import make_keys
 
 
@@ -83,11 +83,7 @@ def main(argv=None):
         keys = make_keys(0, args.profile)
         rows = kernel_profile(lambda: jax.block_until_ready(flight(keys)), 1,
                               Path(args.out or "/tmp") / f"profile_{args.method}", top=25)
-        print(f"\n{args.method} loop, {args.profile} drones: device time by kernel "
-              "(us per call, share, launches per call)\n")
-        for r in rows:
-            print(f"- {r['us_per_call']:10.0f} {100 * r['share']:5.1f}% "
-                  f"x{r['launches_per_call']:.0f}  {r['kernel'][:90]}")
+        print_kernel_table(rows, f"{args.method} loop, {args.profile} drones")
 
 
 if __name__ == "__main__":
