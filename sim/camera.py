@@ -68,7 +68,7 @@ import numpy as np
 from jaxheading.pytree import pytree_dataclass, static_field
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.lidar import sensor_pose
-from jaxheading.sim.rays import narrow_matmul, scene_normals, scene_of, trace_scene
+from jaxheading.sim.rays import columns, dot3, narrow_matmul, scene_normals, scene_of, trace_scene
 from jaxheading.sim.world import CAMERA_OFFSET, LED_OFFSETS
 
 __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear", "expose",
@@ -201,16 +201,15 @@ def _irradiance(params: CameraParams, leds, axis, points, normals):
     """E (N,) in W/m^2 at surface points (N, 3) with normals (N, 3) from LEDs (K, 3).
     Per LED and component (K and 3 are tiny), so XLA fuses it into one pass."""
     cos_edge = jnp.cos(params.led_cone)
-    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-    normal = [normals[:, i] for i in range(3)]
+    normal, point = columns(normals), columns(points)
     total = 0.0
     for led in leds:
-        w = [led[i] - points[:, i] for i in range(3)]  # point -> LED
-        r2 = jnp.maximum(dot(w, w), 1e-6)
+        w = [led[i] - point[i] for i in range(3)]  # point -> LED
+        r2 = jnp.maximum(dot3(w, w), 1e-6)
         norm = jnp.sqrt(r2)
         to_led = [c / norm for c in w]
-        cos_inc = jnp.maximum(dot(normal, to_led), 0.0)
-        off_axis = -dot(to_led, axis)
+        cos_inc = jnp.maximum(dot3(normal, to_led), 0.0)
+        off_axis = -dot3(to_led, axis)
         edge = _smoothstep((off_axis - cos_edge) / jnp.maximum(1.0 - cos_edge, 1e-6))
         # edge ** falloff as edge * edge ** (falloff - 1): exp(0) = 1 makes falloff 1
         # exact, and the log of a clamped edge keeps d/dfalloff finite where the cone is 0

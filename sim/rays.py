@@ -64,7 +64,7 @@ from jaxheading.sim.tunnel import WALL_GROUP
 
 __all__ = ["Scene", "scene_of", "stack_scenes", "scene_size", "cast_scene", "trace_scene",
            "scene_normals", "cast_rays", "trace_rays", "CELL", "REACH", "COVER_MARGIN", "EXACT",
-           "narrow_matmul"]
+           "narrow_matmul", "dot3", "columns"]
 
 # The precision of every geometric dot and einsum: by default a GPU runs float32 matmuls in
 # TF32 (10-bit mantissa), which puts ~0.3 m into a box-local origin 600 m down a tunnel and
@@ -457,12 +457,23 @@ def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=N
     return best, jnp.where(jnp.isinf(best), -1, col)
 
 
+def dot3(a, b):
+    """a . b for vectors given as their three components (arrays that broadcast), as
+    multiply-adds: no 3-wide reduction for XLA to cut a fusion at."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def columns(x):
+    """The three components of row vectors x (N, 3), as a list of (N,) arrays."""
+    return [x[:, i] for i in range(3)]
+
+
 def _rows_times(rot, v, transpose=False):
-    """(rot @ v) or (rot^T @ v) per row, rot (N, 3, 3) and v (N, 3), as three lists of
-    multiply-adds: a batched 3x3 product is a GEMM-like dot on a GPU, whose outputs cannot
+    """(rot @ v) or (rot^T @ v) per row, rot (N, 3, 3) and v three (N,) components, as
+    components: a batched 3x3 product is a GEMM-like dot on a GPU, whose outputs cannot
     fuse with the selects around them."""
-    r = (lambda i, j: rot[:, j, i]) if transpose else (lambda i, j: rot[:, i, j])
-    return [r(i, 0) * v[0] + r(i, 1) * v[1] + r(i, 2) * v[2] for i in range(3)]
+    row = (lambda i: columns(rot[:, :, i])) if transpose else (lambda i: columns(rot[:, i]))
+    return [dot3(row(i), v) for i in range(3)]
 
 
 def scene_normals(s: Scene, col, points, dirs):
@@ -475,7 +486,7 @@ def scene_normals(s: Scene, col, points, dirs):
     b = jnp.clip(col, 0, n_box - 1)
     rot_b, half = s.box_rot[b], s.box_half[b]
     rel = points - s.box_pos[b]
-    local = _rows_times(rot_b, [rel[:, k] for k in range(3)], transpose=True)
+    local = _rows_times(rot_b, columns(rel), transpose=True)
     reach = [jnp.abs(local[a]) / jnp.where(half[:, a] > 0, half[:, a], 1.0) for a in range(3)]
     on_x = (reach[0] >= reach[1]) & (reach[0] >= reach[2])
     on_y = ~on_x & (reach[1] >= reach[2])
@@ -485,16 +496,16 @@ def scene_normals(s: Scene, col, points, dirs):
         c = jnp.clip(col - n_box, 0, s.cap_pos.shape[0] - 1)
         rot_c = s.cap_rot[c]
         rel = points - s.cap_pos[c]
-        local = _rows_times(rot_c, [rel[:, k] for k in range(3)], transpose=True)
+        local = _rows_times(rot_c, columns(rel), transpose=True)
         local[2] = local[2] - jnp.clip(local[2], -s.cap_size[c, 1], s.cap_size[c, 1])
         cap_normal = _rows_times(rot_c, local)
         normal = [jnp.where(is_box, n, m) for n, m in zip(normal, cap_normal, strict=True)]
     # unit length; a degenerate one (a point on a capsule's axis) faces the ray
-    n2 = normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]
+    n2, ray = dot3(normal, normal), columns(dirs)
     ok = n2 > _EPS
     norm = jnp.sqrt(jnp.where(ok, n2, 1.0))
-    normal = [jnp.where(ok, n / norm, -dirs[:, i]) for i, n in enumerate(normal)]
-    facing = normal[0] * dirs[:, 0] + normal[1] * dirs[:, 1] + normal[2] * dirs[:, 2]
+    normal = [jnp.where(ok, n / norm, -v) for n, v in zip(normal, ray, strict=True)]
+    facing = dot3(normal, ray)
     return jnp.stack([jnp.where(facing > 0, -n, n) for n in normal], axis=-1)
 
 
@@ -508,10 +519,9 @@ def trace_scene(s: Scene, origin, directions, max_distance=float("inf")):
     t_s = jnp.where(hit, dist, 1.0)
     p_s = o_s + t_s[:, None] * v_s
     n_s = lax.stop_gradient(scene_normals(s, c, p_s, v_s))
-    dot = lambda a: n_s[:, 0] * a[:, 0] + n_s[:, 1] * a[:, 1] + n_s[:, 2] * a[:, 2]
-    nv = dot(directions)
+    nv = dot3(columns(n_s), columns(directions))
     nv = jnp.where(jnp.abs(nv) > 1e-6, nv, -1e-6)
-    t_lin = dot(p_s - origin) / nv
+    t_lin = dot3(columns(n_s), columns(p_s - origin)) / nv
     return t_s + (t_lin - lax.stop_gradient(t_lin)), c, hit
 
 
