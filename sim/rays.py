@@ -37,9 +37,11 @@ The hit tests are elementwise (rays x listed geoms) expressions followed by a mi
 tests for boxes, quadratics for capsules, each direction's local components written as
 three multiply-adds so XLA fuses the whole test into the reduction. On a GPU the box test
 of a shared list runs as one Pallas kernel instead (`sim.ray_kernel`: each ray in a
-register walking the list, blocks skipping boxes by their bounding spheres), the same
-arithmetic at 1.3-1.8x the speed. Coplanar overlapping boxes at segment seams may report
-either box; the distance is the same.
+register walking the list, blocks skipping groups of boxes and boxes by their bounding
+spheres), the same arithmetic at 1.2-1.8x the speed. Coplanar overlapping boxes at
+segment seams may report either box; the distance is the same. The hit normals
+(`scene_normals`) are written per component (`dot3`), so that XLA fuses them with the
+shading that reads them.
 
 `trace_scene` casts on stop-gradient rays and gives the range its gradient by the
 implicit-function theorem on the hit surface's tangent plane: D = n . (p - o) / (n . v)
