@@ -1,6 +1,7 @@
-"""Ray casters on one device, same run: every geom (the brute-force baseline) against the
-culled cells of `sim.rays.cast_scene`, in a 30 m and a 600 m tunnel; optionally `mjx.ray`.
-Each with the box test in XLA and, where asked, in the Pallas kernel (`sim.ray_kernel`).
+"""Ray casters on one device, same run: `sim.rays.cast_scene` in one pass over every geom
+(brute force in XLA; the kernel's tree of spheres culls) against its culled cells, in a
+30 m and a 600 m tunnel; optionally `mjx.ray`. Each with the box test in XLA and, where
+asked, in the Pallas kernel (`sim.ray_kernel`).
 
     python -m benchmarks.raycast [--smoke] [--lengths 30,600] [--kernels xla,pallas] [--mjx]
     python -m benchmarks.raycast --box-test              # the box test alone, per variant
@@ -34,16 +35,6 @@ import numpy as np
 from benchmarks._timing import machine, progress, time_calls
 
 
-def cast_every_geom(scene, origin, dirs, kernel="xla"):
-    """The caster before culling: each ray against every box and capsule of the scene."""
-    from jaxheading.sim.rays import _listed_hits
-
-    boxes = jnp.arange(scene.box_pos.shape[0], dtype=jnp.int32)
-    caps = jnp.arange(scene.cap_pos.shape[0], dtype=jnp.int32)
-    t, _ = _listed_hits(scene, boxes, caps, origin, dirs, kernel)
-    return t
-
-
 def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
     """name -> function of a pose (qpos) that casts `body_dirs` from its camera."""
     from jaxheading.sim.lidar import sensor_pose
@@ -58,8 +49,9 @@ def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
     fns = {}
     for k in kernels:
         tag = "" if k == "xla" else f" ({k})"
-        fns["every geom" + tag] = lambda q, k=k: cast_every_geom(scene, *rays(q), kernel=k)
-        fns["culled" + tag] = lambda q, k=k: cast_scene(scene, *rays(q), kernel=k)[0]
+        for route, name in (("every", "every geom"), ("cells", "culled")):
+            fns[name + tag] = lambda q, k=k, r=route: cast_scene(
+                scene, *rays(q), kernel=k, route=r)[0]
     if with_mjx:
         full = mjx.put_model(world.model)
         d = mjx.make_data(full)

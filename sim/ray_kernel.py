@@ -7,13 +7,15 @@ a block of `BLOCK` rays of one cast, one box at a time, carrying (nearest distan
 position). Before the slab test it tests the box's bounding sphere (with a margin): when
 no ray of the block meets the sphere closer than its best hit so far, the block skips the
 box. Camera pixels and neighbouring lidar beams are coherent, so a block skips much of a
-list. The list is walked in groups of `GROUP` consecutive boxes (neighbours along the
-tunnel), each with a sphere around its boxes' spheres: a group no ray meets before its
-best hit is skipped whole, so the boxes behind the sensor and beyond the walls it sees
-cost one test per group, not per box. A box inside a skipped group could not have passed
-its own sphere test, so the grouped walk runs the same slab tests in the same order and
-gives the same bits. (Sorting each cast's list nearest first, to end the walk early,
-cost more than it saved: BENCHMARKS.md.)
+list. The list is walked as a tree of spheres over its order (neighbours along the
+tunnel): groups of `GROUP` consecutive boxes, groups of `GROUP` groups and so on, up to at
+most `GROUP` top nodes (three levels for a 600 m tunnel's 1,200 boxes). Each node's sphere
+holds its children's; a node no ray of the block meets before its best hit is skipped
+whole, so the boxes behind the sensor and beyond the walls it sees cost a few tests per
+level, not one per box, and a whole tunnel can be one list. A box inside a skipped node
+could not have passed its own sphere test, so the tree walk runs the same slab tests in
+the same order and gives the same bits as the flat one. (Sorting each cast's list nearest
+first, to end the walk early, cost more than it saved: BENCHMARKS.md.)
 
 The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
 distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
@@ -72,21 +74,38 @@ def _slack(radius):
     return radius * (1 + _SPHERE_SLACK[0]) + _SPHERE_SLACK[1]
 
 
-def _group_params(params, group):
-    """`params` padded with dead boxes to whole groups of `group`, and (4, G) per group:
-    the centre from the origin (3) and the squared radius of a sphere holding its live
-    boxes' spheres (negative when none is live)."""
-    n = params.shape[1]
-    padded = -(-n // group) * group
-    dead = jnp.zeros((20, padded - n), params.dtype).at[19].set(-1.0)
-    params = jnp.concatenate([params, dead], axis=1)
-    centre, r2 = params[16:19].reshape(3, -1, group), params[19].reshape(-1, group)
+def _enclose(spheres, group):
+    """(4, n / group) spheres, each holding `group` consecutive spheres of (4, n): centre
+    from the origin (3), squared radius (negative: dead, never met)."""
+    centre, r2 = spheres[:3].reshape(3, -1, group), spheres[3].reshape(-1, group)
     live = r2 >= 0
     count = jnp.maximum(jnp.sum(live, -1), 1)
     mid = jnp.sum(jnp.where(live, centre, 0.0), -1) / count
     reach = jnp.linalg.norm(centre - mid[..., None], axis=0) + jnp.sqrt(jnp.maximum(r2, 0.0))
     radius = _slack(jnp.max(jnp.where(live, reach, 0.0), -1))
-    return params, jnp.concatenate([mid, jnp.where(live.any(-1), radius**2, -1.0)[None]])
+    return jnp.concatenate([mid, jnp.where(live.any(-1), radius**2, -1.0)[None]])
+
+
+def tree_depth(n: int, group: int) -> int:
+    """Levels of spheres above n boxes: the fewest that leave at most `group` top nodes."""
+    depth = 1
+    while -(-n // group**depth) > group:
+        depth += 1
+    return depth
+
+
+def _tree(params, group):
+    """`params` padded with dead boxes to whole top nodes, and the spheres of each level
+    above the boxes, lowest first: level k's node i holds nodes (or boxes) i x group ...
+    i x group + group - 1 of the level below (module doc)."""
+    depth = tree_depth(params.shape[1], group)
+    padded = -(-params.shape[1] // group**depth) * group**depth
+    dead = jnp.zeros((20, padded - params.shape[1]), params.dtype).at[19].set(-1.0)
+    params = jnp.concatenate([params, dead], axis=1)
+    levels = [_enclose(params[16:20], group)]
+    for _ in range(depth - 1):
+        levels.append(_enclose(levels[-1], group))
+    return params, levels
 
 
 def safe_divisor(v):
@@ -95,7 +114,8 @@ def safe_divisor(v):
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
-def _kernel(dx_ref, dy_ref, dz_ref, p_ref, g_ref, t_ref, c_ref, *, n_groups, group, skip):
+def _kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip):
+    *level_refs, t_ref, c_ref = refs
     dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
 
     def slab(i, best, col):
@@ -133,36 +153,41 @@ def _kernel(dx_ref, dy_ref, dz_ref, p_ref, g_ref, t_ref, c_ref, *, n_groups, gro
         return lax.cond(met(p_ref, 16, i, carry[0]), lambda: slab(i, *carry),
                         lambda: carry)
 
-    def walk_group(g, carry):
-        boxes = lambda: lax.fori_loop(0, group, lambda j, c: box(g * group + j, c), carry)
-        if not skip or group == 1:
-            return boxes()
-        return lax.cond(met(g_ref, 0, g, carry[0]), boxes, lambda: carry)
+    def node(level, i, carry):
+        """Box i (level 0), or node i of a level of spheres: its children unless no ray
+        of the block meets its sphere before its best hit."""
+        if level == 0:
+            return box(i, carry)
+        children = lambda: lax.fori_loop(
+            0, group, lambda j, c: node(level - 1, i * group + j, c), carry)
+        return lax.cond(met(level_refs[level - 1], 0, i, carry[0]), children, lambda: carry)
 
     init = (jnp.full(dx.shape, jnp.inf, jnp.float32), jnp.zeros(dx.shape, jnp.int32))
-    best, col = lax.fori_loop(0, n_groups, walk_group, init)
+    top = len(level_refs)
+    n_top = (level_refs[-1] if top else p_ref).shape[1]
+    best, col = lax.fori_loop(0, n_top, lambda i, c: node(top, i, c), init)
     t_ref[...] = best
     c_ref[...] = col
 
 
 @functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip", "group"))
 def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GROUP):
-    params, groups = _group_params(params, group)
-    n, n_groups = dirs.shape[0], groups.shape[1]
+    params, levels = _tree(params, group) if skip and group > 1 else (params, [])
+    n = dirs.shape[0]
     padded = -(-n // block) * block
     d = jnp.pad(dirs, ((0, padded - n), (0, 0)), constant_values=1.0)
     ray = pl.BlockSpec((block,), lambda b: (b,))
     whole = lambda a: pl.BlockSpec(a.shape, lambda b: (0, 0))
     t, c = pl.pallas_call(
-        functools.partial(_kernel, n_groups=n_groups, group=group, skip=skip),
+        functools.partial(_kernel, group=group, skip=skip),
         grid=(padded // block,),
-        in_specs=[ray, ray, ray, whole(params), whole(groups)],
+        in_specs=[ray, ray, ray, whole(params), *map(whole, levels)],
         out_specs=[ray, ray],
         out_shape=[jax.ShapeDtypeStruct((padded,), jnp.float32),
                    jax.ShapeDtypeStruct((padded,), jnp.int32)],
         interpret=interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),  # Triton, not Mosaic
-    )(d[:, 0], d[:, 1], d[:, 2], params, groups)
+    )(d[:, 0], d[:, 1], d[:, 2], params, *levels)
     return t[:n], c[:n]
 
 

@@ -60,6 +60,7 @@ import mujoco
 import numpy as np
 from jax import lax
 
+from jaxheading._kernels import dispatch
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.sim import ray_kernel
 from jaxheading.sim.tunnel import WALL_GROUP
@@ -89,6 +90,9 @@ CELL = 2.0  # m of centreline per cell
 REACH = 12.0  # m cleared per hop: the lidar's range, so a scan is usually one hop
 COVER_MARGIN = 1.0  # m outside the walls still inside a cell's radius (a sensor by a wall)
 _FAR = 1e6  # m: the centre of a padding cell, never the nearest
+# capsules up to which a long scene is cast in one pass where the box test is the kernel:
+# they are tested in XLA, every one against every ray
+TREE_CAPSULES = 32
 
 
 @pytree_dataclass
@@ -374,19 +378,42 @@ def _exit_distance(s: Scene, origin, dirs):
     return jnp.where(along > 0, jnp.maximum(t, 0.0), jnp.inf)
 
 
-def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=None):
+def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=None,
+               route=None):
     """Distances (N,) (m, inf: no hit) and scene columns (N,) (-1: no hit) of unit rays
-    `directions` (N, 3) from `origin` (3,), culled by cells (module doc). Hits beyond
-    `max_distance` (m, may be traced) are reported as none. `kernel` (static): the box
-    test's implementation, one of `ray_kernel.KERNELS` (None: `ray_kernel.RAY_KERNEL`).
-    Unbatched; vmap over scenes and origins."""
+    `directions` (N, 3) from `origin` (3,). Hits beyond `max_distance` (m, may be traced)
+    are reported as none. `kernel` (static): the box test's implementation, one of
+    `ray_kernel.KERNELS` (None: `ray_kernel.RAY_KERNEL`). `route` (static): "every" (one
+    pass over every geom), "cells" (culled by cells, module doc) or None: every geom
+    where the box test is the kernel (whose tree of spheres culls) and the capsules are
+    few (`TREE_CAPSULES`) or the scene is short, else cells. Unbatched; vmap over scenes
+    and origins."""
+    kernel = ray_kernel.RAY_KERNEL if kernel is None else kernel
+    every = lambda: _cast_every(s, origin, directions, max_distance, kernel)
+    cells = lambda: _cast_cells(s, origin, directions, max_distance, kernel)
+    if route is None:
+        if _small(s):
+            return every()
+        if s.cap_pos.shape[0] > TREE_CAPSULES:
+            return cells()
+        return dispatch("ray", kernel, lambda interpret: every(), cells)
+    if route not in ("every", "cells"):
+        raise ValueError(f"route {route!r}: expected 'every', 'cells' or None")
+    return every() if route == "every" else cells()
+
+
+def _cast_every(s: Scene, origin, directions, max_distance, kernel):
+    """`cast_scene` in one pass over every geom: exact at any range."""
+    every = lambda k: jnp.arange(k, dtype=jnp.int32)
+    best, col = _listed_hits(s, every(s.box_pos.shape[0]), every(s.cap_pos.shape[0]),
+                             origin, directions, kernel)
+    best = jnp.where(best <= max_distance, best, jnp.inf)
+    return best, jnp.where(jnp.isinf(best), -1, col)
+
+
+def _cast_cells(s: Scene, origin, directions, max_distance, kernel):
+    """`cast_scene` culled by cells (module doc)."""
     n = directions.shape[0]
-    if _small(s):  # one pass over every geom is as cheap as a list, and exact at any range
-        every = lambda k: jnp.arange(k, dtype=jnp.int32)
-        best, col = _listed_hits(s, every(s.box_pos.shape[0]), every(s.cap_pos.shape[0]),
-                                 origin, directions, kernel)
-        best = jnp.where(best <= max_distance, best, jnp.inf)
-        return best, jnp.where(jnp.isinf(best), -1, col)
     n_cells = s.cell_centre.shape[0]
     home = jnp.argmin(jnp.sum((s.cell_centre - origin) ** 2, -1)).astype(jnp.int32)
     # A cell's list holds every geom that meets the ball of radius + reach around its

@@ -57,10 +57,12 @@ def _rays(world, rng, n_origins=6, per=200):
     return np.concatenate(origins), np.concatenate(dirs)
 
 
-def _assert_casts_equal_mj_ray(world, scene, origins, dirs, per, kernel):
-    """The culled cast of rays in groups of `per` from one origin each, with the box test
-    `kernel`, against mj_ray; returns mj_ray's distances."""
-    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v, kernel=kernel)))
+def _assert_casts_equal_mj_ray(world, scene, origins, dirs, per, kernel, route=None):
+    """The cast of rays in groups of `per` from one origin each, with the box test
+    `kernel` and the `route` of `cast_scene`, against mj_ray; returns mj_ray's
+    distances."""
+    cast = jax.jit(jax.vmap(lambda o, v: rays.cast_scene(scene, o, v, kernel=kernel,
+                                                         route=route)))
     got, col = cast(jnp.asarray(origins[::per], jnp.float32),
                     jnp.asarray(dirs.reshape(-1, per, 3), jnp.float32))
     got, col = np.asarray(got).ravel(), np.asarray(col).ravel()
@@ -94,11 +96,15 @@ def test_culled_casts_equal_mj_ray_far_and_near(world):
         assert np.sum(~hit) > 0  # and out of the open end
 
 
-def test_the_pallas_box_kernel_casts_equal_mj_ray(world):
+@pytest.mark.parametrize("route", ["every", "cells"])
+def test_the_pallas_box_kernel_casts_equal_mj_ray(world, route):
     """The GPU's box test (sim.ray_kernel, here in Pallas's interpreter) in the culled
-    cast, against MuJoCo's C mj_ray like the XLA path above."""
+    cast and in one pass over every geom (the kernel's tree of spheres culls), against
+    MuJoCo's C mj_ray like the XLA path above."""
     origins, dirs = _rays(world, np.random.default_rng(5), n_origins=3, per=96)
-    _assert_casts_equal_mj_ray(world, rays.scene_of(world), origins, dirs, 96, "pallas")
+    want = _assert_casts_equal_mj_ray(world, rays.scene_of(world), origins, dirs, 96,
+                                      "pallas", route)
+    assert np.sum(want > 2 * rays.REACH + 10) > 5  # rays that needed the sweep
 
 
 def test_scene_normals_equal_mj_ray_normals(world):
@@ -196,12 +202,12 @@ def _camera_casts(world, scene, boxes, size, poses, seed):
     return box, origin, jnp.einsum("nj,bij->bni", body, rot)
 
 
-def test_the_grouped_walk_gives_the_flat_walks_bits(world):
-    """The kernel's two-level walk (groups of boxes skipped by one sphere) against the walk
-    that tests every box's sphere (group 1) and against no skip at all: the same distances
-    and list positions to the bit, from poses all along the tunnel, for camera frames and
-    a list that is not a whole number of groups; and every group's sphere holds its boxes'
-    spheres."""
+def test_the_tree_walk_gives_the_flat_walks_bits(world):
+    """The kernel's walk down a tree of spheres (groups of boxes, groups of groups, each
+    skipped by one sphere) against the walk that tests every box's sphere (group 1) and
+    against no skip at all: the same distances and list positions to the bit, from poses
+    all along the tunnel, for camera frames and a list that is not a whole number of
+    groups; and every node's sphere holds its children's."""
     from jaxheading.sim import ray_kernel
 
     scene = rays.scene_of(world)
@@ -209,20 +215,23 @@ def test_the_grouped_walk_gives_the_flat_walks_bits(world):
     box, origin, dirs = _camera_casts(world, scene, boxes, (32, 24), 6, seed=1)
     run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
         lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
-    grouped, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
-    assert ray_kernel.GROUP > 1 and len(boxes) % ray_kernel.GROUP
+    tree, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
+    group = ray_kernel.GROUP
+    assert group > 1 and len(boxes) % group and ray_kernel.tree_depth(len(boxes), group) == 2
     assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, b, c in zip(grouped, flat, plain, strict=True):
+    for a, b, c in zip(tree, flat, plain, strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
-    params, spheres = ray_kernel._group_params(
-        ray_kernel._box_params(*box, origin[0], rays.EXACT), ray_kernel.GROUP)
-    centre, r2 = np.asarray(params[16:19]), np.asarray(params[19])
-    g = np.arange(centre.shape[1]) // ray_kernel.GROUP
-    live = r2 >= 0
-    gap = np.linalg.norm(centre - np.asarray(spheres[:3])[:, g], axis=0) + np.sqrt(r2 * live)
-    assert np.all(gap[live] <= np.sqrt(np.asarray(spheres[3])[g][live]))
-    assert np.all((np.asarray(spheres[3]) < 0) == ~live.reshape(-1, ray_kernel.GROUP).any(1))
+    params, levels = ray_kernel._tree(
+        ray_kernel._box_params(*box, origin[0], rays.EXACT), group)
+    assert params.shape[1] == group ** 2 * levels[-1].shape[1] and levels[-1].shape[1] <= group
+    for child, parent in zip([params[16:20], *levels], levels, strict=False):
+        child, parent = np.asarray(child), np.asarray(parent)
+        up = np.arange(child.shape[1]) // group
+        live = child[3] >= 0
+        gap = np.linalg.norm(child[:3] - parent[:3, up], axis=0) + np.sqrt(child[3] * live)
+        assert np.all(gap[live] <= np.sqrt(parent[3, up][live]))
+        assert np.all((parent[3] < 0) == ~live.reshape(-1, group).any(1))
 
 
 @pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
@@ -243,11 +252,16 @@ def test_the_compiled_kernel_keeps_every_hit_from_anywhere_in_a_long_tunnel():
     assert np.array_equal(np.isinf(got), np.isinf(want)) and np.isfinite(want).any()
     hit = np.isfinite(want)
     np.testing.assert_allclose(got[hit], want[hit], rtol=1e-6, atol=1e-4)
+    # the whole tunnel as one list, walked down the kernel's tree, against mj_ray
+    origins, dirs = _rays(world, np.random.default_rng(6), n_origins=8, per=256)
+    _assert_casts_equal_mj_ray(world, scene, origins, dirs, 256, "pallas", "every")
 
 
 def test_the_kernel_is_chosen_per_platform_when_lowered():
     """'auto' lowers the Pallas kernel for CUDA and XLA's test for the CPU, in one trace:
-    a program placed on the host CPU of a GPU machine must not meet the GPU kernel."""
+    a program placed on the host CPU of a GPU machine must not meet the GPU kernel. A
+    long tunnel is one pass down the kernel's tree on CUDA, the cells' sweep (a while
+    loop) on the CPU."""
     from jaxheading.sim import ray_kernel
 
     scene = rays.scene_of(make_world(LONG))
@@ -256,6 +270,7 @@ def test_the_kernel_is_chosen_per_platform_when_lowered():
     text = {p: cast.trace(*args).lower(lowering_platforms=(p,)).as_text()
             for p in ("cuda", "cpu")}
     assert "triton" in text["cuda"] and "triton" not in text["cpu"]
+    assert "stablehlo.while" in text["cpu"] and "stablehlo.while" not in text["cuda"]
     with pytest.raises(ValueError, match="ray kernel 'cuda'"):
         ray_kernel.nearest_box(None, None, None, None, None, kernel="cuda")
 
