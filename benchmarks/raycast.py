@@ -11,7 +11,8 @@ The tunnel is mjolkudd's cross-section continued to each length. The same rays (
 scan: 360 beams; a camera frame) from B random poses, cast every way; median of repeats
 after a warm-up. Distances are compared with the first caster (ties at coplanar seams
 aside they agree to float32). A batch of 0 skips a case. `--box-test` times the rays x
-boxes test alone (XLA against the kernel's block sizes and without its sphere skip);
+boxes test alone (every box, or `--box-list home`), XLA against the kernel's variants
+(`--variants` picks some); `--tile 8x4` orders the camera's rays in tiles, not rows.
 `--loops` flies closed loops once per kernel with the same keys. Markdown on stdout,
 progress on stderr.
 """
@@ -73,15 +74,29 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "pallas, groups of 4": {"group": 4},
     "pallas, groups of 16": {"group": 16},
     "pallas, no sphere skip": {"skip": False},
+    "pallas, the tree's spheres alone (none per box)": {"box_spheres": False},
+    "pallas, 64 rays / 1 warp": {"block": 64, "warps": 1},
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
     "box parameters alone": "prep",
 }
 
 
-def box_test_rows(scene, boxes, body_dirs, qpos, min_time):
-    """The rays x boxes test alone (no capsules, no culling) for each variant: the listed
-    boxes `boxes` (L,) against `body_dirs` from the camera at each pose of `qpos`."""
+def tile_order(width: int, height: int, tile: str):
+    """Permutation of a frame's row-major pixels into tiles `tile` = "WxH" (row-major
+    tiles, each row-major): a kernel block of consecutive rays then looks at a patch of
+    the frame, not a strip of one row."""
+    tw, th = (int(v) for v in tile.split("x"))
+    if width % tw or height % th:
+        raise SystemExit(f"--tile {tile}: must divide the {width}x{height} frame")
+    idx = np.arange(width * height).reshape(height // th, th, width // tw, tw)
+    return idx.transpose(0, 2, 1, 3).ravel()
+
+
+def box_test_rows(scene, boxes, body_dirs, qpos, min_time, names=None):
+    """The rays x boxes test alone (no capsules, no culling) for each variant (of `names`;
+    None: all): the listed boxes `boxes` (L,) against `body_dirs` from the camera at each
+    pose of `qpos`. Distances are compared with the first variant run."""
     from jaxheading.sim import ray_kernel
     from jaxheading.sim.lidar import sensor_pose
     from jaxheading.sim.rays import EXACT, _box_hits, _nearest
@@ -101,16 +116,19 @@ def box_test_rows(scene, boxes, body_dirs, qpos, min_time):
 
     out, base = {}, None
     for name, kw in BOX_TEST_VARIANTS.items():
+        if names is not None and name not in names:
+            continue
         f = jax.jit(jax.vmap(variant(kw)))
         call = lambda f=f: jax.block_until_ready(f(origin, dirs))
         call()
         t = time_calls(call, min_time=min_time, min_reps=3)["median_s"]
         res = np.asarray(f(origin, dirs))
-        if kw is None:
+        if base is None and kw != "prep":
             base = res
         # a hit one side misses counts as inf
+        both = np.isfinite(base) & np.isfinite(res)
         diff = (float(np.where(np.isfinite(base) == np.isfinite(res), np.abs(
-            np.where(np.isfinite(base), base - res, 0)), np.inf).max())
+            np.where(both, base, 0) - np.where(both, res, 0)), np.inf).max())
             if kw != "prep" else float("nan"))
         out[name] = (t, diff)
         progress(f"box test {name}: {t * 1e6:.0f} us, max diff {diff:.1e} m")
@@ -173,6 +191,15 @@ def main(argv=None):
     parser.add_argument("--loops", default="",
                         help="closed loops to time per kernel instead, e.g. "
                              "lidar=65536,contour=1024 (2 s episodes on mjolkudd)")
+    parser.add_argument("--box-list", choices=("every", "home"), default="every",
+                        help="the box test's list: every box (what a GPU casts) or the "
+                             "middle cell's home list")
+    parser.add_argument("--variants", default="",
+                        help="box-test variants to run, by name, separated by ';' "
+                             "(default: all; the first run is the distances' reference)")
+    parser.add_argument("--tile", default="",
+                        help="order the camera's rays in tiles WxH (e.g. 8x4) instead of "
+                             "rows, so a kernel block sees a patch")
     parser.add_argument("--min-time", type=float, default=1.0, help="s of repeats per case")
     args = parser.parse_args(argv)
     from jaxheading.sim.camera import CameraParams, pixel_rays
@@ -188,6 +215,8 @@ def main(argv=None):
     small = CameraParams(width=40, height=30) if args.smoke else \
         CameraParams(width=width, height=height)
     camera = pixel_rays(small).reshape(-1, 3)
+    if args.tile:
+        camera = camera[tile_order(small.width, small.height, args.tile)]
     cases = [("lidar 360 beams", lidar, 8 if args.smoke else args.lidar_batch),
              (f"camera {small.width}x{small.height}", camera,
               2 if args.smoke else args.camera_batch)]
@@ -208,7 +237,7 @@ def main(argv=None):
     rows = []
     if args.box_test:
         print("| tunnel m | rays | boxes | variant | us per call | Grays/s | G box tests/s "
-              "| vs xla | max diff m |\n|---:|---|---:|---|---:|---:|---:|---:|---:|")
+              "| vs first | max diff m |\n|---:|---|---:|---|---:|---:|---:|---:|---:|")
     for length in (float(x) for x in args.lengths.split(",")):
         world = make_world(dataclasses.replace(PRESETS["mjolkudd"], length=length))
         scene = scene_of(world)
@@ -217,15 +246,18 @@ def main(argv=None):
             for name, body_dirs, batch in cases:
                 qpos = jax.vmap(lambda k, w=world: random_pose(w, k))(
                     jax.random.split(jax.random.key(0), batch))
-                # the home list of the middle cell (every box in a short tunnel)
-                boxes = (jnp.arange(size[0]) if size[0] <= size[3] else
-                         scene.cell_boxes[size[2] // 2])
+                # every box, or the home list of the middle cell (every box in a short
+                # tunnel)
+                boxes = (jnp.arange(size[0]) if args.box_list == "every" or size[0] <= size[3]
+                         else scene.cell_boxes[size[2] // 2])
                 n_rays, n_box = batch * body_dirs.shape[0], boxes.shape[0]
-                res = box_test_rows(scene, boxes, body_dirs, qpos, args.min_time)
+                res = box_test_rows(scene, boxes, body_dirs, qpos, args.min_time,
+                                    args.variants.split(";") if args.variants else None)
+                first = next(iter(res.values()))[0]
                 for variant, (t, diff) in res.items():
                     print(f"| {length:g} | {name} x {batch} | {n_box} | {variant} | "
                           f"{t * 1e6:.0f} | {n_rays / t / 1e9:.2f} | "
-                          f"{n_rays * n_box / t / 1e9:.0f} | {res['xla'][0] / t:.2f} | "
+                          f"{n_rays * n_box / t / 1e9:.0f} | {first / t:.2f} | "
                           f"{diff:.1e} |")
             continue
         for name, body_dirs, batch in cases:

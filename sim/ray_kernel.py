@@ -114,7 +114,7 @@ def safe_divisor(v):
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
-def _kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip):
+def _kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_spheres):
     *level_refs, t_ref, c_ref = refs
     dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
 
@@ -148,7 +148,7 @@ def _kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip):
         return jnp.max(meets.astype(jnp.int32)) > 0  # Triton lowers no reduce_or
 
     def box(i, carry):
-        if not skip:
+        if not (skip and box_spheres):
             return slab(i, *carry)
         return lax.cond(met(p_ref, 16, i, carry[0]), lambda: slab(i, *carry),
                         lambda: carry)
@@ -170,8 +170,10 @@ def _kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip):
     c_ref[...] = col
 
 
-@functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip", "group"))
-def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GROUP):
+@functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip", "group",
+                                             "box_spheres"))
+def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GROUP,
+         box_spheres=True):
     params, levels = _tree(params, group) if skip and group > 1 else (params, [])
     n = dirs.shape[0]
     padded = -(-n // block) * block
@@ -179,7 +181,7 @@ def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GRO
     ray = pl.BlockSpec((block,), lambda b: (b,))
     whole = lambda a: pl.BlockSpec(a.shape, lambda b: (0, 0))
     t, c = pl.pallas_call(
-        functools.partial(_kernel, group=group, skip=skip),
+        functools.partial(_kernel, group=group, skip=skip, box_spheres=box_spheres),
         grid=(padded // block,),
         in_specs=[ray, ray, ray, whole(params), *map(whole, levels)],
         out_specs=[ray, ray],
@@ -192,14 +194,14 @@ def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GRO
 
 
 def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
-               block=BLOCK, warps=WARPS, skip=True, group=GROUP):
+               block=BLOCK, warps=WARPS, skip=True, group=GROUP, box_spheres=True):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
     all rays), walked in list order. `interpret` None: Pallas's interpreter unless the
     default backend is a GPU (`nearest_box` decides per platform instead). `block`,
-    `warps`, `skip` (the sphere tests) and `group` are there for `benchmarks.raycast` to
-    compare."""
+    `warps`, `skip` (the sphere tests), `group` and `box_spheres` (the boxes' own sphere
+    tests, below the tree's) are there for `benchmarks.raycast` to compare."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     params = _box_params(pos, rot, half, live, origin, precision)
-    return _run(params, dirs, interpret, block, warps, skip, group)
+    return _run(params, dirs, interpret, block, warps, skip, group, box_spheres)

@@ -204,10 +204,11 @@ def _camera_casts(world, scene, boxes, size, poses, seed):
 
 def test_the_tree_walk_gives_the_flat_walks_bits(world):
     """The kernel's walk down a tree of spheres (groups of boxes, groups of groups, each
-    skipped by one sphere) against the walk that tests every box's sphere (group 1) and
-    against no skip at all: the same distances and list positions to the bit, from poses
-    all along the tunnel, for camera frames and a list that is not a whole number of
-    groups; and every node's sphere holds its children's."""
+    skipped by one sphere) against the walk that tests every box's sphere (group 1),
+    against the tree without the boxes' own spheres and against no skip at all: the same
+    distances and list positions to the bit, from poses all along the tunnel, for camera
+    frames and a list that is not a whole number of groups; and every node's sphere holds
+    its children's."""
     from jaxheading.sim import ray_kernel
 
     scene = rays.scene_of(world)
@@ -216,12 +217,14 @@ def test_the_tree_walk_gives_the_flat_walks_bits(world):
     run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
         lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
     tree, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
+    bare = run(box_spheres=False)  # the tree's spheres alone
     group = ray_kernel.GROUP
     assert group > 1 and len(boxes) % group and ray_kernel.tree_depth(len(boxes), group) == 2
     assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, b, c in zip(tree, flat, plain, strict=True):
+    for a, b, c, d in zip(tree, flat, plain, bare, strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
+        np.testing.assert_array_equal(a, d)
     params, levels = ray_kernel._tree(
         ray_kernel._box_params(*box, origin[0], rays.EXACT), group)
     assert params.shape[1] == group ** 2 * levels[-1].shape[1] and levels[-1].shape[1] <= group
