@@ -218,6 +218,36 @@ def _irradiance(params: CameraParams, leds, axis, points, normals):
     return total
 
 
+# pixels (wide, high) per tile of the cast's ray order: a kernel block of consecutive rays
+# (sim.ray_kernel.FRAME_BLOCK, 64) then sees a 16 x 4 patch of the frame, not a strip of
+# one row, and skips more of the scene (1.1x in the box test: BENCHMARKS.md). Frames the
+# tile does not divide keep rows.
+TILE = (8, 4)
+
+
+def _tiled(shape, tile=TILE):
+    return shape[0] % tile[1] == 0 and shape[1] % tile[0] == 0
+
+
+def to_tiles(x, tile=TILE):
+    """Per-pixel values `(H, W, ...)` as `(H W, ...)` in tile order (row-major tiles, each
+    row-major), or in rows where `tile` does not divide the frame."""
+    (h, w), (tw, th) = x.shape[:2], tile
+    if not _tiled((h, w), tile):
+        return x.reshape(h * w, *x.shape[2:])
+    x = x.reshape(h // th, th, w // tw, tw, *x.shape[2:]).swapaxes(1, 2)
+    return x.reshape(h * w, *x.shape[4:])
+
+
+def from_tiles(x, shape, tile=TILE):
+    """`to_tiles` undone: `(H W, ...)` back to `(H, W, ...)` for `shape` = (H, W)."""
+    (h, w), (tw, th) = shape, tile
+    if not _tiled(shape, tile):
+        return x.reshape(h, w, *x.shape[1:])
+    x = x.reshape(h // th, w // tw, th, tw, *x.shape[1:]).swapaxes(1, 2)
+    return x.reshape(h, w, *x.shape[4:])
+
+
 def render_scene_linear(scene, params: CameraParams, qpos, fov=None):
     """Noise-free linear image `(H, W, 3)` float32 (eq. 1, before noise, clip and gamma)
     and the true range along each pixel ray, depth `(H, W)` float32 (m, inf: no hit),
@@ -225,7 +255,7 @@ def render_scene_linear(scene, params: CameraParams, qpos, fov=None):
     may be traced; None: `params.fov`). Unbatched: vmap over poses and scenes."""
     shape = (params.height, params.width)
     origin, rot = sensor_pose(qpos, CAMERA_OFFSET)
-    dirs = narrow_matmul(pixel_rays(params, fov).reshape(-1, 3), rot.T)
+    dirs = narrow_matmul(to_tiles(pixel_rays(params, fov)), rot.T)  # cast in tiles
     t, col, hit = trace_scene(scene, origin, dirs)
     points = origin + t[:, None] * dirs
     normals = scene_normals(scene, col, points, dirs)
@@ -239,7 +269,7 @@ def render_scene_linear(scene, params: CameraParams, qpos, fov=None):
     linear = (params.exposure * radiance * transmission[:, None]
               + params.airlight * tint * (1.0 - transmission[:, None]))
     depth = jnp.where(hit, t, jnp.inf)
-    return linear.reshape(*shape, 3), depth.reshape(shape)
+    return from_tiles(linear, shape), from_tiles(depth, shape)
 
 
 def render_linear(world, params: CameraParams, d, qpos):

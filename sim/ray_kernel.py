@@ -3,19 +3,21 @@
 XLA runs the slab test of `rays._box_hits` as one fusion per (rays x boxes) block and a
 reduction, at a few percent of an H100's float32 rate (BENCHMARKS.md, "Ray casting"). A
 GPU ray caster keeps each ray in registers and walks the boxes: this kernel does that for
-a block of `BLOCK` rays of one cast, one box at a time, carrying (nearest distance, list
-position). Before the slab test it tests the box's bounding sphere (with a margin): when
-no ray of the block meets the sphere closer than its best hit so far, the block skips the
-box. Camera pixels and neighbouring lidar beams are coherent, so a block skips much of a
-list. The list is walked as a tree of spheres over its order (neighbours along the
-tunnel): groups of `GROUP` consecutive boxes, groups of `GROUP` groups and so on, up to at
-most `GROUP` top nodes (three levels for a 600 m tunnel's 1,200 boxes). Each node's sphere
-holds its children's; a node no ray of the block meets before its best hit is skipped
-whole, so the boxes behind the sensor and beyond the walls it sees cost a few tests per
-level, not one per box, and a whole tunnel can be one list. A box inside a skipped node
-could not have passed its own sphere test, so the tree walk runs the same slab tests in
-the same order and gives the same bits as the flat one. (Sorting each cast's list nearest
-first, to end the walk early, cost more than it saved: BENCHMARKS.md.)
+a block of `BLOCK` rays (`FRAME_BLOCK` for a camera frame) of one cast, one box at a time,
+carrying (nearest distance, list position). Before the slab test it tests the box's
+bounding sphere (with a margin): when no ray of the block meets the sphere closer than its
+best hit so far, the block skips the box. Camera pixels (in tiles: `sim.camera`) and
+neighbouring lidar beams are coherent, so a block skips much of a list.
+
+The list is walked as a tree of spheres over its order (neighbours along the tunnel):
+groups of `GROUP` consecutive boxes, groups of `GROUP` groups and so on, up to at most
+`GROUP` top nodes (three levels for a 600 m tunnel's 1,200 boxes). Each node's sphere holds
+its children's; a node no ray of the block meets before its best hit is skipped whole, so
+the boxes behind the sensor and beyond the walls it sees cost a few tests per level, not
+one per box, and a whole tunnel can be one list. A box inside a skipped node could not
+have passed its own sphere test, so the tree walk runs the same slab tests in the same
+order and gives the same bits as the flat one, whatever rays share a block. (Sorting each
+cast's list nearest first, to end the walk early, cost more than it saved: BENCHMARKS.md.)
 
 The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
 distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
@@ -35,14 +37,17 @@ from jax.experimental.pallas import triton as pl_triton
 
 from jaxheading._kernels import KERNELS, dispatch, kernel_setting
 
-__all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS", "GROUP"]
+__all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS", "GROUP",
+           "FRAME_BLOCK", "FRAME_RAYS", "tree_depth"]
 
 # "auto" (the kernel on a GPU), "xla" or "pallas": jaxheading._kernels
 RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
 # rays per program and its warps: of 32-256 rays and 1-8 warps, one warp of 32 was the
-# fastest on an H200 for lidar scans and camera frames in a 30 m tunnel (at 600 m, 64 rays
-# and 2 warps: BENCHMARKS.md)
+# fastest on an H200 for lidar scans in a 30 m tunnel; for camera frames (casts of
+# FRAME_RAYS rays or more) one warp of 64, two rays per lane, was 1.05-1.17x faster on an
+# H100 than 32 at 30 and 600 m (BENCHMARKS.md)
 BLOCK, WARPS = 32, 1
+FRAME_BLOCK, FRAME_RAYS = 64, 4096
 # boxes per group of the two-level walk (1: every box's sphere is tested)
 GROUP = 8
 # growth of a bounding sphere, relative and in m: far above the test's rounding (module doc)
@@ -194,14 +199,17 @@ def _run(params, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GRO
 
 
 def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
-               block=BLOCK, warps=WARPS, skip=True, group=GROUP, box_spheres=True):
+               block=None, warps=WARPS, skip=True, group=GROUP, box_spheres=True):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
     all rays), walked in list order. `interpret` None: Pallas's interpreter unless the
-    default backend is a GPU (`nearest_box` decides per platform instead). `block`,
-    `warps`, `skip` (the sphere tests), `group` and `box_spheres` (the boxes' own sphere
-    tests, below the tree's) are there for `benchmarks.raycast` to compare."""
+    default backend is a GPU (`nearest_box` decides per platform instead). `block` (None:
+    `BLOCK`, or `FRAME_BLOCK` for casts of `FRAME_RAYS` or more), `warps`, `skip` (the
+    sphere tests), `group` and `box_spheres` (the boxes' own sphere tests, below the
+    tree's) are there for `benchmarks.raycast` to compare."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    if block is None:
+        block = BLOCK if dirs.shape[0] < FRAME_RAYS else FRAME_BLOCK
     params = _box_params(pos, rot, half, live, origin, precision)
     return _run(params, dirs, interpret, block, warps, skip, group, box_spheres)

@@ -274,3 +274,39 @@ def test_yawed_mav_sees_the_open_end_on_the_turned_away_side(worlds, yaw):
     band = grey[18:30].mean(0)
     dark = np.nonzero(band < band.min() + 0.1 * (band.max() - band.min()))[0] + 0.5
     assert dark.mean() == pytest.approx(vanishing_point_x(SMALL.width, yaw=yaw), abs=4)
+
+
+def test_frames_are_cast_in_tiles_and_come_back_in_rows(worlds):
+    """The cast's ray order: each kernel block of consecutive rays is a patch of the frame
+    (FRAME_BLOCK rays = two 8 x 4 tiles side by side), `from_tiles` undoes `to_tiles`, and
+    the image equals the one cast in rows (1 x 1 tiles) to the bit."""
+    import functools
+
+    from jaxheading.sim import camera
+    from jaxheading.sim.ray_kernel import FRAME_BLOCK
+
+    h, w = SMALL.height, SMALL.width
+    index = np.arange(h * w).reshape(h, w)
+    order = np.asarray(camera.to_tiles(jnp.asarray(index)))
+    assert sorted(order) == list(range(h * w))
+    block = order[:FRAME_BLOCK]
+    rows, cols = block // w, block % w
+    assert np.ptp(rows) + 1 == camera.TILE[1] and np.ptp(cols) + 1 == 2 * camera.TILE[0]
+    assert np.array_equal(camera.from_tiles(jnp.asarray(order), (h, w)), index)
+    assert camera.to_tiles(jnp.zeros((h + 1, w, 2))).shape == ((h + 1) * w, 2)  # rows
+    world, d = worlds["mjolkudd"]
+    q = _qpos(d, [6.0, 0.2, 1.1], yaw=0.3)
+    # a fresh lambda per cast: a new trace, which reads the module's order functions
+    cast = lambda: [np.asarray(a) for a in jax.jit(lambda q: render_linear(world, QUIET, d, q))(q)]
+    tiled = cast()
+    by_rows = functools.partial(camera.to_tiles, tile=(1, 1))
+    back = functools.partial(camera.from_tiles, tile=(1, 1))
+    original = camera.to_tiles, camera.from_tiles
+    camera.to_tiles, camera.from_tiles = by_rows, back
+    try:
+        flat = cast()
+    finally:
+        camera.to_tiles, camera.from_tiles = original
+    for a, b in zip(tiled, flat, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.isfinite(tiled[1]).mean() > 0.5
