@@ -12,7 +12,8 @@ scan: 360 beams; a camera frame) from B random poses, cast every way; median of 
 after a warm-up. Distances are compared with the first caster (ties at coplanar seams
 aside they agree to float32). A batch of 0 skips a case. `--box-test` times the rays x
 boxes test alone (every box, or `--box-list home`), XLA against the kernel's variants
-(`--variants` picks some); `--tile 8x4` orders the camera's rays in tiles, not rows.
+(`--variants` picks some). The camera's rays are cast in the camera's tile order
+(`sim.camera.TILE`; `--tile 1x1`: rows).
 `--loops` flies closed loops once per kernel with the same keys. Markdown on stdout,
 progress on stderr.
 """
@@ -39,13 +40,13 @@ from benchmarks._timing import machine, progress, time_calls
 def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
     """name -> function of a pose (qpos) that casts `body_dirs` from its camera."""
     from jaxheading.sim.lidar import sensor_pose
-    from jaxheading.sim.rays import cast_scene
+    from jaxheading.sim.rays import cast_scene, narrow_matmul
     from jaxheading.sim.tunnel import WALL_GROUP
     from jaxheading.sim.world import CAMERA_OFFSET
 
     def rays(q):
         origin, rot = sensor_pose(q, CAMERA_OFFSET)
-        return origin, body_dirs @ rot.T
+        return origin, narrow_matmul(body_dirs, rot.T)  # float32: TF32 would unnormalise
 
     fns = {}
     for k in kernels:
@@ -69,7 +70,8 @@ def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
 
 BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "xla": None,
-    "pallas (32 rays / 1 warp)": {},
+    "pallas (default block)": {},
+    "pallas, 32 rays / 1 warp": {"block": 32},
     "pallas, every box's sphere (no groups)": {"group": 1},
     "pallas, groups of 4": {"group": 4},
     "pallas, groups of 16": {"group": 16},
@@ -80,17 +82,6 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
     "box parameters alone": "prep",
 }
-
-
-def tile_order(width: int, height: int, tile: str):
-    """Permutation of a frame's row-major pixels into tiles `tile` = "WxH" (row-major
-    tiles, each row-major): a kernel block of consecutive rays then looks at a patch of
-    the frame, not a strip of one row."""
-    tw, th = (int(v) for v in tile.split("x"))
-    if width % tw or height % th:
-        raise SystemExit(f"--tile {tile}: must divide the {width}x{height} frame")
-    idx = np.arange(width * height).reshape(height // th, th, width // tw, tw)
-    return idx.transpose(0, 2, 1, 3).ravel()
 
 
 def box_test_rows(scene, boxes, body_dirs, qpos, min_time, names=None):
@@ -105,7 +96,7 @@ def box_test_rows(scene, boxes, body_dirs, qpos, min_time, names=None):
     box = (scene.box_pos[boxes], scene.box_rot[boxes], scene.box_half[boxes],
            scene.live[boxes])
     origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
-    dirs = jnp.einsum("nj,bij->bni", body_dirs, rot)
+    dirs = jnp.einsum("nj,bij->bni", body_dirs, rot, precision=EXACT)
 
     def variant(kw):
         if kw is None:
@@ -198,11 +189,11 @@ def main(argv=None):
                         help="box-test variants to run, by name, separated by ';' "
                              "(default: all; the first run is the distances' reference)")
     parser.add_argument("--tile", default="",
-                        help="order the camera's rays in tiles WxH (e.g. 8x4) instead of "
-                             "rows, so a kernel block sees a patch")
+                        help="order the camera's rays in tiles WxH (default: the camera's "
+                             "own, sim.camera.TILE; 1x1: rows)")
     parser.add_argument("--min-time", type=float, default=1.0, help="s of repeats per case")
     args = parser.parse_args(argv)
-    from jaxheading.sim.camera import CameraParams, pixel_rays
+    from jaxheading.sim.camera import TILE, CameraParams, pixel_rays, to_tiles
     from jaxheading.sim.lidar import beam_angles
     from jaxheading.sim.rays import scene_of, scene_size
     from jaxheading.sim.truth import random_pose
@@ -214,9 +205,8 @@ def main(argv=None):
     lidar = jnp.stack([jnp.cos(angles), jnp.sin(angles), jnp.zeros_like(angles)], -1)
     small = CameraParams(width=40, height=30) if args.smoke else \
         CameraParams(width=width, height=height)
-    camera = pixel_rays(small).reshape(-1, 3)
-    if args.tile:
-        camera = camera[tile_order(small.width, small.height, args.tile)]
+    tile = tuple(int(v) for v in args.tile.split("x")) if args.tile else TILE
+    camera = to_tiles(pixel_rays(small), tile)  # the order the camera casts in
     cases = [("lidar 360 beams", lidar, 8 if args.smoke else args.lidar_batch),
              (f"camera {small.width}x{small.height}", camera,
               2 if args.smoke else args.camera_batch)]

@@ -199,7 +199,7 @@ def _camera_casts(world, scene, boxes, size, poses, seed):
     keys = jax.random.split(jax.random.key(seed), poses)
     qpos = jax.vmap(lambda k: random_pose(world, k))(keys)
     origin, rot = jax.vmap(lambda q: sensor_pose(q, CAMERA_OFFSET))(qpos)
-    return box, origin, jnp.einsum("nj,bij->bni", body, rot)
+    return box, origin, jnp.einsum("nj,bij->bni", body, rot, precision=rays.EXACT)
 
 
 def test_the_tree_walk_gives_the_flat_walks_bits(world):
