@@ -48,7 +48,7 @@ RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
 # H100 than 32 at 30 and 600 m (BENCHMARKS.md)
 BLOCK, WARPS = 32, 1
 FRAME_BLOCK, FRAME_RAYS = 64, 4096
-# boxes per group of the two-level walk (1: every box's sphere is tested)
+# children per node of the tree walk (1: no tree, every box's sphere is tested)
 GROUP = 8
 # growth of a bounding sphere, relative and in m: far above the test's rounding (module doc)
 _SPHERE_SLACK = (1e-4, 1e-3)

@@ -29,9 +29,12 @@ Cost per ray is about one list (~4 wall boxes per metre of 2 (radius + REACH) + 
 plus clutter) however long the tunnel is, plus the sweep for the rays that see far; only
 the nearest-cell search of each cast's origin is linear in the number of cells, and it is
 per sensor, not per ray. A scene no bigger than 1.25 lists (a short tunnel) is cast
-against every geom in one pass instead, which is as cheap and needs no sweep. The result
-is exact from any origin (a far one just sweeps more); tests compare with MuJoCo's C
-`mj_ray`.
+against every geom in one pass instead, which is as cheap and needs no sweep. Where the
+box test is the GPU kernel, a long scene with at most `TREE_CAPSULES` capsules is cast in
+one pass too: the kernel's tree of bounding spheres culls instead of the cells, without
+the sweep's rounds of compaction (8x the cells' rays/s in a 600 m tunnel: BENCHMARKS.md).
+The result is exact from any origin (a far one just sweeps more); tests compare with
+MuJoCo's C `mj_ray`.
 
 The hit tests are elementwise (rays x listed geoms) expressions followed by a min: slab
 tests for boxes, quadratics for capsules, each direction's local components written as
