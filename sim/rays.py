@@ -17,10 +17,14 @@ runs inside the balls it was tested in, and a hit within it is the first hit. So
      list for the whole sensor): a lidar beam or pixel that hits a wall within ~12 m is
      done;
   2. the rays still open (a few long lidar beams, a camera's view down the tunnel) are
-     compacted into a quarter of the slots and tested against the origin cell's wide list;
-  3. the rest sweep the cells outwards from the origin, forward and back in turn, every
-     2 REACH of centreline, each round one shared wide list against the open rays (many
-     slots while many are open, few for the long tail), until every ray is done;
+     compacted, an eighth of the rays at a time, and each such group sweeps on its own:
+     the origin cell's wide list, then the wide lists of the cells outwards from the
+     origin, forward and back in turn, every 2 REACH of centreline, a few slots per
+     round, until every ray of the group is done. A cell is tested only for the rays that
+     enter its ball (grown by the largest geom's diameter, so every listed geom is inside)
+     before their best hit: where the sweep turns back from a view down the tunnel, none;
+  3. under vmap each loop runs as long as the batch's longest, so a round's work is kept
+     to its group and slots, never to the whole cast;
   4. a ray is also done once cleared past the exit plane (no geometry beyond it, at the
      open end) or past `max_distance` (the lidar's cut-off): no hit; and when both sweeps
      have left the tunnel, every geom has been tested, so what is still open hit nothing.
@@ -109,7 +113,7 @@ class Scene:
     capsules. The last box (and capsule, if any) is always dead: lists pad with it.
     Cells (module doc): centres (K, 3), box and capsule lists (K, Lb), (K, Lc) of
     indices into the box and capsule arrays for REACH, and wide ones for 2 x REACH, the
-    common radius (m), the exit plane
+    common radius (m), the largest geom's bounding radius (m), the exit plane
     (point, unit normal; no geometry beyond it).
     """
 
@@ -128,6 +132,7 @@ class Scene:
     wide_boxes: jax.Array  # (K, Wb) int32: the lists for 2 x REACH
     wide_caps: jax.Array  # (K, Wc) int32
     radius: jax.Array  # ()
+    bound: jax.Array  # (): every listed geom lies within 2 bound of its list's ball
     exit_point: jax.Array  # (3,)
     exit_normal: jax.Array  # (3,)
 
@@ -198,6 +203,7 @@ def _scene_arrays(world):
     return dict(box=(ids[box], pos[box], rot[box], size[box], albedo[box]),
                 cap=(ids[cap], pos[cap], rot[cap], size[cap][:, :2], albedo[cap]),
                 cells=cell_centre, radius=radius, exit=(exit_point, exit_normal),
+                bound=float(bound.max(initial=0.0)),
                 lists=[split(level) for level in lists])
 
 
@@ -253,6 +259,7 @@ def scene_of(world, size: tuple | None = None) -> Scene:
         wide_boxes=table(wide_b, widths[2], boxes - 1),
         wide_caps=table(wide_c, widths[3], capsules - 1),
         radius=jnp.float32(a["radius"]),
+        bound=jnp.float32(a["bound"]),
         exit_point=jnp.asarray(exit_point, jnp.float32),
         exit_normal=jnp.asarray(exit_normal, jnp.float32),
     )
@@ -435,56 +442,76 @@ def _cast_cells(s: Scene, origin, directions, max_distance, kernel):
     cleared = grow(jnp.zeros(n), directions, s.cell_centre[home], near_ball)
     done = (best <= cleared) | (cleared >= stop)
 
-    def test(state, idx, boxes, caps, centre, radius):
-        """Test the rays `idx` (padded with n) against one shared list."""
-        best, col, cleared, done = state
-        take = lambda a: jnp.take(a, idx, axis=0, mode="clip")
-        put = lambda a, v: a.at[idx].set(v, mode="drop")
-        dirs = take(directions)
-        t, c = _listed_hits(s, boxes, caps, origin, dirs, kernel)
-        old = take(best)
-        t_best, grown = jnp.minimum(old, t), grow(take(cleared), dirs, centre, radius)
-        finished = (t_best <= grown) | (grown >= take(stop))
-        return (put(best, t_best), put(col, jnp.where(t < old, c, take(col))),
-                put(cleared, grown), put(done, finished))
-
-    # the open rays (a lidar scan's few long beams, a camera's view down the tunnel)
-    # against the home cell's wide list, shared: a quarter of the rays at most
-    slots = min(n, max(8, -(-n // 4)))
-    state = test((best, col, cleared, done), jnp.nonzero(~done, size=slots, fill_value=n)[0],
-                 s.wide_boxes[home], s.wide_caps[home], s.cell_centre[home], wide_ball)
-    # then sweep cells outwards from home, forward and back in turn, every 2 x REACH of
-    # centreline, each against all rays still open (a few slots at a time); once both
-    # sweeps have left the tunnel every geom has been tested and what is open missed
+    # The open rays (a lidar scan's few long beams, a camera's view down the tunnel) are
+    # compacted, `group` at a time, and each group sweeps on its own small arrays: the
+    # home cell's wide list, then the wide lists of the cells outwards from home, forward
+    # and back in turn, every 2 x REACH of centreline, `slots` rays per round. Once both
+    # sweeps have left the tunnel every geom has been tested and what is open missed. A
+    # batch of casts (vmap) runs each loop as long as its longest member, so per-round
+    # work is kept to the group, not the cast.
+    group = min(n, max(8, -(-n // 8)))
+    slots = min(group, max(8, -(-n // 64)))
     step = max(1, int(2 * REACH // CELL))
 
-    def sweep(carry, slots, enough):
+    def sweep(state, dirs, stop):
+        """Sweep one group: state (best, col, cleared, done), dirs and stop of its rays."""
+        m = dirs.shape[0]
+
+        def test(state, idx, cell):
+            """Test the rays `idx` (padded with m) against the wide list of `cell`."""
+            best, col, cleared, done = state
+            take = lambda a: jnp.take(a, idx, axis=0, mode="clip")
+            put = lambda a, v: a.at[idx].set(v, mode="drop")
+            d = take(dirs)
+            t, c = _listed_hits(s, s.wide_boxes[cell], s.wide_caps[cell], origin, d, kernel)
+            old = take(best)
+            t_best, grown = jnp.minimum(old, t), grow(take(cleared), d, s.cell_centre[cell],
+                                                      wide_ball)
+            finished = (t_best <= grown) | (grown >= take(stop))
+            return (put(best, t_best), put(col, jnp.where(t < old, c, take(col))),
+                    put(cleared, grown), put(done, finished))
+
+        def drain(state, cell):
+            """Test the open rays that enter the cell's ball, grown by the largest geom's
+            diameter, before their best hit and their stop, `slots` at a time. For the
+            others the test changes nothing (every listed geom lies inside that ball, so
+            any hit on one is farther; and their cleared distance cannot grow), so a view
+            down the tunnel costs nothing where the sweep turns back."""
+            def body(c):
+                state, pending = c
+                idx = jnp.nonzero(pending, size=slots, fill_value=m)[0]
+                state = test(state, idx, cell)
+                return state, pending.at[idx].set(False, mode="drop") & ~state[3]
+
+            enter, _ = _ball_span(origin, dirs, s.cell_centre[cell], wide_ball + 2 * s.bound)
+            pending = ~state[3] & (enter < jnp.minimum(state[0], stop))
+            return lax.while_loop(lambda c: jnp.any(c[1]), body, (state, pending))[0]
+
         def cond(c):
-            (_, _, _, done), _, fwd, back, _ = c
-            return jnp.any(~done) & ((fwd < n_cells) | (back >= 0)) & enough(done)
+            (_, _, _, done), fwd, back, _ = c
+            return jnp.any(~done) & ((fwd < n_cells) | (back >= 0))
 
         def body(c):
-            state, pending, fwd, back, forward = c
+            state, fwd, back, forward = c
             go_fwd = (forward & (fwd < n_cells)) | (back < 0)
-            cell = jnp.where(go_fwd, fwd, back)
-            idx = jnp.nonzero(pending, size=slots, fill_value=n)[0]
-            state = test(state, idx, s.wide_boxes[cell], s.wide_caps[cell],
-                         s.cell_centre[cell], wide_ball)
-            pending = pending.at[idx].set(False, mode="drop") & ~state[3]
-            moved = ~jnp.any(pending)  # every open ray has seen this cell: on to the next
-            fwd = jnp.where(moved & go_fwd, fwd + step, fwd)
-            back = jnp.where(moved & ~go_fwd, back - step, back)
-            return (state, jnp.where(moved, ~state[3], pending), fwd, back,
-                    jnp.where(moved, ~forward, forward))
+            state = drain(state, jnp.where(go_fwd, fwd, back))
+            return (state, jnp.where(go_fwd, fwd + step, fwd),
+                    jnp.where(go_fwd, back, back - step), ~forward)
 
-        return lax.while_loop(cond, body, carry)
+        state = drain(state, home)
+        return lax.while_loop(cond, body, (state, home + step, home - step,
+                                           jnp.bool_(True)))[0]
 
-    carry = (state, ~state[3], home + step, home - step, jnp.bool_(True))
-    few = max(8, -(-n // 64))
-    if few < n // 8:  # many slots while many rays are open, then few for the long tail
-        carry = sweep(carry, -(-n // 8), lambda done: jnp.sum(~done) > few)
-    carry = sweep(carry, min(n, few), lambda done: True)
-    best, col = carry[0][0], carry[0][1]
+    def next_group(c):
+        best, col, done = c
+        idx = jnp.nonzero(~done, size=group, fill_value=n)[0]
+        take = lambda a: jnp.take(a, idx, axis=0, mode="clip")
+        state = (take(best), take(col), take(cleared), take(done) | (idx == n))
+        best_g, col_g, _, _ = sweep(state, take(directions), take(stop))
+        put = lambda a, v: a.at[idx].set(v, mode="drop")
+        return put(best, best_g), put(col, col_g), put(done, True)  # swept: final
+
+    best, col, _ = lax.while_loop(lambda c: jnp.any(~c[2]), next_group, (best, col, done))
     best = jnp.where(best <= max_distance, best, jnp.inf)
     return best, jnp.where(jnp.isinf(best), -1, col)
 
