@@ -46,10 +46,21 @@ def split_batch(image, name: str = "image"):
     return lead, core
 
 
+def as_float32(x):
+    """`x` as a JAX array, float dtypes as float32 (the runtime's rule): a float16 frame is
+    quantised from float32 as its NumPy twin is, and a big-endian or long double array,
+    which JAX cannot take, is converted on the host."""
+    if isinstance(x, np.ndarray) and x.dtype.kind == "f" and x.dtype != np.float32:
+        with np.errstate(over="ignore"):
+            x = x.astype(np.float32)
+    x = jnp.asarray(x)
+    return x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+
 def map_images(fn, image, name: str = "image"):
     """Apply the single-image `fn` over any leading batch dims of `image` with vmap."""
     lead, core = split_batch(image, name)
-    image = jnp.asarray(image)
+    image = as_float32(image)
     if not lead:
         return fn(image)
     flat = image.reshape((-1,) + core)
@@ -82,7 +93,8 @@ def grey_levels(image) -> jax.Array:
     if image.dtype == jnp.uint8:
         levels = image.astype(jnp.int32)
     else:
-        levels = jnp.round(jnp.clip(image, 0.0, 1.0) * 255.0).astype(jnp.int32)
+        levels = jnp.round(jnp.clip(image.astype(jnp.float32), 0.0, 1.0) * 255.0)
+        levels = levels.astype(jnp.int32)
     if levels.ndim == 2:
         return levels
     if levels.shape[-1] == 1:

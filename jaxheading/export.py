@@ -30,13 +30,16 @@ def _method_of(params) -> schema.Method:
 
 def estimator_from_params(params, model=None) -> dict:
     """The bundle's `estimator` dict: every field of `params` (and, for the CNN, the
-    architecture of `model`, whose input size then fixes `size`)."""
+    architecture of `model`, whose input size must be the params' `size`)."""
     spec = _method_of(params)
     estimator = settings_of(params)
     if "arch" in spec.keys:
         if model is not None:
+            if estimator["size"] != model.arch.size:  # as `cnn_heading` refuses the pair
+                raise BundleError(f"params size {estimator['size']} px, but the model takes "
+                                  f"{model.arch.size} px images: make the params with "
+                                  f"size={model.arch.size}")
             estimator["arch"] = model.arch.to_dict()
-            estimator["size"] = model.arch.size  # the network fixes its input size
         else:
             estimator["arch"] = spec.setting("arch").default
     return check_estimator(spec.name, estimator)

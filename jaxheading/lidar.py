@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxheading import rate as _rate
+from jaxheading._image import as_float32
 from jaxheading.params import params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import conventions, ros
@@ -175,8 +176,7 @@ def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
     Returns:
       `LidarResult` whose fields carry the leading batch dims of `ranges`.
     """
-    ranges = jnp.asarray(ranges)
-    angles = jnp.asarray(angles)
+    ranges, angles = as_float32(ranges), as_float32(angles)
     for name, values in (("ranges", ranges), ("angles", angles)):
         if not jnp.issubdtype(values.dtype, jnp.floating):  # bfloat16 is a float here
             ros.check_numbers(values.dtype, name)  # the runtime's rule: no bools, no complex
@@ -212,15 +212,15 @@ def lidar_heading_laserscan(params: LidarParams, ranges, angle_min, angle_increm
     and in [0, 1e4] m is ignored, and a pair that is not min < max gives way to the params'.
     They may be traced (a batch of messages under vmap).
     """
-    ranges = jnp.asarray(ranges)
+    ranges = as_float32(ranges)
     if ranges.ndim < 1:
         raise ValueError(f"ranges must be (..., N), got shape {ranges.shape}")
     n = ranges.shape[-1]
-    # the runtime's rule for every value known now (NumPy and JAX scalars too); traced
-    # ones are unchecked
-    if not any(isinstance(v, jax.core.Tracer) or np.ndim(v) for v in (angle_min,
-                                                                      angle_increment)):
-        ros.check_sweep(float(angle_min), float(angle_increment), n)
+    # the runtime's rule for every value known now (NumPy and JAX scalars and arrays);
+    # traced ones are unchecked
+    if not any(isinstance(v, jax.core.Tracer) for v in (angle_min, angle_increment)):
+        for start, step in np.broadcast(np.asarray(angle_min), np.asarray(angle_increment)):
+            ros.check_sweep(float(start), float(step), n)
     angles = angle_min + angle_increment * jnp.arange(n, dtype=jnp.float32)
     if range_min is not None or range_max is not None:
         lo, hi = conventions.scan_limits(range_min, range_max, params.range_min,

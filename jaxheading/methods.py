@@ -59,9 +59,13 @@ def names() -> tuple[str, ...]:
     return schema.method_names()
 
 
-@functools.cache
 def get(name: str) -> Estimator:
     """The registry entry of `name` (ValueError listing the methods otherwise)."""
+    return _entry(schema.method(name).name)  # checked before the cache hashes it
+
+
+@functools.cache
+def _entry(name: str) -> Estimator:
     spec = schema.method(name)
     module, function = spec.jax.split(":")
     return Estimator(spec, params_class(name), getattr(importlib.import_module(module), function))

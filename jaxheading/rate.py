@@ -44,6 +44,7 @@ def centroid_to_yaw_rate(sx, alpha=IMAGE_WIDTH, beta=BETA_CONTOUR, max_yaw_rate=
     Returns:
       psi_dot with the broadcast shape of the inputs, float32.
     """
+    schema.check_rate(alpha, beta, max_yaw_rate)
     sx = jnp.asarray(sx, jnp.float32)
     s = sx / jnp.maximum(jnp.asarray(alpha, jnp.float32), _TINY)
     rate = -(s - 0.5) / jnp.maximum(jnp.asarray(beta, jnp.float32), _TINY)

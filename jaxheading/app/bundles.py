@@ -67,6 +67,9 @@ def _export(args):
             model = load_model(args.weights, estimator["size"])
         except ValueError as err:
             raise CliError(None, err, DATA) from None  # names the file
+        if settings.get("size", model.arch.size) != model.arch.size:
+            raise ValueError(f"--size {settings['size']}: the network in {args.weights} takes "
+                             f"{model.arch.size} px images (leave --size out to use it)")
         estimator.update(arch=model.arch.to_dict(), size=model.arch.size)
         weights = {"cnn": weights_dict(model)}
     elif args.weights:

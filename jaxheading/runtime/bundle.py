@@ -201,7 +201,10 @@ def _as_arrays(name, arrays, where: str) -> dict[str, np.ndarray]:
         problem = _key_problem(key)
         if problem:
             raise BundleError(f"{where}: weights {name!r}: array key {key!r} {problem}")
-        array = np.asarray(value)
+        # a read-only copy: the weights checked are the weights used, whatever the
+        # caller's arrays do afterwards
+        array = np.array(value)
+        array.setflags(write=False)
         if array.dtype.hasobject or array.dtype.kind not in "biuf":
             raise BundleError(f"{where}: weights {name!r}: array {key} has dtype "
                               f"{array.dtype}; only numeric arrays are stored (never pickles)")
@@ -564,9 +567,9 @@ def _check_entry(name, entry, where: str) -> tuple[str, str, dict[str, tuple]]:
     if not (isinstance(digest, str) and _SHA256.fullmatch(digest)):
         raise BundleError(f"{where}: weights.{name}.sha256 must be 64 lowercase hex digits, "
                           f"got {digest!r}"[:300])
-    if not isinstance(shapes, dict):
-        raise BundleError(f"{where}: weights.{name}.arrays must be an object {{key: shape}}, "
-                          f"got {type(shapes).__name__}")
+    if not isinstance(shapes, dict) or not shapes:
+        raise BundleError(f"{where}: weights.{name}.arrays must be a non-empty object "
+                          f"{{key: shape}}, got {shapes!r}"[:300])
     for key, shape in shapes.items():
         problem = _key_problem(key)
         if problem:

@@ -138,6 +138,7 @@ def centroid_to_yaw_rate(sx, alpha, beta, max_yaw_rate):
     psi_dot = clip(-(sx / alpha - 0.5) / beta, +-max_yaw_rate), float32, any shape of sx;
     sx in px with alpha the image width, or sx in [0, 1] with alpha = 1 (the CNN).
     """
+    schema.check_rate(alpha, beta, max_yaw_rate)
     sx = np.asarray(sx, _F32)
     s = sx / np.maximum(_F32(alpha), _F32(_TINY))
     rate = -(s - _F32(0.5)) / np.maximum(_F32(beta), _F32(_TINY))

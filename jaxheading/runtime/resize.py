@@ -7,9 +7,10 @@ OpenCV's INTER_AREA for shrinking (tested against cv2.resize). One definition in
 keeps the two sides of the CNN's preprocessing identical.
 
 Each row's nonzero weights are one contiguous band of at most ceil(N / n) + 1 input
-pixels (2 when enlarging). `area_taps` gives that band as (index, weight) pairs, so that
-a device can resize by a few multiply-adds per output pixel instead of a dense matmul
-(`jaxheading._image.area_resize`).
+pixels (2 when enlarging). `area_taps` gives that band as (index, weight) pairs, found
+from the spans alone, and both sides resize by those few multiply-adds per output pixel
+(`resize_area` here, `jaxheading._image.area_resize` on a device): no dense matrix, which
+for a 2 x 4e6 px frame would be gigabytes, and no GEMM over mostly zeros.
 """
 
 from __future__ import annotations
@@ -21,35 +22,46 @@ import numpy as np
 __all__ = ["area_weights", "area_taps", "resize_area"]
 
 
-@lru_cache(maxsize=64)
-def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+def _overlap(n_in: int, n_out: int, j):
+    """Fraction of input pixel j (broadcast against the output rows) covered by each
+    output pixel, normalised along the last axis."""
     scale = n_in / n_out
     lo = np.arange(n_out)[:, None] * scale
-    hi = lo + scale
-    j = np.arange(n_in)[None, :]
-    overlap = np.clip(np.minimum(hi, j + 1) - np.maximum(lo, j), 0.0, None)
-    weights = overlap / overlap.sum(axis=1, keepdims=True)
-    weights = weights.astype(np.float32)
+    overlap = np.clip(np.minimum(lo + scale, j + 1) - np.maximum(lo, j), 0.0, None)
+    return overlap / overlap.sum(axis=1, keepdims=True)
+
+
+@lru_cache(maxsize=8)
+def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+    weights = _overlap(n_in, n_out, np.arange(n_in)[None, :]).astype(np.float32)
     weights.setflags(write=False)
     return weights
 
 
-def area_weights(n_in: int, n_out: int) -> np.ndarray:
-    """(n_out, n_in) float32 area-resampling matrix (read-only; rows sum to 1)."""
+def _check_sizes(n_in, n_out) -> None:
     if not (isinstance(n_in, int) and isinstance(n_out, int) and n_in >= 1 and n_out >= 1):
         raise ValueError(f"sizes must be ints >= 1, got {n_in!r} -> {n_out!r}")
+
+
+def area_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) float32 area-resampling matrix (read-only; rows sum to 1)."""
+    _check_sizes(n_in, n_out)
     return _area_weights(n_in, n_out)
 
 
 @lru_cache(maxsize=64)
 def _area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
-    weights = _area_weights(n_in, n_out)
-    nonzero = weights > 0
-    first = nonzero.argmax(axis=1)
-    index = first[:, None] + np.arange(int(nonzero.sum(axis=1).max()))
-    inside = index < n_in
+    # the band is found from the spans, never from the dense (n_out, n_in) matrix: a
+    # 2 x 4e6 px frame's would be gigabytes
+    scale = n_in / n_out
+    lo = np.arange(n_out) * scale
+    first = np.minimum(np.floor(lo), n_in - 1).astype(np.int64)
+    last = np.minimum(np.ceil(lo + scale), n_in).astype(np.int64)  # one past the band
+    index = first[:, None] + np.arange(int((last - first).max()))
+    inside = index < np.minimum(last, n_in)[:, None]
+    tap = np.where(inside, _overlap(n_in, n_out, np.where(inside, index, -2)), 0.0)
     index = np.minimum(index, n_in - 1).astype(np.int32)
-    tap = np.where(inside, np.take_along_axis(weights, index, 1), 0.0).astype(np.float32)
+    tap = tap.astype(np.float32)
     for a in (index, tap):
         a.setflags(write=False)
     return index, tap
@@ -58,15 +70,29 @@ def _area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
 def area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
     """`area_weights(n_in, n_out)` as its nonzero band: input indices (n_out, K) int32 and
     their weights (n_out, K) float32 (0 past the band's end), K the widest band."""
-    area_weights(n_in, n_out)  # validates the sizes
+    _check_sizes(n_in, n_out)
     return _area_taps(n_in, n_out)
 
 
+def _resize_axis(x: np.ndarray, axis: int, size: int) -> np.ndarray:
+    index, tap = area_taps(x.shape[axis], size)
+    shape = (size, 1) if axis == 0 else (size,)
+    out = None
+    for k in range(index.shape[1]):  # as `jaxheading._image.area_resize` adds them
+        term = np.take(x, index[:, k], axis=axis) * tap[:, k].reshape(shape)
+        out = term if out is None else out + term
+    return out
+
+
 def resize_area(grey: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(H, W) grey image (any real dtype) -> (height, width) float32 by area averaging."""
+    """(H, W) grey image (any real dtype) -> (height, width) float32 by area averaging:
+    the weights' bands, rows then columns as on the device, unless that order's middle
+    image would be larger than both ends (a 2 x 100000 px frame enlarged to 128 rows),
+    so that memory stays of the input's and the output's size."""
     grey = np.asarray(grey, np.float32)
     if grey.ndim != 2:
         raise ValueError(f"expected a (H, W) grey image, got shape {grey.shape}")
-    rows = area_weights(grey.shape[0], height)
-    cols = area_weights(grey.shape[1], width)
-    return rows @ grey @ cols.T
+    ends = max(grey.size, height * width)
+    if height * grey.shape[1] <= ends:
+        return _resize_axis(_resize_axis(grey, 0, height), 1, width)
+    return _resize_axis(_resize_axis(grey, 1, width), 0, height)

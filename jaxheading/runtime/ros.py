@@ -140,8 +140,11 @@ def check_sweep(angle_min: float, increment: float, beams: int, kind: str = "sca
     if not (np.isfinite(as_f32[0]) and np.isfinite(as_f32[1])) or abs(as_f32[1]) < FLT_MIN:
         raise ValueError(f"{kind} angle_min {angle_min} and angle_increment {increment} "
                          f"must be finite, the increment non-zero")
+    # a full turn's last beam may sit on its first (span 2 pi): half an increment of slack
+    # for rounding, not the whole one that let a 361st degree count beam 0 twice
     turn = 2 * math.pi
-    if abs(angle_min) > turn + 1e-6 or abs(increment) * (beams - 1) > turn + abs(increment):
+    if (abs(angle_min) > turn + 1e-6
+            or abs(increment) * (beams - 1) > turn + 0.5 * abs(increment)):
         raise ValueError(f"{kind} angle_min {angle_min:g} and angle_increment {increment:g} "
                          f"over {beams} beams are no 2D lidar's sweep: it starts within "
                          f"+-2 pi and spans at most one turn")
@@ -192,6 +195,9 @@ def laserscan_arrays(msg, clockwise: bool = False) -> dict:
 
 def _as_bytes(data, kind: str) -> np.ndarray:
     """The data field as a flat uint8 array (bytes, bytearray, list, array.array, ndarray)."""
+    if isinstance(data, memoryview) and data.format not in ("B", "b", "c"):
+        raise TypeError(f"{kind} data must be bytes; got a memoryview of format "
+                        f"{data.format!r} (its items are not bytes)")
     if isinstance(data, (bytes, bytearray, memoryview)):
         try:
             return np.frombuffer(data, dtype=np.uint8)

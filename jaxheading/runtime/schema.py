@@ -126,6 +126,19 @@ def _positive(value) -> float:
     return value
 
 
+def _scattering(value) -> float:
+    """theta of eq. 2, 1/m: it only scales the depth map, -ln(T) / theta with -ln(T) in
+    [0, -ln(t_min)] <= 87.4, and K-means is blind to scale, but only while the map and its
+    squared distances stay normal float32 numbers: 1e-38 made every depth inf (one
+    cluster, a valid centred command) and 3e38 made them subnormal (XLA flushes those to 0,
+    NumPy does not). [1e-6, 1e6] is any medium's range, clean air to dense smoke, and
+    more."""
+    value = _real(value)
+    if not SCATTERING[0] <= value <= SCATTERING[1]:
+        raise SettingError(f"a number in [{SCATTERING[0]:g}, {SCATTERING[1]:g}] 1/m")
+    return value
+
+
 def _below_one(value) -> float:
     value = _positive(value)
     if not value < 1:
@@ -203,6 +216,8 @@ def _sector(value) -> list:
 
 # `Setting.holds`: each kind's rule on float32 arrays (traced settings pass `check`
 # unseen). NaN fails every comparison.
+SCATTERING = (1e-6, 1e6)  # 1/m: the bounds of `_scattering`
+
 _HOLDS = {
     _real: lambda v: abs(v) <= _FLOAT32_MAX,
     _positive: lambda v: (v >= conventions.FLT_MIN) & (v <= _FLOAT32_MAX),
@@ -210,6 +225,7 @@ _HOLDS = {
     _yaw_rate: lambda v: (v >= conventions.FLT_MIN) & (v <= LIMITS["yaw_rate"]),
     _non_negative: lambda v: (v >= 0) & (v <= _FLOAT32_MAX),
     _fraction: lambda v: (v > 0) & (v <= 1),
+    _scattering: lambda v: (v >= SCATTERING[0]) & (v <= SCATTERING[1]),
     _distance: lambda v: (v >= 0) & (v <= conventions.MAX_RANGE),
     _reach: lambda v: (v >= conventions.FLT_MIN) & (v <= conventions.MAX_RANGE),
     _sector: lambda lo, hi: ((lo < hi) & (-math.pi - _SECTOR_SLACK <= lo)
@@ -525,7 +541,7 @@ _DEPTH = Method(
         Setting("omega", 0.95, "", "haze kept by the dark channel prior (He et al.)", _fraction),
         Setting("t_min", 0.1, "", "lower clip of the transmission: keeps -ln(T) finite",
                 _below_one),
-        Setting("scattering", 1.0, "1/m", "theta of eq. 2; scales D only", _positive),
+        Setting("scattering", 1.0, "1/m", "theta of eq. 2; scales D only", _scattering),
         Setting("patch", 15, "px", "dark-channel min filter (odd)",
                 lambda v: _odd(v, LIMITS["window"]), static=True),
         Setting("closing_size", 15, "px", "square structuring element of the closing (odd)",
@@ -583,6 +599,19 @@ def camera_methods() -> tuple[str, ...]:
 
 def method(name) -> Method:
     """The registry entry of `name`; SettingError listing the methods otherwise."""
-    if name not in METHODS:
+    if not isinstance(name, str) or name not in METHODS:
         raise SettingError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
     return METHODS[name]
+
+
+def check_rate(alpha, beta, max_yaw_rate) -> None:
+    """SettingError for an `alpha`, `beta` or `max_yaw_rate` of section 2.2.4's map that is
+    a known number outside its setting's rule (a negative limit made every centroid a full
+    turn). Arrays and traced values pass: the estimators' gate makes those no command."""
+    rules = METHODS["contour"]
+    for name, value in (("alpha", alpha), ("beta", beta), ("max_yaw_rate", max_yaw_rate)):
+        if isinstance(value, numbers.Real):  # Python and NumPy numbers, not arrays
+            try:
+                rules.setting(name).check(value)
+            except SettingError as bad:
+                raise SettingError(f"{name} must be {bad}, got {value!r}"[:300]) from None

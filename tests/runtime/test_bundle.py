@@ -279,8 +279,10 @@ def exported(tmp_path_factory):
     d = tmp_path_factory.mktemp("exported")
     model = HeadingCNN(Architecture.from_dict(SMALL_ARCH), rngs=nnx.Rngs(4))
     for method in METHODS:
-        export_bundle(d / method, default_params(method),
-                      model=model if method == "cnn" else None)
+        params = default_params(method)
+        if method == "cnn":  # the params the network takes (export refuses others)
+            params = params.replace(size=model.arch.size)
+        export_bundle(d / method, params, model=model if method == "cnn" else None)
     frame = tunnel_frame(160, 120, yaw=-0.2, seed=1)  # open end on the left: turn left
     ranges, angles = tunnel_scan(yaw=-0.2, noise=0.01, seed=1)
     return d, frame, ranges, angles, _jax_rates(frame, ranges, angles, model)
