@@ -567,9 +567,12 @@ def _check_entry(name, entry, where: str) -> tuple[str, str, dict[str, tuple]]:
     if not (isinstance(digest, str) and _SHA256.fullmatch(digest)):
         raise BundleError(f"{where}: weights.{name}.sha256 must be 64 lowercase hex digits, "
                           f"got {digest!r}"[:300])
-    if not isinstance(shapes, dict) or not shapes:
+    if not isinstance(shapes, dict):
+        raise BundleError(f"{where}: weights.{name}.arrays must be an object {{key: shape}}, "
+                          f"got {type(shapes).__name__}")
+    if not shapes:  # as `write_bundle` refuses an empty set
         raise BundleError(f"{where}: weights.{name}.arrays must be a non-empty object "
-                          f"{{key: shape}}, got {shapes!r}"[:300])
+                          f"{{key: shape}}, got {{}}")
     for key, shape in shapes.items():
         problem = _key_problem(key)
         if problem:
