@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxheading.runtime import conventions
-from jaxheading.runtime.resize import area_taps
+from jaxheading.runtime.resize import apply_taps
 
 # BT.601 luma in 15-bit fixed point, as OpenCV >= 5 computes cv2.COLOR_RGB2GRAY on uint8
 # (0.299, 0.587, 0.114) * 2^15. OpenCV 4 used 14 bits and differs by +-1 on ~0.3% of colours.
@@ -205,12 +205,5 @@ def area_resize(x, height: int, width: int):
     columns) rather than as dense matmuls, which a GPU runs as GEMMs over mostly zeros
     (BENCHMARKS.md). Equal to the dense form to float32 rounding; differentiable in x."""
     for axis, size in ((0, height), (1, width)):
-        index, tap = area_taps(x.shape[axis], size)
-        shape = (size,) + (1,) * (x.ndim - 1 - axis)  # broadcast over the later axes
-        out = None
-        for k in range(index.shape[1]):
-            term = jnp.take(x, jnp.asarray(index[:, k]), axis=axis) * jnp.asarray(
-                tap[:, k]).reshape(shape)
-            out = term if out is None else out + term
-        x = out
+        x = apply_taps(x, axis, size, jnp)
     return x

@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["area_weights", "area_taps", "resize_area"]
+__all__ = ["area_weights", "area_taps", "apply_taps", "resize_area"]
 
 
 def _overlap(n_in: int, n_out: int, j):
@@ -58,7 +58,7 @@ def _area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
     first = np.minimum(np.floor(lo), n_in - 1).astype(np.int64)
     last = np.minimum(np.ceil(lo + scale), n_in).astype(np.int64)  # one past the band
     index = first[:, None] + np.arange(int((last - first).max()))
-    inside = index < np.minimum(last, n_in)[:, None]
+    inside = index < last[:, None]
     tap = np.where(inside, _overlap(n_in, n_out, np.where(inside, index, -2)), 0.0)
     index = np.minimum(index, n_in - 1).astype(np.int32)
     tap = tap.astype(np.float32)
@@ -74,12 +74,14 @@ def area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
     return _area_taps(n_in, n_out)
 
 
-def _resize_axis(x: np.ndarray, axis: int, size: int) -> np.ndarray:
+def apply_taps(x, axis: int, size: int, xp=np):
+    """Axis `axis` of `x` area-resized to `size`: its bands' few multiply-adds, in the one
+    order both sides add them (`xp`: numpy here, jax.numpy on a device)."""
     index, tap = area_taps(x.shape[axis], size)
-    shape = (size, 1) if axis == 0 else (size,)
+    shape = (size,) + (1,) * (x.ndim - 1 - axis)  # broadcast over the later axes
     out = None
-    for k in range(index.shape[1]):  # as `jaxheading._image.area_resize` adds them
-        term = np.take(x, index[:, k], axis=axis) * tap[:, k].reshape(shape)
+    for k in range(index.shape[1]):
+        term = xp.take(x, index[:, k], axis=axis) * tap[:, k].reshape(shape)
         out = term if out is None else out + term
     return out
 
@@ -94,5 +96,5 @@ def resize_area(grey: np.ndarray, height: int, width: int) -> np.ndarray:
         raise ValueError(f"expected a (H, W) grey image, got shape {grey.shape}")
     ends = max(grey.size, height * width)
     if height * grey.shape[1] <= ends:
-        return _resize_axis(_resize_axis(grey, 0, height), 1, width)
-    return _resize_axis(_resize_axis(grey, 1, width), 0, height)
+        return apply_taps(apply_taps(grey, 0, height), 1, width)
+    return apply_taps(apply_taps(grey, 1, width), 0, height)

@@ -214,10 +214,10 @@ def _sector(value) -> list:
     return [lo, hi]
 
 
-# `Setting.holds`: each kind's rule on float32 arrays (traced settings pass `check`
-# unseen). NaN fails every comparison.
 SCATTERING = (1e-6, 1e6)  # 1/m: the bounds of `_scattering`
 
+# `Setting.holds`: each kind's rule on float32 arrays (traced settings pass `check`
+# unseen). NaN fails every comparison.
 _HOLDS = {
     _real: lambda v: abs(v) <= _FLOAT32_MAX,
     _positive: lambda v: (v >= conventions.FLT_MIN) & (v <= _FLOAT32_MAX),
