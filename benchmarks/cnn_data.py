@@ -3,7 +3,7 @@ from the training tunnels, labelled (method a on the 512x512 resize) and resized
 CNN's input, without the training step. Optionally its device time by kernel.
 
     python -m benchmarks.cnn_data [--smoke] [--size 640x480] [--batch 256] [--chunks 32]
-                                  [--seeds 100-115] [--profile]
+                                  [--seeds 100-115] [--profile] [--hlo FILE]
 
 The streamed training step of `benchmarks.gpu` (section 4) is this plus the step; this
 script times the part that renders, to compare trees or chunk sizes. Timing: median of
@@ -34,6 +34,7 @@ def main(argv=None):
     parser.add_argument("--min-time", type=float, default=1.0)
     parser.add_argument("--profile", action="store_true", help="device time by kernel")
     parser.add_argument("--out", default="/tmp/cnn_data", help="folder for the trace")
+    parser.add_argument("--hlo", default=None, help="file for the last chunk's compiled HLO")
     args = parser.parse_args(argv)
     width, height = (64, 48) if args.smoke else (int(v) for v in args.size.split("x"))
     batch = 4 if args.smoke else args.batch
@@ -54,6 +55,9 @@ def main(argv=None):
         print(json.dumps({"name": "sample_batch", "size": f"{width}x{height}", "batch": batch,
                           "chunk": chunk, "s": t, "compile_s": compile_s,
                           "images_per_s": batch / t}), flush=True)
+    if args.hlo:  # what the profile's fusion names stand for
+        with open(args.hlo, "w") as f:
+            f.write(draw.lower(keys[1]).compile().as_text())
     if args.profile:
         rows = kernel_profile(lambda: jax.block_until_ready(draw(keys[1])), 2, args.out,
                               top=30)

@@ -2,7 +2,7 @@
 device time by kernel (`_timing.kernel_profile`), and optionally `mjx.step` alone.
 
     python -m benchmarks.loop_profile [--method lidar] [--batches 65536] [--profile 65536]
-                                      [--physics] [--duration 2] [--out DIR]
+                                      [--physics] [--duration 2] [--out DIR] [--hlo FILE]
 
 The flight is `benchmarks.raycast --loops`' (2 s episodes, the same keys per batch);
 each batch's per-drone progress is saved in `--out` so that two trees (a before and an
@@ -45,6 +45,7 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=2.0, help="s per episode")
     p.add_argument("--min-time", type=float, default=1.0, help="s of repeats per case")
     p.add_argument("--out", default=None, help="folder for the progress arrays")
+    p.add_argument("--hlo", default=None, help="file for the compiled flight's HLO text")
     args = p.parse_args(argv)
     world = make_world(PRESETS["mjolkudd"])
     camera = {} if args.method == "lidar" else {"camera": CameraParams(width=160, height=120)}
@@ -67,6 +68,8 @@ def main(argv=None):
     for batch in (int(b) for b in args.batches.split(",")):
         keys = make_keys(0, batch)
         progress = timed(f"{args.method} loop", flight, keys, batch)
+        if args.hlo:  # what the profile's fusion names stand for
+            Path(args.hlo).write_text(flight.lower(keys).compile().as_text())
         if args.out:
             Path(args.out).mkdir(parents=True, exist_ok=True)
             np.save(Path(args.out) / f"progress_{args.method}_{batch}.npy", np.asarray(progress))

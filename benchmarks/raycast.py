@@ -1,5 +1,5 @@
 """Ray casters on one device, same run: `sim.rays.cast_scene` in one pass over every geom
-(brute force in XLA; the kernel's tree of spheres culls) against its culled cells, in a
+(brute force in XLA; the kernel's tree of bounds culls) against its culled cells, in a
 30 m and a 600 m tunnel; optionally `mjx.ray`. Each with the box test in XLA and, where
 asked, in the Pallas kernel (`sim.ray_kernel`).
 
@@ -9,11 +9,12 @@ asked, in the Pallas kernel (`sim.ray_kernel`).
 
 The tunnel is mjolkudd's cross-section continued to each length. The same rays (a lidar
 scan: 360 beams; a camera frame) from B random poses, cast every way; median of repeats
-after a warm-up. Distances are compared with the first caster (ties at coplanar seams
-aside they agree to float32). A batch of 0 skips a case. `--box-test` times the rays x
-boxes test alone (every box, or `--box-list home`), XLA against the kernel's variants
-(`--variants` picks some). The camera's rays are cast in the camera's tile order
-(`sim.camera.TILE`; `--tile 1x1`: rows).
+after a warm-up (`--in-flight K`: K casts dispatched per wait, the time divided by K).
+Distances are compared with the first caster (ties at coplanar seams aside they agree to
+float32). A batch of 0 skips a case. `--box-test` times the rays x boxes test alone (every
+box, or `--box-list home`), XLA against the kernel's variants (`--variants` picks some).
+The camera's rays are cast in the camera's tile order (`sim.camera.TILE`; `--tile 1x1`:
+rows). `--profile CASTER` prints that caster's device time by kernel per case.
 `--loops` flies closed loops once per kernel with the same keys. Markdown on stdout,
 progress on stderr.
 """
@@ -34,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks._timing import machine, progress, time_calls
+from benchmarks._timing import kernel_profile, machine, print_kernel_table, progress, time_calls
 
 
 def _casters(world, scene, body_dirs, with_mjx: bool, kernels=("xla",)) -> dict:
@@ -72,11 +73,11 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "xla": None,
     "pallas (default block)": {},
     "pallas, 32 rays / 1 warp": {"block": 32},
-    "pallas, every box's sphere (no groups)": {"group": 1},
+    "pallas, every box's bounds (no groups)": {"group": 1},
     "pallas, groups of 4": {"group": 4},
     "pallas, groups of 16": {"group": 16},
-    "pallas, no sphere skip": {"skip": False},
-    "pallas, the tree's spheres alone (none per box)": {"box_spheres": False},
+    "pallas, no bounds skip": {"skip": False},
+    "pallas, the tree's bounds alone (none per box)": {"box_bounds": False},
     "pallas, 64 rays / 1 warp": {"block": 64, "warps": 1},
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
@@ -192,6 +193,12 @@ def main(argv=None):
                         help="order the camera's rays in tiles WxH (default: the camera's "
                              "own, sim.camera.TILE; 1x1: rows)")
     parser.add_argument("--min-time", type=float, default=1.0, help="s of repeats per case")
+    parser.add_argument("--in-flight", type=int, default=1,
+                        help="casts dispatched before each wait (1: every cast waited for; "
+                             "more: the device's throughput without the host's gap)")
+    parser.add_argument("--profile", default="",
+                        help="caster whose device time by kernel to print per case, e.g. "
+                             "'every geom (pallas)'")
     args = parser.parse_args(argv)
     from jaxheading.sim.camera import TILE, CameraParams, pixel_rays, to_tiles
     from jaxheading.sim.lidar import beam_angles
@@ -257,19 +264,29 @@ def main(argv=None):
             out = {}
             for label, fn in fns.items():
                 f = jax.jit(jax.vmap(fn))
-                call = lambda f=f, q=qpos: jax.block_until_ready(f(q))
+
+                def call(f=f, q=qpos, k=args.in_flight):
+                    for _ in range(k - 1):
+                        f(q)
+                    return jax.block_until_ready(f(q))
+
                 t0 = time.perf_counter()
                 call()  # compile and warm up
                 progress(f"{length:g} m {name} {label}: compiled and ran once in "
                          f"{time.perf_counter() - t0:.1f} s")
                 t = time_calls(call, min_time=args.min_time, min_reps=3)["median_s"]
+                t /= args.in_flight
                 out[label] = (t, np.asarray(f(qpos)))
+                if label == args.profile:
+                    table = kernel_profile(call, 3, f"/tmp/raycast_profile/{length:g}", top=12)
+                    print_kernel_table(table, f"{length:g} m, {name} x {batch}, {label}")
             base = next(iter(out.values()))[1]  # the first caster is the baseline
             n_rays = batch * body_dirs.shape[0]
             for label, (t, dist) in out.items():
                 both = np.isfinite(base) & np.isfinite(dist)
                 diff = np.abs(base[both] - dist[both]).max(initial=0)
                 rows.append({"length_m": length, "case": name, "batch": batch,
+                             "in_flight": args.in_flight,
                              "boxes": size[0], "listed": size[3], "caster": label,
                              "rays_per_s": n_rays / t, "seconds": t,
                              "max_abs_diff_m": float(diff),

@@ -35,7 +35,7 @@ the nearest-cell search of each cast's origin is linear in the number of cells, 
 per sensor, not per ray. A scene no bigger than 1.25 lists (a short tunnel) is cast
 against every geom in one pass instead, which is as cheap and needs no sweep. Where the
 box test is the GPU kernel, a long scene with at most `TREE_CAPSULES` capsules is cast in
-one pass too: the kernel's tree of bounding spheres culls instead of the cells, without
+one pass too: the kernel's tree of bounding boxes culls instead of the cells, without
 the sweep's rounds of compaction (8x the cells' rays/s in a 600 m tunnel: BENCHMARKS.md).
 The result is exact from any origin (a far one just sweeps more); tests compare with
 MuJoCo's C `mj_ray`.
@@ -44,8 +44,8 @@ The hit tests are elementwise (rays x listed geoms) expressions followed by a mi
 tests for boxes, quadratics for capsules, each direction's local components written as
 three multiply-adds so XLA fuses the whole test into the reduction. On a GPU the box test
 of a shared list runs as one Pallas kernel instead (`sim.ray_kernel`: each ray in a
-register walking the list, blocks skipping groups of boxes and boxes by their bounding
-spheres), the same arithmetic at 1.2-1.8x the speed. Coplanar overlapping boxes at
+register walking the list, blocks skipping groups of boxes and boxes by their world-axis
+bounds), the same arithmetic at 1.2-1.8x the speed. Coplanar overlapping boxes at
 segment seams may report either box; the distance is the same. The hit normals
 (`scene_normals`) are written per component (`dot3`), so that XLA fuses them with the
 shading that reads them.
@@ -395,7 +395,7 @@ def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=N
     are reported as none. `kernel` (static): the box test's implementation, one of
     `ray_kernel.KERNELS` (None: `ray_kernel.RAY_KERNEL`). `route` (static): "every" (one
     pass over every geom), "cells" (culled by cells, module doc) or None: every geom
-    where the box test is the kernel (whose tree of spheres culls) and the capsules are
+    where the box test is the kernel (whose tree of bounds culls) and the capsules are
     few (`TREE_CAPSULES`) or the scene is short, else cells. Unbatched; vmap over scenes
     and origins."""
     kernel = ray_kernel.RAY_KERNEL if kernel is None else kernel

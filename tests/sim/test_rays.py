@@ -5,6 +5,7 @@ tunnel, batches of different tunnels, gradients, and flights equal to the uncull
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -99,7 +100,7 @@ def test_culled_casts_equal_mj_ray_far_and_near(world):
 @pytest.mark.parametrize("route", ["every", "cells"])
 def test_the_pallas_box_kernel_casts_equal_mj_ray(world, route):
     """The GPU's box test (sim.ray_kernel, here in Pallas's interpreter) in the culled
-    cast and in one pass over every geom (the kernel's tree of spheres culls), against
+    cast and in one pass over every geom (the kernel's tree of bounds culls), against
     MuJoCo's C mj_ray like the XLA path above."""
     origins, dirs = _rays(world, np.random.default_rng(5), n_origins=3, per=96)
     want = _assert_casts_equal_mj_ray(world, rays.scene_of(world), origins, dirs, 96,
@@ -138,16 +139,14 @@ def test_scene_normals_equal_mj_ray_normals(world):
         assert caps > 0  # pipes (capsules) among the hits
 
 
-def test_the_kernel_sphere_skip_drops_no_hit_from_far_away():
-    """Rays at box corners (on the bounding spheres) from up to 500 m away, one box and a
-    block of rays at one of its corners per cast, so a wrongly skipped box is a lost hit:
-    the kernel gives the XLA slab test's distances, and exactly what it gives without the
-    skip (the property; the XLA test is the reference for the slab arithmetic). Spheres
-    1% too small fail it. (An H200 lost such hits 300 m away with the sphere test written
-    as r^2 - |c|^2 + (c.d)^2; the CPU does not reproduce that, so the GPU benchmark's
-    difference column is the check there: BENCHMARKS.md.)"""
-    import itertools
-
+def test_the_kernel_bounds_skip_drops_no_hit_from_far_away():
+    """Rays at box corners (where a box touches its bounds) from up to 500 m away, one box
+    and a block of rays at one of its corners per cast, so a wrongly skipped box is a lost
+    hit: the kernel gives the XLA slab test's distances, and exactly what it gives without
+    the skip (the property; the XLA test is the reference for the slab arithmetic). Bounds
+    1% of the box too small fail it. (An H200 once lost such hits 300 m away with a bounding
+    sphere test written as r^2 - |c|^2 + (c.d)^2; the CPU does not reproduce that, so the
+    GPU benchmark's difference column is the check there: BENCHMARKS.md.)"""
     from jaxheading.sim import ray_kernel
 
     world = make_world(LONG)
@@ -203,12 +202,12 @@ def _camera_casts(world, scene, boxes, size, poses, seed):
 
 
 def test_the_tree_walk_gives_the_flat_walks_bits(world):
-    """The kernel's walk down a tree of spheres (groups of boxes, groups of groups, each
-    skipped by one sphere) against the walk that tests every box's sphere (group 1),
-    against the tree without the boxes' own spheres and against no skip at all: the same
-    distances and list positions to the bit, from poses all along the tunnel, for camera
-    frames and a list that is not a whole number of groups; and every node's sphere holds
-    its children's."""
+    """The kernel's walk down a tree of bounds (groups of boxes, groups of groups, each
+    skipped by one world-axis box) against the walk that tests every box's bounds (group
+    1), against the tree without the boxes' own bounds and against no skip at all: the
+    same distances and list positions to the bit, from poses all along the tunnel, for
+    camera frames and a list that is not a whole number of groups; every box's corners lie
+    inside its bounds by the margin, and every node's bounds hold its children's."""
     from jaxheading.sim import ray_kernel
 
     scene = rays.scene_of(world)
@@ -217,31 +216,43 @@ def test_the_tree_walk_gives_the_flat_walks_bits(world):
     run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
         lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
     tree, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
-    bare = run(box_spheres=False)  # the tree's spheres alone
+    bare = run(box_bounds=False)  # the tree's bounds alone
+    wide = run(group=ray_kernel.LONG_GROUP)  # as long lists walk
     group = ray_kernel.GROUP
     assert group > 1 and len(boxes) % group and ray_kernel.tree_depth(len(boxes), group) == 2
     assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, b, c, d in zip(tree, flat, plain, bare, strict=True):
-        np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(a, c)
-        np.testing.assert_array_equal(a, d)
+    for a, *others in zip(tree, flat, plain, bare, wide, strict=True):
+        for b in others:
+            np.testing.assert_array_equal(a, b)
+    # two levels of GROUP at most, else LONG_GROUP: 600 m (1,202 boxes) walks in 16s
+    assert [ray_kernel.group_for(n) for n in (61, 512, 513, 1202)] == [8, 8, 16, 16]
     params, levels = ray_kernel._tree(
         ray_kernel._box_params(*box, origin[0], rays.EXACT), group)
     assert params.shape[1] == group ** 2 * levels[-1].shape[1] and levels[-1].shape[1] <= group
-    for child, parent in zip([params[16:20], *levels], levels, strict=False):
+    # each live box's eight corners (float64, from the origin) inside its bounds, by 1 mm
+    pos, rot, half, live = (np.asarray(a, np.float64) for a in box)
+    signs = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
+    corners = (pos - np.asarray(origin[0], np.float64))[:, None] + np.einsum(
+        "kij,ksj->ksi", rot, signs * half[:, None])
+    bounds = np.asarray(params[16:22], np.float64)[:, :len(pos)].T
+    live = live.astype(bool)
+    assert np.all(corners[live] - bounds[live, None, :3] >= 1e-3 - 1e-6)
+    assert np.all(bounds[live, None, 3:] - corners[live] >= 1e-3 - 1e-6)
+    for child, parent in zip([params[16:22], *levels], levels, strict=False):
         child, parent = np.asarray(child), np.asarray(parent)
         up = np.arange(child.shape[1]) // group
-        live = child[3] >= 0
-        gap = np.linalg.norm(child[:3] - parent[:3, up], axis=0) + np.sqrt(child[3] * live)
-        assert np.all(gap[live] <= np.sqrt(parent[3, up][live]))
-        assert np.all((parent[3] < 0) == ~live.reshape(-1, group).any(1))
+        alive = np.all(child[:3] <= child[3:], axis=0)
+        assert np.all(child[:3, alive] >= parent[:3, up[alive]])
+        assert np.all(child[3:, alive] <= parent[3:, up[alive]])
+        dead_parent = ~np.all(parent[:3] <= parent[3:], axis=0)
+        assert np.array_equal(dead_parent, ~alive.reshape(-1, group).any(1))
 
 
 @pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
                     "Triton kernel (the CPU runs it interpreted, above)")
 def test_the_compiled_kernel_keeps_every_hit_from_anywhere_in_a_long_tunnel():
     """On a GPU: the middle cell's list cast from random poses all along 600 m (up to 300 m
-    away), as benchmarks.raycast --box-test does, where the first sphere test lost hits."""
+    away), as benchmarks.raycast --box-test does, where a first sphere test lost hits."""
     from jaxheading.sim import ray_kernel
 
     world = make_world(LONG)
