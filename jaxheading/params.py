@@ -25,11 +25,12 @@ __all__ = ["params_class", "default_params", "params_from_settings", "settings_o
 
 
 def _is_concrete(value) -> bool:
-    """A plain Python value the schema can check (not an array, a tracer or None)."""
-    if isinstance(value, (str, numbers.Number)):
+    """A plain Python value the schema can check (not an array or a tracer). None is
+    one: it is no setting's value, and unchecked it failed deep inside an estimator."""
+    if value is None or isinstance(value, (str, numbers.Number)):
         return True
-    return isinstance(value, (tuple, list)) and all(isinstance(v, numbers.Number)
-                                                    for v in value)
+    return isinstance(value, (tuple, list)) and all(
+        v is None or isinstance(v, numbers.Number) for v in value)
 
 
 def _doc(spec: schema.Method) -> str:
@@ -99,6 +100,9 @@ def params_from_settings(method: str, settings: dict, strict: bool = False):
     setting of the method is a ValueError naming it, not dropped (a typo in a settings
     file would otherwise leave the default in place without a word)."""
     spec = schema.method(method)
+    if not isinstance(settings, dict):
+        raise TypeError(f"settings of method {spec.name} must be a dict of setting names, "
+                        f"got {type(settings).__name__}")
     names = {s.name for s in spec.settings}
     unknown = sorted(set(settings) - names)
     if strict and unknown:

@@ -52,6 +52,25 @@ def register(cls):
     return cls
 
 
+def is_finite(value) -> bool:
+    """`math.isfinite`, and False for an integer too large for a float (10**400), where
+    `math.isfinite` raises OverflowError."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def shown(value, limit: int = 40) -> str:
+    """`repr(value)` for an error message, cut to `limit` characters: a 400-digit integer
+    is not echoed whole (nor fails: Python refuses to print integers of over 4300 digits)."""
+    try:
+        text = repr(value)
+    except ValueError:
+        return f"an integer of {value.bit_length()} bits"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def check_positive(owner: str, **values) -> None:
     """Raise ValueError for a plain Python number that is not finite and > 0.
 
@@ -59,8 +78,8 @@ def check_positive(owner: str, **values) -> None:
     and the estimators make their divisors safe anyway.
     """
     for name, value in values.items():
-        if isinstance(value, numbers.Real) and not (value > 0 and math.isfinite(value)):
-            raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+        if isinstance(value, numbers.Real) and not (is_finite(value) and value > 0):
+            raise ValueError(f"{owner}.{name} must be a finite number > 0, got {shown(value)}")
 
 
 def is_plain_number(value) -> bool:
@@ -74,7 +93,7 @@ def check_in_range(owner: str, name: str, value, lo: float, hi: float,
     `lo_ok`). Arrays and tracers (traced fields under jit or vmap) pass unchecked; bools
     and text do not."""
     if isinstance(value, (bool, str, bytes)) or (is_plain_number(value) and not (
-            math.isfinite(value) and (lo <= value if lo_ok else lo < value) and value <= hi)):
+            is_finite(value) and (lo <= value if lo_ok else lo < value) and value <= hi)):
         span = (f"{'>=' if lo_ok else '>'} {lo:g}" if math.isinf(hi) else
                 f"in {'[' if lo_ok else '('}{lo:g}, {hi:g}]")
-        raise ValueError(f"{owner}.{name} must be a finite number {span}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a finite number {span}, got {shown(value)}")

@@ -60,12 +60,13 @@ tunnel (their range is inf in `depth` and never enters a formula).
 from __future__ import annotations
 
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxheading.pytree import pytree_dataclass, static_field
+from jaxheading.pytree import check_in_range, pytree_dataclass, shown, static_field
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.lidar import sensor_pose
 from jaxheading.sim.rays import columns, dot3, narrow_matmul, scene_normals, scene_of, trace_scene
@@ -75,6 +76,22 @@ __all__ = ["CameraParams", "pixel_rays", "render_linear", "render_scene_linear",
            "render", "render_scene"]
 
 _EPS = 1e-12
+
+_MAX_PIXELS = 8192  # per side
+_BIG = 1e6
+# (low, high, low included) of each plain-number setting; the high ends are generous
+_CAMERA_RANGES = {
+    "fov": (0.0, math.radians(179.0), False), "led_power": (0.0, _BIG, True),
+    "led_cone": (0.0, math.pi / 2, False), "dust": (0.0, _BIG, True),
+    "airlight": (0.0, 1.0, True), "exposure": (0.0, _BIG, False),
+    "gamma": (0.0, _BIG, False), "shot_noise": (0.0, _BIG, True),
+    "read_noise": (0.0, _BIG, True), "texture": (0.0, _BIG, True),
+    "texture_size": (0.0, _BIG, False), "led_falloff": (0.0, _BIG, False),
+    "albedo_scale": (0.0, _BIG, True), "strata": (0.0, _BIG, True),
+    "strata_period": (0.0, _BIG, False), "strata_phase": (-_BIG, _BIG, True),
+    "wet": (0.0, 1.0, True), "wet_size": (0.0, _BIG, False),
+}
+
 
 @pytree_dataclass
 class CameraParams:
@@ -116,6 +133,22 @@ class CameraParams:
     width: int = static_field(160)
     height: int = static_field(120)
     fov: float = static_field(PAPER.camera_fov)
+
+    def __post_init__(self):
+        """Plain numbers are checked (a 2 pi FoV would look backwards, a 0 gamma divide);
+        arrays and tracers (domain randomisation under vmap) pass as they are."""
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not (
+                    1 <= value <= _MAX_PIXELS):
+                raise ValueError(f"CameraParams.{name} must be a whole number of pixels in "
+                                 f"[1, {_MAX_PIXELS}], got {shown(value)}")
+        for name, (lo, hi, lo_ok) in _CAMERA_RANGES.items():
+            check_in_range("CameraParams", name, getattr(self, name), lo, hi, lo_ok)
+        for name, lo in (("tint", 0.0), ("wet_offset", -_BIG)):
+            values = getattr(self, name)
+            for value in values if isinstance(values, (tuple, list)) else ():
+                check_in_range("CameraParams", name, value, lo, _BIG)
 
 
 def pixel_rays(params: CameraParams, fov=None):

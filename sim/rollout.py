@@ -33,6 +33,7 @@ from jaxheading.pytree import (
     check_positive,
     is_plain_number,
     pytree_dataclass,
+    shown,
     static_field,
 )
 from jaxheading.runtime.schema import FIELD_LAW, FIELD_LAWS, PAPER, RUN_LIMITS
@@ -131,6 +132,10 @@ class FlightConfig:
                 raise ValueError(f"FlightConfig.{name} must be a {kind.__name__}"
                                  f"{' or None' if name == 'camera' else ''}, got "
                                  f"{type(value).__name__}")
+        for name in ("trace", "remat", "surrogate", "avoid_walls"):  # "no" would be truthy
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"FlightConfig.{name} must be True or False, got "
+                                 f"{shown(getattr(self, name))}")
         if self.field_law not in FIELD_LAWS:
             raise ValueError(f"field_law must be one of {', '.join(FIELD_LAWS)}, "
                              f"got {self.field_law!r}")

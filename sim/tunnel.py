@@ -28,6 +28,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from jaxheading.pytree import is_finite, shown
 from jaxheading.runtime import jsonio
 from jaxheading.runtime.schema import RUN_LIMITS
 
@@ -90,9 +91,9 @@ class TunnelSpec:
             if isinstance(value, bool) or not isinstance(
                     value, numbers.Integral if whole else numbers.Real):
                 problems.append(f"{f.name} must be {'an integer' if whole else 'a number'}, "
-                                f"got {value!r}")
-            elif not math.isfinite(value):
-                problems.append(f"{f.name} must be finite, got {value}")
+                                f"got {shown(value)}")
+            elif not (whole or is_finite(value)):  # integers: the range checks below
+                problems.append(f"{f.name} must be finite, got {shown(value)}")
         if problems:
             raise ValueError("bad tunnel: " + "; ".join(problems))
         if not 2.0 < self.length <= LIMITS["length"]:
@@ -105,12 +106,14 @@ class TunnelSpec:
         if not _MIN_HEIGHT < self.height <= LIMITS["height"]:
             problems.append(f"height must be in ({_MIN_HEIGHT:.1f}, {LIMITS['height']:g}] m to "
                             f"fly at 1 m, got {self.height}")
-        if not self.s_wavelength > 0:
-            problems.append(f"s_wavelength must be > 0, got {self.s_wavelength}")
+        if not self.s_wavelength >= 2 * self.segment_length:  # shorter waves alias
+            problems.append(f"s_wavelength must be at least 2 segment lengths "
+                            f"({2 * self.segment_length:g} m), got {self.s_wavelength}")
         if not abs(self.inclination) < 0.3:
             problems.append(f"inclination must be within +-0.3 rad, got {self.inclination}")
         if not 0 <= self.clutter <= LIMITS["clutter"]:
-            problems.append(f"clutter must be in [0, {LIMITS['clutter']}], got {self.clutter}")
+            problems.append(f"clutter must be in [0, {LIMITS['clutter']}], got "
+                            f"{shown(self.clutter)}")
         if not 0 <= self.albedo_variation < 1:
             problems.append(f"albedo_variation must be in [0, 1), got {self.albedo_variation}")
         if not 0.2 <= self.segment_length <= 5:
@@ -120,11 +123,11 @@ class TunnelSpec:
             problems.append(f"{self.length:g} m in {self.segment_length:g} m segments is more "
                             f"than {LIMITS['segments']} wall segments (raise segment_length)")
         if not 0 <= self.seed <= LIMITS["seed"]:
-            problems.append(f"seed must be in [0, 2**31 - 1], got {self.seed}")
+            problems.append(f"seed must be in [0, 2**31 - 1], got {shown(self.seed)}")
         if not problems:
             k = 2 * math.pi / self.s_wavelength
             curvature = abs(self.s_amplitude) * k * k
-            if curvature * (self.width / 2 + _THICKNESS) >= 0.8:
+            if not curvature * (self.width / 2 + _THICKNESS) < 0.8:
                 problems.append(
                     f"bends too sharp for a {self.width} m tunnel: radius "
                     f"{1 / curvature:.2f} m (raise s_wavelength or lower s_amplitude)")
@@ -133,6 +136,9 @@ class TunnelSpec:
 
     @classmethod
     def from_dict(cls, data: dict) -> TunnelSpec:
+        if not isinstance(data, dict):
+            raise ValueError(f"bad tunnel: expected an object of generator parameters, got "
+                             f"{type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:

@@ -33,6 +33,10 @@ def decode(base, u):
     """`base` (a params pytree) with its gains set from unit coordinates u of shape (..., n)."""
     u = jnp.clip(jnp.asarray(u, jnp.float32), 0.0, 1.0)
     gains = axes(base.method)
+    if u.ndim == 0 or u.shape[-1] != len(gains):  # indexing past the end would clamp
+        raise ValueError(f"{base.method} has {len(gains)} gains "
+                         f"({', '.join(a.name for a in gains)}): unit coordinates must have "
+                         f"shape (..., {len(gains)}), got {u.shape}")
     shape = u.shape[:-1]
     values = {a.name: a.search.decode(u[..., i], jnp) for i, a in enumerate(gains)}
     if shape:  # a batch: every other traced setting repeated to the same leading shape
@@ -53,6 +57,9 @@ def gains_of(params) -> dict:
 
 def grid_points(n0: int, n1: int) -> np.ndarray:
     """(n0 * n1, 2) cell centres of an n0 x n1 grid over the unit square, axis 0 slowest."""
+    for name, n in (("n0", n0), ("n1", n1)):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"grid_points: {name} must be a whole number >= 1, got {n!r}")
     a = (np.arange(n0) + 0.5) / n0
     b = (np.arange(n1) + 0.5) / n1
     return np.stack(np.meshgrid(a, b, indexing="ij"), -1).reshape(-1, 2).astype(np.float32)
