@@ -42,6 +42,7 @@ import numpy as np
 
 from jaxheading.runtime import jsonio
 from jaxheading.sim.tunnel import (
+    CLUTTER_LENGTH,
     LIMITS,
     MIRROR_CHANCE,
     TunnelSpec,
@@ -214,6 +215,14 @@ def _joint_problems(ranges) -> list[str]:
     if length / segment > LIMITS["segments"]:
         problems.append(f"length up to {length:g} m in segment_length {segment:g} m segments "
                         f"is more than {LIMITS['segments']} wall segments")
+    if get("clutter")[1] and get("length")[0] < CLUTTER_LENGTH:
+        problems.append(f"clutter up to {get('clutter')[1]:g} needs every length >= "
+                        f"{CLUTTER_LENGTH:g} m, got lengths from {get('length')[0]:g} m")
+    if "curvature" in ranges and ranges["curvature"][1] > 0 and \
+            get("s_wavelength")[1] / 4 > get("length")[0]:
+        problems.append(f"curvature is the peak of the S at a quarter wavelength: "
+                        f"s_wavelength up to {get('s_wavelength')[1]:g} m puts it past the "
+                        f"shortest length {get('length')[0]:g} m")
     cap = _max_curvature(get("width")[1])
     if "curvature" in ranges:
         lowest, what = ranges["curvature"][0], f"curvature {ranges['curvature'][0]:g} 1/m"

@@ -62,6 +62,12 @@ PIPE_RGBA = (0.35, 0.38, 0.40, 1.0)
 CRATE_RGBA = (0.50, 0.40, 0.25, 1.0)
 
 
+# clutter starts this far in (clear of the start) and so needs this long a tunnel: past
+# 4.5 + 2 m its start is drawn in [4, length - 2], before that in [4, 4.5]
+CLUTTER_START = 4.0
+CLUTTER_LENGTH = CLUTTER_START + 2.5
+
+
 @dataclasses.dataclass(frozen=True)
 class TunnelSpec:
     """Generator parameters; SI units. This is also the schema of a `--tunnel FILE.json`.
@@ -114,6 +120,9 @@ class TunnelSpec:
         if not 0 <= self.clutter <= LIMITS["clutter"]:
             problems.append(f"clutter must be in [0, {LIMITS['clutter']}], got "
                             f"{shown(self.clutter)}")
+        elif self.clutter and not self.length >= CLUTTER_LENGTH:
+            problems.append(f"clutter needs a tunnel of at least {CLUTTER_LENGTH:g} m (it "
+                            f"starts {CLUTTER_START:g} m in), got {self.length} m")
         if not 0 <= self.albedo_variation < 1:
             problems.append(f"albedo_variation must be in [0, 1), got {self.albedo_variation}")
         if not 0.2 <= self.segment_length <= 5:
@@ -293,7 +302,7 @@ def _clutter(spec: TunnelSpec, rng, centre_at, frame_at):
     """Seeded pipes (capsules along a wall) and crates (boxes on the floor by a wall)."""
     capsules, boxes = [], []
     for i in range(spec.clutter):
-        s0 = float(rng.uniform(4.0, max(4.5, spec.length - 2.0)))
+        s0 = float(rng.uniform(CLUTTER_START, max(CLUTTER_START + 0.5, spec.length - 2.0)))
         side = 1.0 if rng.random() < 0.5 else -1.0
         if i % 2 == 0:  # a pipe: 2-5 m long, 5-12 cm radius, against the wall
             radius = float(rng.uniform(0.05, 0.12))

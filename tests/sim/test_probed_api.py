@@ -141,3 +141,28 @@ def test_settings_must_be_a_dict(settings):
     with pytest.raises(TypeError, match="settings of method lidar must be a dict"):
         params_from_settings("lidar", settings)
     assert params_from_settings("lidar", {"theta_geom": 2.0}).theta_geom == 2.0
+
+
+def test_clutter_needs_room_after_its_start():
+    """A 3 m tunnel with clutter put every pipe and crate past its end (x 3.25-3.98 m)."""
+    from jaxheading.sim.tunnel import CLUTTER_LENGTH
+
+    with pytest.raises(ValueError, match="clutter needs a tunnel of at least 6.5 m"):
+        TunnelSpec(length=3.0, clutter=4)
+    assert TunnelSpec(length=3.0).clutter == 0 and TunnelSpec(length=CLUTTER_LENGTH, clutter=4)
+
+
+def test_a_family_curvature_is_a_bend_its_tunnels_reach():
+    """The curvature a family is binned by is the S's peak, a quarter wavelength in: a
+    1e6 m wavelength in 30 m put it (and a 7.6e9 m amplitude) far past the tunnel's end."""
+    from jaxheading.sim.families import Family, curvature_of, draw
+
+    with pytest.raises(ValueError, match="quarter wavelength: s_wavelength up to 1e"):
+        Family("f", {"curvature": 0.3, "s_wavelength": 1e6, "length": 30, "width": 3})
+    family = Family("g", {"curvature": 0.1, "s_wavelength": [20, 40], "length": 30,
+                          "width": 3})
+    spec = draw(family, 1).spec
+    line = tunnel_meta(spec)
+    assert curvature_of(spec) == pytest.approx(0.1)
+    peak = np.abs(np.gradient(np.arctan2(line.tangent[:, 1], line.tangent[:, 0]), line.s))
+    assert peak.max() == pytest.approx(0.1, rel=0.15)  # the flown centreline bends so
