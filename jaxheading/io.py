@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from jaxheading.runtime import jsonio, ros
 from jaxheading.runtime.bundle import read_npz
 from jaxheading.runtime.schema import RUN_LIMITS
 
-__all__ = ["InputError", "load_image", "load_scan"]
+__all__ = ["InputError", "load_image", "load_scan", "overwritten_input"]
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 SCAN_SUFFIXES = {".npz", ".csv", ".json"}
@@ -81,8 +82,34 @@ def _check_readable(path: Path) -> None:
         raise InputError("no such file")
     if path.is_dir():
         raise InputError("is a folder, not a file")
+    if not stat.S_ISREG(os.stat(path).st_mode):  # a pipe would be read twice, or block
+        raise InputError("not a regular file (a pipe, a device or a socket)")
     if not os.access(path, os.R_OK):
         raise InputError("cannot read it: permission denied")
+
+
+def overwritten_input(outputs, inputs: dict) -> str | None:
+    """Why writing `outputs` (paths) would replace one of `inputs` ({what: path}, such as
+    {"--tunnels": "t.json"}; None skipped), or None: an output that is an input, or a
+    folder holding one (a report's bundle/). A FILE.json:SEED input names FILE.json. Paths
+    are compared as files (os.path.samefile: through links and `..` too); what does not
+    exist yet replaces nothing."""
+    for output in map(Path, outputs):
+        for what, given in inputs.items():
+            if not isinstance(given, (str, os.PathLike)) or not str(given):
+                continue
+            given = Path(given)
+            member = given.name.rsplit(":", 1)[0]  # FAMILY.json:SEED reads FAMILY.json
+            if not given.exists() and member.lower().endswith(".json"):
+                given = given.with_name(member)
+            if not (output.exists() and given.exists()):
+                continue
+            if os.path.samefile(output, given):
+                return f"{output} would overwrite {what} {given}"
+            if output.is_dir() and any(os.path.samefile(output, folder)
+                                       for folder in given.resolve().parents):
+                return f"{output} would overwrite {what} {given}, inside it"
+    return None
 
 
 def _scan_from_mapping(data) -> dict:

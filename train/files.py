@@ -16,9 +16,26 @@ import os
 import uuid
 from pathlib import Path
 
-__all__ = ["write_atomic", "sealed", "unseal", "identity", "SEAL"]
+__all__ = ["write_atomic", "sealed", "unseal", "identity", "SEAL", "REPORTS"]
 
 SEAL = "# jaxheading sha256="
+
+# What each report command writes in its --out (train/tune.py, train/cnn_train.py, the
+# app's evaluate and paper); a name ending in "/" is a folder, one with a * a pattern of
+# files. The CLI checks an --out against it before JAX loads, and a tune or sweep that no
+# report file replaces an input.
+REPORTS = {
+    "sweep": ("sweep.json", "config.json", "summary.json", "sweep.csv",
+              "heatmap_success_rate.png", "heatmap_cost.png", "chunks/",
+              "chunks/chunk_*.csv", "bundle/"),
+    "tune": ("config.json", "summary.json", "history.csv", "heldout_paper.csv",
+             "heldout_tuned.csv", "convergence.png", "robustness.png", "bundle/"),
+    "train-cnn": ("settings.json", "summary.json", "history.csv", "curves.png", "weights.npz",
+                  "arch.json", "checkpoints/", "data/", "bundle/"),
+    "evaluate": ("evaluation.json", "tunnels_paper.csv", "tunnels_bundle.csv",
+                 "robustness.png"),
+    "paper": ("paper.json", "report.md", "yaw_rates.png"),  # and fig*.png (app/paper.py)
+}
 
 
 def write_atomic(path, data: bytes | str) -> Path:

@@ -247,6 +247,10 @@ def run_sweep(world, config: FlightConfig, settings: SweepSettings, out, weights
     out = Path(out)
     check_sweep(out, settings)
     (out / "chunks").mkdir(exist_ok=True)
+    for c in range(len(chunk_slices(settings))):  # refused before anything is flown
+        if chunk_path(out, c).is_dir():
+            raise ValueError(f"{chunk_path(out, c)} is a folder where the sweep writes a "
+                             f"chunk file; remove it or use another --out")
     cell, episode = _work_items(settings)
     u = grid_points(*settings.cells)
     keys = episode_keys(settings.seed, settings.episodes)

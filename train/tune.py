@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxheading import methods
+from jaxheading.io import overwritten_input
 from jaxheading.params import params_from_settings, settings_of
 from jaxheading.sim import bank as _bank
 from jaxheading.sim import families
@@ -19,10 +20,11 @@ from jaxheading.sim.rollout import FlightConfig
 from jaxheading.sim.tunnel import parse_tunnel
 from jaxheading.train import report, space
 from jaxheading.train.cost import OBJECTIVES
+from jaxheading.train.files import REPORTS
 from jaxheading.train.limits import CELLS_MAX, NUMBERS, check_cells, check_generation, check_number
 
-__all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "NUMBERS", "CELLS_MAX", "check_settings", "run_tune",
-           "run_sweep_report"]
+__all__ = ["TUNE_DEFAULTS", "SWEEP_DEFAULTS", "NUMBERS", "CELLS_MAX", "TUNE_SEED_MAX",
+           "check_settings", "run_tune", "run_sweep_report"]
 
 # `tunnels`: a family (sim.families: a preset or a .json of ranges), tuned on its train
 # seeds and judged on its held-out ones, or one tunnel (sim.tunnel.parse_tunnel), judged on
@@ -39,6 +41,9 @@ SWEEP_DEFAULTS = {
     "objective": "mean", "weights": None, "estimator": {},
 }
 
+# A tune judges on seed + 1, and `evaluate` flies its bundle on that seed (its --seed):
+# NUMBERS' seed range, less one.
+TUNE_SEED_MAX = NUMBERS["seed"][2] - 1
 
 # Every number of a sweep or tune: train.limits.NUMBERS (README, "Failure behaviour").
 _TEXTS = ("tunnels", "method", "search", "out", "cells", "objective")
@@ -65,6 +70,11 @@ def check_settings(settings: dict, defaults: dict) -> dict:
     for key in [k for k in NUMBERS if k in s]:
         if not (key == "chunk" and s[key] == "auto"):
             check_number(key, s[key])
+    tune = "search" in defaults
+    if tune and s["seed"] > TUNE_SEED_MAX:
+        raise ValueError(f"seed must be an integer in [0, {TUNE_SEED_MAX}] for a tune: it "
+                         f"judges on seed + 1, the seed evaluate flies its bundle on; got "
+                         f"{s['seed']!r}")
     if "population" in s:
         check_generation(s["population"], s["episodes"])
     spec = methods.get(s["method"]).spec  # ValueError naming the methods
@@ -91,6 +101,12 @@ def check_settings(settings: dict, defaults: dict) -> dict:
         raise ValueError(f"unknown search {s['search']!r}; choose cmaes or grad")
     if "cells" in s:
         s["cells_shape"] = _cells(s["cells"])
+    out = Path(s["out"])  # no report file may replace a file the run reads
+    problem = overwritten_input([out / name for name in REPORTS["tune" if tune else "sweep"]
+                                 if "*" not in name],
+                                {"--tunnels": s["tunnels"], "--weights": s.get("weights")})
+    if problem:
+        raise ValueError(f"{problem}; give another --out")
     return s
 
 

@@ -10,10 +10,11 @@ import sys
 from pathlib import Path
 
 from jaxheading.runtime import schema
+from jaxheading.train.files import REPORTS
 
 __all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
            "duration", "output_dir", "output_file", "check_output", "check_report_out",
-           "report_dir", "report_command", "REPORTS", "add_tunnel",
+           "report_dir", "report_command", "keep_inputs", "REPORTS", "add_tunnel",
            "parse_tunnel", "add_weights", "check_weights_flag", "load_cnn", "frame_size",
            "RENDER_MAX"]
 
@@ -121,18 +122,6 @@ def check_output(path, folder: bool = True) -> str | None:
     return None
 
 
-# What each report command writes in its --out (train/tune.py, train/cnn_train.py,
-# flight.py's evaluate and paper.py); a name ending in "/" is a folder.
-REPORTS = {
-    "sweep": ("sweep.json", "config.json", "summary.json", "sweep.csv",
-              "heatmap_success_rate.png", "heatmap_cost.png", "chunks/", "bundle/"),
-    "tune": ("config.json", "summary.json", "history.csv", "heldout_paper.csv",
-             "heldout_tuned.csv", "convergence.png", "robustness.png", "bundle/"),
-    "train-cnn": ("settings.json", "summary.json", "history.csv", "curves.png", "weights.npz",
-                  "arch.json", "checkpoints/", "data/", "bundle/"),
-    "evaluate": ("evaluation.json", "robustness.png"),
-    "paper": ("paper.json", "report.md", "yaw_rates.png"),  # and fig*.png (app/paper.py)
-}
 # the runs a resume continues or a re-run replaces: no other command writes into them
 RUNS = ("sweep", "tune", "train-cnn")
 _MARKS = {"sweep.json": "sweep", "settings.json": "train-cnn", "evaluation.json": "evaluate",
@@ -156,10 +145,11 @@ def report_command(folder) -> str | None:
                 None)
 
 
-def check_report_out(path, command: str) -> str | None:
+def check_report_out(path, command: str, inputs: dict | None = None) -> str | None:
     """Why `path` cannot be `command`'s report folder, or None: `check_output`'s reasons,
-    a folder holding another command's run, or an entry of the wrong kind where the
-    report writes a file or a folder. Nothing is created."""
+    a folder holding another command's run, an entry of the wrong kind where the report
+    writes a file or a folder, or one that is (or holds) one of `inputs`, the files the
+    command reads ({what: path}: `keep_inputs`). Nothing is created."""
     problem = check_output(path)
     path = Path(path)
     if problem or not path.is_dir():
@@ -167,13 +157,32 @@ def check_report_out(path, command: str) -> str | None:
     theirs = report_command(path)
     if theirs not in (None, command):
         return f"{path} holds {theirs}'s report; give another folder for the {command}"
+    entries = []
     for name in REPORTS[command]:
-        entry = path / name.rstrip("/")
-        if name.endswith("/") and entry.exists() and not entry.is_dir():
-            return f"{entry} is a file where {command} writes a folder; give another --out"
-        if not name.endswith("/") and entry.is_dir():
-            return f"{entry} is a folder where {command} writes a file; give another --out"
+        found = sorted(path.glob(name)) if "*" in name else [path / name.rstrip("/")]
+        for entry in found:
+            if name.endswith("/") and entry.exists() and not entry.is_dir():
+                return f"{entry} is a file where {command} writes a folder; give another --out"
+            if not name.endswith("/") and entry.is_dir():
+                return f"{entry} is a folder where {command} writes a file; give another --out"
+        entries += found
+    if inputs:
+        from jaxheading.io import overwritten_input
+
+        problem = overwritten_input(entries, inputs)
+        return problem and f"{problem}; give another --out"
     return None
+
+
+def keep_inputs(where: str, outputs, inputs: dict) -> None:
+    """A usage error (CliError) at `where` if writing `outputs` would replace one of
+    `inputs` ({what: path}): no output of a command may be one of its input files, nor a
+    folder holding one (`jaxheading.io.overwritten_input`)."""
+    from jaxheading.io import overwritten_input
+
+    problem = overwritten_input(outputs, inputs)
+    if problem:
+        raise CliError(where, f"{problem}; give another {where}")
 
 
 def _output_type(folder: bool):

@@ -11,8 +11,10 @@ from jaxheading.app.common import (
     add_tunnel,
     add_weights,
     at_most,
+    check_report_out,
     check_weights_flag,
     duration,
+    keep_inputs,
     load_cnn,
     output_dir,
     output_file,
@@ -108,6 +110,9 @@ def _field(args) -> dict:
     return {"avoid_walls": args.avoid_walls, **law, **gain}
 
 
+FLY_PLOTS = ("topdown.png", "yaw_rate.png", "frames.png")  # what `fly --out` writes
+
+
 def cmd_fly(args) -> int:
     """Fly N MAVs down a tunnel in closed loop and report the metrics."""
     from tqdm import tqdm
@@ -119,6 +124,11 @@ def cmd_fly(args) -> int:
     from jaxheading.train.space import gains_of
     from jaxheading.train.sweep import episode_keys
 
+    inputs = {"--tunnel": args.tunnel_text, "--bundle": args.bundle, "--weights": args.weights}
+    if args.out:
+        keep_inputs("--out", [Path(args.out) / name for name in FLY_PLOTS], inputs)
+    if args.video:
+        keep_inputs("--video", [args.video], inputs)
     try:
         world, config, params = _flight_setup(args)
     except ValueError as err:
@@ -153,9 +163,10 @@ def cmd_fly(args) -> int:
     if args.out:
         out = Path(args.out)
         tick_dt = timing(world, config)[3]
-        plots.save_topdown(out / "topdown.png", world, trace, metrics)
-        plots.save_yaw_rates(out / "yaw_rate.png", trace, tick_dt, args.method)
-        plots.save_camera_strip(out / "frames.png", world, config, params, trace)
+        topdown, yaw_rate, frames = (out / name for name in FLY_PLOTS)
+        plots.save_topdown(topdown, world, trace, metrics)
+        plots.save_yaw_rates(yaw_rate, trace, tick_dt, args.method)
+        plots.save_camera_strip(frames, world, config, params, trace)
         if not args.json:
             print(f"plots written to {out}/")
     if args.video:
@@ -193,7 +204,7 @@ def _evaluation_plan(args, bundle):
     provenance says it was tuned on, the family or tunnel it recorded (`_recorded_tunnels`,
     None when --tunnels is given or none is recorded) and the seed its tune judged with
     (tune's seed + 1)."""
-    from jaxheading.train.tune import TUNE_DEFAULTS
+    from jaxheading.train.tune import TUNE_DEFAULTS, TUNE_SEED_MAX
 
     prov = bundle.provenance or {}
     where = f"{args.bundle}: provenance"
@@ -205,10 +216,10 @@ def _evaluation_plan(args, bundle):
     recorded = None if args.tunnels else _recorded_tunnels(prov, where)
     seed, tuned = args.seed, prov.get("seed")
     if seed is None and tuned is not None:  # tune judged with its seed + 1
-        most = schema.RUN_LIMITS["seed"] - 1
+        most = TUNE_SEED_MAX  # so that seed + 1 is a --seed
         if isinstance(tuned, bool) or not isinstance(tuned, int) or not 0 <= tuned <= most:
             raise CliError(where, f"seed must be an integer in [0, {most}], got "
-                           f"{tuned!r:.200}; pass --seed", DATA)
+                           f"{tuned!r:.200} (evaluate flies seed + 1); pass --seed", DATA)
         seed = tuned + 1
     seed = 0 if seed is None else seed
     return tunnels, seed, recorded
@@ -236,6 +247,11 @@ def cmd_evaluate(args) -> int:
     except ValueError as err:
         raise CliError(None, err, DATA) from None
     tunnels, seed, recorded = _evaluation_plan(args, bundle)
+    if args.out:  # no output may replace the bundle or a tunnels file flown
+        problem = check_report_out(args.out, "evaluate", {
+            "the bundle": args.bundle, "--tunnels": tunnels if recorded is None else None})
+        if problem:
+            raise CliError("--out", problem)
     try:
         if isinstance(recorded, families.Family) or (recorded is None and
                                                       families.is_family(tunnels)):
@@ -296,12 +312,17 @@ def cmd_tunnel(args) -> int:
     from jaxheading.sim.tunnel import tunnel_meta
     from jaxheading.sim.world import export_xml
 
+    if args.xml:
+        keep_inputs("--xml", [args.xml], {"the tunnel file": args.tunnel_text})
     meta = tunnel_meta(args.tunnel)
     print(json.dumps(args.tunnel.to_dict()))
     print(f"centreline {meta.length:.1f} m, {len(meta.capsule_radius)} pipes, "
           f"{len(meta.box_half)} crates")
     if args.xml:
-        path = export_xml(args.tunnel, args.xml)
+        try:
+            path = export_xml(args.tunnel, args.xml)
+        except OSError as err:  # a full disk, a device that refuses writes
+            raise CliError("--xml", f"cannot write {args.xml}: {err.strerror or err}") from None
         print(f"MJCF written to {path} (open with: python -m mujoco.viewer --mjcf={path})")
     return 0
 
