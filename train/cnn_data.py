@@ -27,6 +27,8 @@ import dataclasses
 import io
 import json
 import math
+import zipfile
+import zlib
 from pathlib import Path
 
 import jax
@@ -49,7 +51,7 @@ from jaxheading.train.files import write_atomic
 from jaxheading.train.limits import check_number
 
 __all__ = ["DataSettings", "TunnelSet", "tunnel_set", "sample", "sample_batch", "generate",
-           "save_shards", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
+           "save_shards", "read_shard", "load_shards", "label_folder", "LABEL_SIZE", "FIELDS"]
 
 LABEL_SIZE = PAPER.cnn_label_size  # paper: the offline labels come from 512x512 images
 FIELDS = ("x", "label", "truth", "truth_ok", "pursuit")
@@ -224,18 +226,46 @@ def image_paths(folder) -> list:
     return paths
 
 
-def load_shards(folder) -> dict:
-    """Read every shard_*.npz in `folder` back into one dict of arrays."""
-    paths = shard_paths(folder)
-    parts = []
-    for path in paths:
+def read_shard(path) -> dict:
+    """The FIELDS of one shard `save_shards` wrote (`pursuit` NaN where an older shard lacks
+    it). Anything else (not a .npz archive, a damaged one, a field missing or of another
+    shape or length, frames holding NaN) is an InputError naming the file; nothing in it is
+    ever unpickled."""
+    from jaxheading.io import InputError
+
+    try:
+        with open(path, "rb") as f:
+            if f.read(4) != b"PK\x03\x04":  # else np.load tries it as a pickle, and says so
+                raise InputError(f"{path}: not a .npz shard (no zip archive)")
         with np.load(path, allow_pickle=False) as z:
             missing = set(FIELDS) - set(z.files) - {"pursuit"}  # older shards lack it
             if missing:
-                raise ValueError(f"{path} lacks {sorted(missing)}")
+                raise InputError(f"{path} lacks {sorted(missing)}")
             part = {f: z[f] for f in FIELDS if f in z.files}
-            part.setdefault("pursuit", np.full(len(part["label"]), np.nan, np.float32))
-            parts.append(part)
+    except InputError:
+        raise
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error) as err:
+        raise InputError(f"{path}: not a readable .npz shard ({err})") from None
+    n = part["label"].shape[0] if part["label"].ndim == 1 else -1
+    part.setdefault("pursuit", np.full(max(n, 0), np.nan, np.float32))
+    want = {f: (n, INPUT_SIZE, INPUT_SIZE, 1) if f == "x" else (n,) for f in FIELDS}
+    for f, a in part.items():  # what `sample` makes: a frame and four numbers per sample
+        if a.shape != want[f] or a.dtype.kind not in "biuf":
+            raise InputError(f"{path}: {f} is {a.dtype} of shape {a.shape}; a shard holds "
+                             f"N frames x of shape (N, {INPUT_SIZE}, {INPUT_SIZE}, 1) and "
+                             f"N numbers each of {', '.join(FIELDS[1:])}")
+    if not np.isfinite(part["x"]).all():
+        raise InputError(f"{path}: x holds NaN or inf")
+    return part
+
+
+def load_shards(folder) -> dict:
+    """Read every shard_*.npz in `folder` back into one dict of arrays (`read_shard`)."""
+    from jaxheading.io import InputError
+
+    parts = [read_shard(path) for path in shard_paths(folder)]
+    if not sum(len(p["x"]) for p in parts):
+        raise InputError(f"{folder}: its shards hold no frames")
     return {f: np.concatenate([p[f] for p in parts]) for f in FIELDS}
 
 

@@ -420,7 +420,12 @@ def plot_history(out: Path, history: list[dict], label: str = "paper") -> Path |
 
 
 class TrainingDiverged(FloatingPointError):
-    """The loss went non-finite; the run stops and exports nothing."""
+    """The loss or the weights went non-finite; the run stops and exports nothing."""
+
+
+def all_finite(tree) -> bool:
+    """Whether every number in the arrays of `tree` is finite (integers always are)."""
+    return all(bool(jnp.isfinite(leaf).all()) for leaf in jax.tree.leaves(tree))
 
 
 def _checkpointer(out: Path):
@@ -471,35 +476,45 @@ def _restore(manager, params, opt_state, key, log=print):
     return 0, params, opt_state, key
 
 
-def _datasets(settings: TrainSettings, out: Path, progress, data_dir=None, real_dir=None,
-              log=print):
-    """(train pool or None, validation set, held-out set, training TunnelSet)."""
-    from jaxheading.train.cnn_data import label_folder, load_shards, save_shards
+def _given_data(settings: TrainSettings, data_dir, real_dir, progress, log=print):
+    """(the --data pool, the --real images labelled by method a), each None when not given:
+    read before train writes anything to OUT, so a file that cannot be used, or --real
+    without --label paper, is refused (an InputError naming the file, or a ValueError) and
+    leaves OUT as it was, for the corrected command to run."""
+    from jaxheading.train.cnn_data import label_folder, load_shards
+
+    if real_dir is not None and settings.label != "paper":
+        raise ValueError("real images have no geometric truth: train on them with "
+                         "--label paper")
+    shards = None if data_dir is None else load_shards(data_dir)
+    real = (None if real_dir is None
+            else label_folder(real_dir, settings.data.label_size, progress=progress, log=log))
+    return shards, real
+
+
+def _datasets(settings: TrainSettings, out: Path, progress, shards=None, real=None):
+    """(train pool or None, validation set, held-out set, training TunnelSet); `shards` and
+    `real` are what `_given_data` read."""
+    from jaxheading.train.cnn_data import load_shards, save_shards
 
     key = jax.random.key(settings.seed)
     train_tunnels = tunnel_set(settings.train_seeds, settings.family)
     test = generate(tunnel_set(settings.test_seeds, settings.family), settings.data,
                     jax.random.fold_in(key, 2), settings.eval_images, progress=progress)
-    if settings.images == 0 and data_dir is None and real_dir is None:
+    if settings.images == 0 and shards is None and real is None:
         val = generate(train_tunnels, settings.data, jax.random.fold_in(key, 1),
                        settings.eval_images, progress=progress)
         return None, val, test, train_tunnels
     cache = out / "data"
-    pool = None  # --real alone, with images=0: the real images are the whole pool
-    if data_dir is not None:
-        pool = load_shards(data_dir)
-    elif (cache / "meta.json").exists():
+    pool = shards  # None with --real alone and images=0: the real images are the whole pool
+    if pool is None and (cache / "meta.json").exists():
         pool = load_shards(cache)
-    elif settings.images:
+    elif pool is None and settings.images:
         pool = generate(train_tunnels, settings.data, jax.random.fold_in(key, 3),
                         settings.images, progress=progress)
         save_shards(cache, pool, meta={"seeds": list(settings.train_seeds),
                                        "data": dataclasses.asdict(settings.data)})
-    if real_dir is not None:
-        if settings.label != "paper":
-            raise ValueError("real images have no geometric truth: train on them with "
-                             "--label paper")
-        real = label_folder(real_dir, settings.data.label_size, progress=progress, log=log)
+    if real is not None:
         pool = real if pool is None else {f: np.concatenate([pool[f], real[f]]) for f in pool}
     order = np.random.default_rng(settings.seed).permutation(len(pool["x"]))
     cut = int(round(settings.split * len(order)))
@@ -547,7 +562,6 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
     """
     out = Path(out)
     sources = _source_content(data_dir, real_dir)  # ValueError for a folder of nothing
-    out.mkdir(parents=True, exist_ok=True)
     mine = {**settings.to_dict(), **_family_content(settings.family), **sources}
     saved = out / "settings.json"
     if saved.exists():  # a resume may only train for more (or fewer) epochs
@@ -556,13 +570,16 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
         theirs = {"precision": TrainSettings.precision, **previous, "epochs": settings.epochs}
         if theirs != json.loads(json.dumps(mine)):
             raise ValueError(f"{out} holds a run with other settings; use another --out")
-    write_atomic(saved, json.dumps(mine, indent=1))  # a kill leaves the old file or the new
+
     def tick(kind):
         return (lambda n: progress(kind, n)) if progress else None
 
-
     t0 = time.perf_counter()
-    pool, val, test, tunnels = _datasets(settings, out, tick("data"), data_dir, real_dir, log)
+    # the given files are read first: a run refused for them leaves OUT as it was
+    shards, real = _given_data(settings, data_dir, real_dir, tick("data"), log)
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(saved, json.dumps(mine, indent=1))  # a kill leaves the old file or the new
+    pool, val, test, tunnels = _datasets(settings, out, tick("data"), shards, real)
     data_s = time.perf_counter() - t0
 
     mesh = _mesh()
@@ -612,10 +629,14 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
             if progress:
                 progress("step", 1)
         train_loss = float(np.mean(jax.device_get(losses)))
-        if not math.isfinite(train_loss):  # stop before a NaN reaches a checkpoint or export
-            raise TrainingDiverged(f"training diverged in epoch {epoch} (mean loss "
-                                   f"{train_loss}); nothing was exported: lower --lr "
-                                   f"(now {settings.lr:g}) and start again in a new --out")
+        # stop before a NaN reaches a checkpoint or export: the losses are those before
+        # each update, so the epoch's last update is seen only in the weights it made
+        if not (math.isfinite(train_loss) and all_finite((params, opt_state))):
+            what = (f"mean loss {train_loss}" if not math.isfinite(train_loss)
+                    else "an update made the weights non-finite")
+            raise TrainingDiverged(f"training diverged in epoch {epoch} ({what}); nothing "
+                                   f"was exported: lower --lr (now {settings.lr:g}) and "
+                                   "start again in a new --out")
         epoch_s.append(time.perf_counter() - t_epoch)
         train_s += epoch_s[-1]
         val_m = evaluate(_predict(graphdef, params, val["x"]), val)
@@ -635,6 +656,10 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
                 "budget used")
             break
 
+    if not all_finite(params):  # no epoch trained now: a checkpoint saved after diverging
+        raise TrainingDiverged(f"the weights restored from {out / 'checkpoints'} are not "
+                               "finite (training diverged); nothing was exported: start "
+                               "again in a new --out")
     model = nnx.merge(graphdef, params)
     np.savez(out / "weights.npz", **weights_dict(model))
     write_json(out / "arch.json", settings.arch.to_dict())

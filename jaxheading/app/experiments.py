@@ -206,6 +206,7 @@ def cmd_train_cnn(args) -> int:
     from jaxheading.cnn import CnnParams
     from jaxheading.export import export_bundle
     from jaxheading.io import InputError
+    from jaxheading.runtime.bundle import BundleError
     from jaxheading.train import cnn_train
 
     out = Path(args.out)
@@ -238,8 +239,11 @@ def cmd_train_cnn(args) -> int:
                   "created": datetime.datetime.now(datetime.timezone.utc).isoformat(
                       timespec="seconds"),
                   "jaxheading_version": __version__, "metrics": summary["final"]}
-    export_bundle(out / "bundle", CnnParams(size=result["model"].arch.size),
-                  model=result["model"], provenance=provenance)
+    try:
+        export_bundle(out / "bundle", CnnParams(size=result["model"].arch.size),
+                      model=result["model"], provenance=provenance)
+    except BundleError as err:  # names the bundle and the weight at fault
+        raise CliError(None, err, DATA) from None
     final = summary["final"] or {}
     nan = float("nan")
     pursuit = (f", vs the pursuit target MAE {final.get('test_pursuit_mae', nan):.4f}"
