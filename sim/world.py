@@ -121,6 +121,9 @@ def _mav_model() -> mujoco.MjModel:
 
 def make_world(spec: TunnelSpec) -> World:
     """Compile the tunnel + MAV and put it on the JAX device."""
+    if not isinstance(spec, TunnelSpec):  # a preset's name or a dict failed deep inside
+        raise TypeError(f"make_world needs a TunnelSpec (sim.tunnel.PRESETS[name], "
+                        f"TunnelSpec.from_dict(d)), got {type(spec).__name__}")
     model = build_world_spec(spec).compile()
     check_materials(model)
     mav = _mav_model()

@@ -166,3 +166,11 @@ def test_a_family_curvature_is_a_bend_its_tunnels_reach():
     assert curvature_of(spec) == pytest.approx(0.1)
     peak = np.abs(np.gradient(np.arctan2(line.tangent[:, 1], line.tangent[:, 0]), line.s))
     assert peak.max() == pytest.approx(0.1, rel=0.15)  # the flown centreline bends so
+
+
+@pytest.mark.parametrize("spec", ["mjolkudd", None, {"length": 30.0}])
+def test_make_world_names_what_it_needs(spec):
+    from jaxheading.sim.world import make_world
+
+    with pytest.raises(TypeError, match="make_world needs a TunnelSpec"):
+        make_world(spec)
