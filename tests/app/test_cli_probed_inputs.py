@@ -67,24 +67,18 @@ def test_tunnel_xml_on_a_full_disk_is_one_line(capsys):
 
 # ------------------------------------------------------------------ U02: tune's out holds input
 
-def test_tune_out_holding_its_tunnel_file_as_config_json_is_refused(tmp_path, capsys):
-    out = tmp_path / "tu_in"
+@pytest.mark.parametrize("command, name", [("tune", "config.json"), ("sweep", "summary.json")])
+def test_an_out_holding_its_tunnel_file_is_refused(command, name, tmp_path, capsys):
+    """The tunnel file is named like a report file inside --out: the tune replaced it with
+    its config.json, exit 0."""
+    out = tmp_path / "in"
     out.mkdir()
-    (out / "config.json").write_text(TINY)
+    (out / name).write_text(TINY)
     before = _files(out)
-    rc = cli.main([*_TUNE, "--tunnels", str(out / "config.json"), "--out", str(out)])
-    _one_line(capsys, USAGE, rc, "tune: ", "config.json would overwrite --tunnels",
+    argv = _TUNE if command == "tune" else _SWEEP
+    rc = cli.main([*argv, "--tunnels", str(out / name), "--out", str(out)])
+    _one_line(capsys, USAGE, rc, f"{command}: ", f"{name} would overwrite --tunnels",
               "give another --out")
-    assert _files(out) == before  # the tunnel file was replaced with the tune's config
-
-
-def test_sweep_out_holding_its_tunnel_file_is_refused(tmp_path, capsys):
-    out = tmp_path / "sw_in"
-    out.mkdir()
-    (out / "summary.json").write_text(TINY)
-    before = _files(out)
-    rc = cli.main([*_SWEEP, "--tunnels", str(out / "summary.json"), "--out", str(out)])
-    _one_line(capsys, USAGE, rc, "sweep: ", "summary.json would overwrite --tunnels")
     assert _files(out) == before
 
 
