@@ -81,7 +81,7 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "pallas, 64 rays / 1 warp": {"block": 64, "warps": 1},
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
-    "box parameters alone": "prep",
+    "pallas, children in list order": {"outward": False},
 }
 
 
@@ -102,8 +102,6 @@ def box_test_rows(scene, boxes, body_dirs, qpos, min_time, names=None):
     def variant(kw):
         if kw is None:
             return lambda o, v: _nearest(_box_hits(*box, o, v))[0]
-        if kw == "prep":
-            return lambda o, v: ray_kernel._box_params(*box, o, EXACT)
         return lambda o, v: ray_kernel.cast_boxes(*box, o, v, EXACT, **kw)[0]
 
     out, base = {}, None
@@ -115,13 +113,12 @@ def box_test_rows(scene, boxes, body_dirs, qpos, min_time, names=None):
         call()
         t = time_calls(call, min_time=min_time, min_reps=3)["median_s"]
         res = np.asarray(f(origin, dirs))
-        if base is None and kw != "prep":
+        if base is None:
             base = res
         # a hit one side misses counts as inf
         both = np.isfinite(base) & np.isfinite(res)
-        diff = (float(np.where(np.isfinite(base) == np.isfinite(res), np.abs(
+        diff = float(np.where(np.isfinite(base) == np.isfinite(res), np.abs(
             np.where(both, base, 0) - np.where(both, res, 0)), np.inf).max())
-            if kw != "prep" else float("nan"))
         out[name] = (t, diff)
         progress(f"box test {name}: {t * 1e6:.0f} us, max diff {diff:.1e} m")
     return out

@@ -1,15 +1,20 @@
 """A count model of the ray kernel's tree walk (`sim.ray_kernel`), in NumPy: per block of
-`FRAME_BLOCK` camera rays, how many node tests, box pre-tests and slab tests the walk runs
-with bounding spheres (the kernel before 2026-12-25) and with world-axis bounding boxes
-(the kernel now), for groups of G boxes. It predicts a change before a GPU measures it.
+rays, how many node tests, box pre-tests and slab tests the walk runs with bounding
+spheres (the kernel until 2026-12-25) or world-axis bounding boxes (the kernel now), for
+groups of G boxes, children visited in list order (the kernel until the evening of
+2026-12-25) or outwards from the list position nearest the origin (the kernel now). It
+predicts a change before a GPU measures it.
 
     python -m benchmarks.tree_counts [--lengths 30,600] [--poses 3] [--groups 4,8]
+                                     [--kinds sphere,box] [--orders list,outward]
+                                     [--sensor camera|lidar]
 
-The camera frames (160x120, in the camera's tile order) are cast from `--poses` random
-poses of mjolkudd's cross-section continued to each length, as `benchmarks.raycast` casts
-them; every walk must find the same nearest hits as the plain slab test (asserted). The
-weighted cost counts ~20 operations per node or pre-test and ~60 per slab test
-(benchmarks/GPU_NOTES.md). Slow: ~1 min per pose at 600 m on a 2-core CPU.
+The camera frames (160x120, in the camera's tile order, blocks of `FRAME_BLOCK`) or lidar
+scans (360 beams, blocks of `BLOCK`) are cast from `--poses` random poses of mjolkudd's
+cross-section continued to each length, as `benchmarks.raycast` casts them; every walk
+must find the same nearest hits as the plain slab test (asserted). The weighted cost
+counts ~20 operations per node or pre-test and ~60 per slab test
+(benchmarks/GPU_NOTES.md). Slow: ~1 min per camera pose at 600 m on a 2-core CPU.
 """
 
 from __future__ import annotations
@@ -69,8 +74,22 @@ def _levels(leaves, group, kind, depth):
     return levels
 
 
-def walk_counts(pos, rot, half, origin, dirs, group, kind, block=64):
-    """(node tests, box pre-tests, slab tests) summed over blocks, and the nearest hits."""
+def outward(k, lo, n, c0):
+    """The k-th of the n indices lo ... lo + n - 1 outwards from c0 (clipped into them):
+    c0, c0 + 1, c0 - 1, ... while both sides last, then the longer side's rest in turn
+    (`sim.ray_kernel`'s visiting order)."""
+    c = min(max(c0, lo), lo + n - 1)
+    left, right = c - lo, lo + n - 1 - c
+    m = min(left, right)
+    if k <= 2 * m:
+        return c + (k + 1) // 2 if k % 2 else c - k // 2
+    return c + (k - m) if right > left else c - (k - m)
+
+
+def walk_counts(pos, rot, half, origin, dirs, group, kind, block=64, order="list"):
+    """(node tests, box pre-tests, slab tests) summed over blocks, and the nearest hits.
+    `order` "outward" visits each node's children outwards from the box whose centre is
+    nearest the origin."""
     n = len(pos)
     depth = 1
     while -(-n // group**depth) > group:
@@ -79,6 +98,7 @@ def walk_counts(pos, rot, half, origin, dirs, group, kind, block=64):
     t = np.full((len(dirs), padded), np.inf)
     t[:, :n] = _slab(pos, rot, half, origin, dirs)
     rel = pos - origin
+    home = int(np.argmin(np.sum(rel**2, -1)))
     if kind == "sphere":
         r = np.linalg.norm(half, axis=-1) * (1 + _SLACK[0]) + _SLACK[1]
         leaves = (np.r_[rel, np.zeros((padded - n, 3))], np.r_[r**2, -np.ones(padded - n)])
@@ -93,14 +113,21 @@ def walk_counts(pos, rot, half, origin, dirs, group, kind, block=64):
     for start in range(0, len(dirs), block):
         nearest[start:start + block] = _walk_block(
             dirs[start:start + block], t[start:start + block], leaves, levels, group, met,
-            counts)
+            counts, home if order == "outward" else None)
     return counts, nearest
 
 
-def _walk_block(d, hits, leaves, levels, group, met, counts):
-    """One block's walk in the kernel's order (depth first, children in list order)."""
+def _walk_block(d, hits, leaves, levels, group, met, counts, home=None):
+    """One block's walk in the kernel's order: depth first, children in list order, or
+    outwards from box `home`'s position at their level."""
     best = np.full(len(d), np.inf)
-    stack = [(len(levels), i) for i in reversed(range(len(levels[-1][0])))]
+
+    def children(level, lo, n):  # nodes lo ... lo + n - 1 of `level`, in visiting order
+        if home is None:
+            return [(level, lo + k) for k in range(n)]
+        return [(level, outward(k, lo, n, home // group**level)) for k in range(n)]
+
+    stack = children(len(levels), 0, len(levels[-1][0]))[::-1]
     while stack:
         level, i = stack.pop()
         bounds = leaves if level == 0 else levels[level - 1]
@@ -111,7 +138,7 @@ def _walk_block(d, hits, leaves, levels, group, met, counts):
             counts[2] += 1
             best = np.minimum(best, hits[:, i])
         else:
-            stack += [(level - 1, i * group + j) for j in reversed(range(group))]
+            stack += children(level - 1, i * group, group)[::-1]
     return best
 
 
@@ -120,21 +147,32 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from jaxheading.sim.camera import CameraParams, pixel_rays, to_tiles
-    from jaxheading.sim.lidar import sensor_pose
-    from jaxheading.sim.ray_kernel import FRAME_BLOCK
+    from jaxheading.sim.lidar import beam_angles, sensor_pose
+    from jaxheading.sim.ray_kernel import BLOCK, FRAME_BLOCK
     from jaxheading.sim.rays import scene_of
     from jaxheading.sim.truth import random_pose
     from jaxheading.sim.tunnel import PRESETS
-    from jaxheading.sim.world import CAMERA_OFFSET, make_world
+    from jaxheading.sim.world import CAMERA_OFFSET, LIDAR_OFFSET, make_world
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--lengths", default="30,600", help="tunnel lengths, m")
     p.add_argument("--poses", type=int, default=3)
     p.add_argument("--groups", default="4,8", help="children per node")
+    p.add_argument("--kinds", default="sphere,box", help="bounds: sphere, box")
+    p.add_argument("--orders", default="list", help="children's order: list, outward")
+    p.add_argument("--sensor", default="camera", choices=("camera", "lidar"))
     args = p.parse_args(argv)
-    body = np.asarray(to_tiles(pixel_rays(CameraParams(width=160, height=120))), np.float64)
-    print("| tunnel m | bounds | G | node tests | box pre-tests | slab tests | ~ops | vs spheres |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|")
+    if args.sensor == "camera":
+        body = np.asarray(to_tiles(pixel_rays(CameraParams(width=160, height=120))), np.float64)
+        offset, block = CAMERA_OFFSET, FRAME_BLOCK
+    else:
+        angles = np.asarray(beam_angles(360), np.float64)
+        body = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], -1)
+        offset, block = LIDAR_OFFSET, BLOCK
+    kinds = [(k, o) for k in args.kinds.split(",") for o in args.orders.split(",")]
+    print("| tunnel m | bounds | order | G | node tests | box pre-tests | slab tests | ~ops "
+          "| vs the first |")
+    print("|---:|---|---|---:|---:|---:|---:|---:|---:|")
     for length in (float(v) for v in args.lengths.split(",")):
         world = make_world(dataclasses.replace(PRESETS["mjolkudd"], length=length))
         s = scene_of(world)
@@ -147,21 +185,22 @@ def main(argv=None):
             totals = {}
             for q in qpos:
                 origin, r = (np.asarray(a, np.float64)
-                             for a in sensor_pose(jnp.asarray(q), CAMERA_OFFSET))
+                             for a in sensor_pose(jnp.asarray(q), offset))
                 dirs = body @ r.T
                 want = _slab(pos, rot, half, origin, dirs).min(-1)
-                for kind in ("sphere", "box"):
+                for kind, order in kinds:
                     counts, got = walk_counts(pos, rot, half, origin, dirs, group, kind,
-                                              FRAME_BLOCK)
+                                              block, order)
                     np.testing.assert_array_equal(got, want)  # the walk drops no hit
-                    totals[kind] = totals.get(kind, 0) + counts
-            blocks = args.poses * len(body) / FRAME_BLOCK
+                    totals[kind, order] = totals.get((kind, order), 0) + counts
+            blocks = args.poses * -(-len(body) // block)
             ops = {k: float(np.dot(v / blocks, [20, 20, 60])) for k, v in totals.items()}
-            for kind, v in totals.items():
+            for (kind, order), v in totals.items():
                 node, pre, slab = v / blocks
                 name = "spheres" if kind == "sphere" else "world-axis boxes"
-                print(f"| {length:g} | {name} | {group} | {node:.1f} | {pre:.1f} | {slab:.1f} "
-                      f"| {ops[kind]:.0f} | {ops['sphere'] / ops[kind]:.2f} |", flush=True)
+                print(f"| {length:g} | {name} | {order} | {group} | {node:.1f} | {pre:.1f} "
+                      f"| {slab:.1f} | {ops[kind, order]:.0f} "
+                      f"| {ops[kinds[0]] / ops[kind, order]:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -218,22 +218,21 @@ def test_the_tree_walk_gives_the_flat_walks_bits(world):
     tree, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
     bare = run(box_bounds=False)  # the tree's bounds alone
     wide = run(group=ray_kernel.LONG_GROUP)  # as long lists walk
+    in_order = run(outward=False)  # children in list order, not outwards from the origin
     group = ray_kernel.GROUP
     assert group > 1 and len(boxes) % group and ray_kernel.tree_depth(len(boxes), group) == 2
     assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, *others in zip(tree, flat, plain, bare, wide, strict=True):
+    for a, *others in zip(tree, flat, plain, bare, wide, in_order, strict=True):
         for b in others:
             np.testing.assert_array_equal(a, b)
     # two levels of GROUP at most, else LONG_GROUP: 600 m (1,202 boxes) walks in 16s
     assert [ray_kernel.group_for(n) for n in (61, 512, 513, 1202)] == [8, 8, 16, 16]
-    params, levels = ray_kernel._tree(
-        ray_kernel._box_params(*box, origin[0], rays.EXACT), group)
+    params, levels = ray_kernel._tree(ray_kernel._box_params(*box, rays.EXACT), group)
     assert params.shape[1] == group ** 2 * levels[-1].shape[1] and levels[-1].shape[1] <= group
-    # each live box's eight corners (float64, from the origin) inside its bounds, by 1 mm
+    # each live box's eight corners (float64, world) inside its bounds, by 1 mm
     pos, rot, half, live = (np.asarray(a, np.float64) for a in box)
     signs = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
-    corners = (pos - np.asarray(origin[0], np.float64))[:, None] + np.einsum(
-        "kij,ksj->ksi", rot, signs * half[:, None])
+    corners = pos[:, None] + np.einsum("kij,ksj->ksi", rot, signs * half[:, None])
     bounds = np.asarray(params[16:22], np.float64)[:, :len(pos)].T
     live = live.astype(bool)
     assert np.all(corners[live] - bounds[live, None, :3] >= 1e-3 - 1e-6)
@@ -246,6 +245,37 @@ def test_the_tree_walk_gives_the_flat_walks_bits(world):
         assert np.all(child[3:, alive] <= parent[3:, up[alive]])
         dead_parent = ~np.all(parent[:3] <= parent[3:], axis=0)
         assert np.array_equal(dead_parent, ~alive.reshape(-1, group).any(1))
+
+
+def test_the_walk_outwards_reports_the_first_of_equal_hits():
+    """The walk starts at the box nearest the origin and goes outwards, yet of two boxes
+    at the same distance it reports the first in the list, as the flat walk does: a box
+    listed at 0 and again near the end, next to the box nearest the origin (the start),
+    so the outward walk meets the later copy first. Children visited in either order
+    give the same bits; the visiting order is a permutation of every node."""
+    from jaxheading.sim import ray_kernel
+
+    n = 40
+    pos = np.zeros((n, 3), np.float32)
+    pos[1:n - 2, 0] = -50.0 - 3.0 * np.arange(n - 3)  # behind the origin: never hit
+    pos[0] = pos[n - 2] = (5.0, 0.0, 0.0)  # the box the rays hit, listed twice
+    pos[n - 1] = (0.0, 3.0, 0.0)  # nearest the origin, off the rays' path
+    rot = np.broadcast_to(np.eye(3, dtype=np.float32), (n, 3, 3))
+    half = np.full((n, 3), 0.5, np.float32)
+    box = tuple(map(jnp.asarray, (pos, rot, half, np.ones(n, bool))))
+    angles = np.linspace(-0.05, 0.05, 2 * ray_kernel.BLOCK)
+    dirs = jnp.asarray(np.stack([np.cos(angles), np.sin(angles), 0 * angles], -1), jnp.float32)
+    origin = jnp.zeros(3, jnp.float32)
+    assert int(ray_kernel._home(box[0], box[3], origin)) == n - 1
+    for kw in ({}, {"outward": False}, {"group": 1}, {"skip": False}):
+        t, c = (np.asarray(a) for a in ray_kernel.cast_boxes(*box, origin, dirs, rays.EXACT,
+                                                             **kw))
+        np.testing.assert_allclose(t, 4.5 / np.cos(angles), rtol=1e-6)
+        assert np.all(c == 0), kw
+    for lo, size, start in ((0, 8, 3), (16, 8, 0), (16, 8, 40), (0, 5, 4), (0, 1, 0)):
+        seen = [int(ray_kernel._outward(jnp.int32(k), lo, size, start)) for k in range(size)]
+        assert sorted(seen) == list(range(lo, lo + size))
+        assert seen[0] == min(max(start, lo), lo + size - 1)
 
 
 @pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
