@@ -77,11 +77,11 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "pallas, groups of 4": {"group": 4},
     "pallas, groups of 16": {"group": 16},
     "pallas, no bounds skip": {"skip": False},
-    "pallas, the tree's bounds alone (none per box)": {"box_bounds": False},
+    "pallas, the groups' bounds alone (none per box)": {"box_bounds": False},
     "pallas, 64 rays / 1 warp": {"block": 64, "warps": 1},
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
-    "pallas, children in list order": {"outward": False},
+    "pallas, walked from the list's start": {"from_start": True},
 }
 
 

@@ -89,7 +89,7 @@ def outward(k, lo, n, c0):
 def walk_counts(pos, rot, half, origin, dirs, group, kind, block=64, order="list"):
     """(node tests, box pre-tests, slab tests) summed over blocks, and the nearest hits.
     `order` "outward" visits each node's children outwards from the box whose centre is
-    nearest the origin."""
+    nearest the origin; "sweep" walks the groups along the list from it (`_sweep_counts`)."""
     n = len(pos)
     depth = 1
     while -(-n // group**depth) > group:
@@ -110,10 +110,45 @@ def walk_counts(pos, rot, half, origin, dirs, group, kind, block=64, order="list
     levels = _levels(leaves, group, kind, depth)
     met = _sphere_met if kind == "sphere" else _box_met
     counts, nearest = np.zeros(3, int), np.full(len(dirs), np.inf)
+    if order == "sweep":
+        return _sweep_counts(leaves, levels[0], t, group, home, dirs, block, counts, nearest)
     for start in range(0, len(dirs), block):
         nearest[start:start + block] = _walk_block(
             dirs[start:start + block], t[start:start + block], leaves, levels, group, met,
             counts, home if order == "outward" else None)
+    return counts, nearest
+
+
+def _sweep_counts(leaves, groups, t, group, home, dirs, block, counts, nearest):
+    """The groups of `group` boxes in list order, walked from the start box's group
+    forwards, then backwards from the group before it; each way stops at the first group
+    beyond which no group's bounds come nearer the origin than the block's farthest best
+    hit (a suffix minimum of the groups' distances, per cast)."""
+    low, high = groups
+    live = np.all(low <= high, -1)
+    # the distance from the origin (0, bounds are origin-relative) to each group's bounds
+    dist = np.where(live, np.linalg.norm(np.maximum(np.maximum(low, -high), 0), axis=-1),
+                    np.inf)
+    fwd = np.minimum.accumulate(dist[::-1])[::-1]  # min over j >= i
+    bwd = np.minimum.accumulate(dist)  # min over j <= i
+    start_group = home // group
+    for start in range(0, len(dirs), block):
+        d, hits = dirs[start:start + block], t[start:start + block]
+        best = np.full(len(d), np.inf)
+        for way, bound in ((range(start_group, len(dist)), fwd),
+                           (range(start_group - 1, -1, -1), bwd)):
+            for i in way:
+                if bound[i] > best.max():
+                    break
+                counts[0] += 1
+                if not _box_met((low[i], high[i]), d, best):
+                    continue
+                for b in range(i * group, (i + 1) * group):
+                    counts[1] += 1
+                    if _box_met((leaves[0][b], leaves[1][b]), d, best):
+                        counts[2] += 1
+                        best = np.minimum(best, hits[:, b])
+        nearest[start:start + block] = best
     return counts, nearest
 
 

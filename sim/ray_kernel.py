@@ -10,27 +10,28 @@ once): when no ray of the block enters it closer than its best hit so far, the b
 the box. Camera pixels (in tiles: `sim.camera`) and neighbouring lidar beams are coherent,
 so a block skips much of a list.
 
-The list is walked as a tree of bounding boxes over its order (neighbours along the
-tunnel): groups of `GROUP` consecutive boxes, groups of `GROUP` groups and so on, up to at
-most `GROUP` top nodes (one level for a 30 m tunnel's 61 boxes); a list that would need
-more than two levels uses groups of `LONG_GROUP` (two levels for a 600 m tunnel's 1,201).
-Each node's box holds its children's; a node no ray of the block enters before its best
-hit is skipped whole, so the boxes behind the sensor and beyond the walls it sees cost a
-few tests per level, not one per box, and a whole tunnel can be one list. Each node's
-children are visited outwards from the list position of the box nearest the cast's
-origin, so a lidar beam looking back meets the walls behind it before the far end of the
-tunnel (a 600 m scan's count model: 1.7x fewer tests; `benchmarks.tree_counts`). Of equal
-distances the first in the list wins, and a box inside a skipped node could not have
-passed its own test, so the walk gives the same bits as the flat one in list order,
-whatever rays share a block. World-axis boxes replaced bounding spheres: a wall slab's
-sphere reaches past the tunnel's axis, so a ray down the tunnel met every sphere it
-passed (on an H100 the boxes' walk is 1.30-1.42x faster in a 30 m tunnel: BENCHMARKS.md).
-(Sorting each cast's list nearest first, to end the walk early, cost more than it saved.)
+The list is cut into groups of `GROUP` consecutive boxes (neighbours along the tunnel;
+`LONG_GROUP` for lidar scans of long lists), each with the world-axis box that holds its
+boxes; a group that no ray of the block enters before its best hit is skipped whole. The
+block walks the groups from the one whose box is nearest the cast's origin, forwards to
+the list's end, then backwards from the group before it. Each way stops as soon as no
+group left on it can come nearer the origin than the block's farthest best hit: per cast,
+each group carries the least distance from the origin to its bounds or to any beyond it
+that way (a running minimum, computed once per cast). So a frame's view down a 600 m
+tunnel walks the few groups it sees, not the whole list: by the count model
+(`benchmarks.tree_counts`), 3.8 group tests per camera block and 17 per lidar block in a
+600 m tunnel, where a tree of bounds walked from the list's start needed 35-42. Of equal
+distances the first in the list wins, and a skipped group or a stop drops only boxes that
+could not hold a nearer hit, so the walk gives the same bits as the flat one in list
+order, whatever rays share a block. World-axis boxes replaced bounding spheres: a wall
+slab's sphere reaches past the tunnel's axis, so a ray down the tunnel met every sphere
+it passed (on an H100 the boxes' walk was 1.30-1.42x faster in a 30 m tunnel:
+BENCHMARKS.md). (Sorting each cast's list nearest first cost more than it saved.)
 
-The boxes' parameters and bounds are in world coordinates, and the cast's origin is the
-kernel's input: under vmap over casts of one list, every cast reads the same ~100 KB for
-a 600 m tunnel, which the caches hold, where a list built per cast from its origin was
-~100 KB per cast (100 MB for 1,024 frames) read from memory.
+The boxes' parameters and bounds are in world coordinates, and a cast's own input is its
+origin, its start and its stopping distances (4 + L / group floats): under vmap over casts
+of one list, every cast reads the same ~100 KB for a 600 m tunnel, where a list built per
+cast from its origin was ~100 KB per cast (870 MB for 8,192 scans), read from memory.
 
 The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
 distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
@@ -51,7 +52,7 @@ from jax.experimental.pallas import triton as pl_triton
 from jaxheading._kernels import KERNELS, dispatch, kernel_setting
 
 __all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS", "GROUP",
-           "LONG_GROUP", "FRAME_BLOCK", "FRAME_RAYS", "tree_depth", "group_for"]
+           "LONG_GROUP", "LONG_LIST", "FRAME_BLOCK", "FRAME_RAYS", "group_for"]
 
 # "auto" (the kernel on a GPU), "xla" or "pallas": jaxheading._kernels
 RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
@@ -61,18 +62,19 @@ RAY_KERNEL = kernel_setting("JAXHEADING_RAY_KERNEL")
 # H100 than 32 at 30 and 600 m (BENCHMARKS.md)
 BLOCK, WARPS = 32, 1
 FRAME_BLOCK, FRAME_RAYS = 64, 4096
-# children per node of the tree walk (1: no tree, every box's bounding box is tested), and
-# for lists that GROUP would stack more than two levels deep: each level adds node tests
-# along every ray, and on an H100 a 600 m tunnel's 1,201 boxes walked 1.24x (lidar) and
-# 1.35x (camera) faster in two levels of 16 than in three of 8, a 30 m one's 61 boxes
-# 1.07-1.12x slower in one of 16 than in one of 8 (BENCHMARKS.md)
-GROUP, LONG_GROUP = 8, 16
-# growth of a bounding box, relative to its corner's world coordinates and in m, and of each
-# ray's span through one relative to its distances: far above the float32 rounding of the
-# corners, of their offsets from the origin and of the distances (~1e-7 relative), so no
-# ray that hits a box misses its bounds, from any origin at any range (module doc)
+# boxes per group of the walk (1: every box's bounds tested), and for lidar-sized casts of
+# lists over LONG_LIST boxes: by the count model (benchmarks.tree_counts), a 600 m tunnel's
+# scans test 1.4x fewer bounds in groups of 16, its camera frames 1.4x fewer in groups of
+# 8, and in a 30 m tunnel 8 beats 16 for both (on an H100, 16 was 1.07-1.12x slower there)
+GROUP, LONG_GROUP, LONG_LIST = 8, 16, 512
+# growth of the bounding boxes, relative to the list's largest world coordinate and in m:
+# far above the float32 rounding of the corners, of a bound's entry from the origin
+# (bound * inv - origin * inv) and of the distances (~1e-7 relative, in the kernel's
+# arithmetic), so no ray that hits a box misses its bounds, for origins and ranges within
+# a few thousand times the list's extent; and the shrinking of the walk's stopping
+# distances (relative, m), far above their own rounding
 _BOUND_SLACK = (1e-6, 1e-3)
-_SPAN_SLACK = 1e-5
+_REACH_SLACK = (1e-5, 1e-3)
 # the corners of a dead box's bounds: low above high, never entered
 _DEAD = 1e30
 
@@ -92,71 +94,51 @@ def _box_params(pos, rot, half, live, precision):
     world-axis bounds grown by `_BOUND_SLACK`: low corner (3), high corner (3) (low above
     high for a dead box)."""
     reach = jnp.einsum("kij,kj->ki", jnp.abs(rot), half, precision=precision)
-    low, high = _grow(pos - reach, -1.0), _grow(pos + reach, 1.0)
-    low = jnp.where(live[:, None], low, _DEAD)
-    high = jnp.where(live[:, None], high, -_DEAD)
+    low, high = pos - reach, pos + reach
+    extent = jnp.max(jnp.where(live[:, None], jnp.maximum(jnp.abs(low), jnp.abs(high)), 0.0))
+    margin = extent * _BOUND_SLACK[0] + _BOUND_SLACK[1]
+    low = jnp.where(live[:, None], low - margin, _DEAD)
+    high = jnp.where(live[:, None], high + margin, -_DEAD)
     return jnp.concatenate(
         [pos, rot.reshape(-1, 9), half, live[:, None].astype(jnp.float32), low, high],
         axis=-1).T
 
 
-def _grow(corner, side):
-    return corner + side * (jnp.abs(corner) * _BOUND_SLACK[0] + _BOUND_SLACK[1])
+def group_for(n_boxes: int, n_rays: int) -> int:
+    """Boxes per group of the walk: `LONG_GROUP` for lidar-sized casts (under
+    `FRAME_RAYS` rays) of lists over `LONG_LIST` boxes, else `GROUP`."""
+    return LONG_GROUP if n_rays < FRAME_RAYS and n_boxes > LONG_LIST else GROUP
 
 
-def _home(pos, live, origin):
-    """The list position of the live box whose centre is nearest `origin`: where the walk
-    starts (module doc)."""
-    return jnp.argmin(jnp.where(live, jnp.sum((pos - origin) ** 2, -1), jnp.inf))
-
-
-def _outward(k, lo, n, c0):
-    """The k-th (0 <= k < n) of the indices lo ... lo + n - 1 outwards from c0 (clipped
-    into them): c0, c0 + 1, c0 - 1, c0 + 2, ... while both sides last, then the rest of
-    the longer side. A bijection of k, in integer scalar arithmetic."""
-    c = jnp.clip(c0, lo, lo + n - 1)
-    left, right = c - lo, lo + n - 1 - c
-    m = jnp.minimum(left, right)
-    alternate = jnp.where((k & 1) == 1, c + ((k + 1) >> 1), c - (k >> 1))
-    rest = jnp.where(right > left, c + (k - m), c - (k - m))
-    return jnp.where(k <= 2 * m, alternate, rest)
-
-
-def _enclose(bounds, group):
-    """(6, n / group) bounds, each holding `group` consecutive bounds of (6, n): low
-    corner (3), high corner (3). A dead child's corners (low +_DEAD, high -_DEAD) drop out
-    of the min and max; a node of dead children is dead."""
-    low, high = bounds[:3].reshape(3, -1, group), bounds[3:].reshape(3, -1, group)
-    return jnp.concatenate([jnp.min(low, -1), jnp.max(high, -1)])
-
-
-def tree_depth(n: int, group: int) -> int:
-    """Levels of bounds above n boxes: the fewest that leave at most `group` top nodes."""
-    depth = 1
-    while -(-n // group**depth) > group:
-        depth += 1
-    return depth
-
-
-def group_for(n: int) -> int:
-    """Children per node of the tree over a list of n boxes: `GROUP`, or `LONG_GROUP`
-    where `GROUP` would need more than two levels."""
-    return GROUP if tree_depth(n, GROUP) <= 2 else LONG_GROUP
-
-
-def _tree(params, group):
-    """`params` padded with dead boxes to whole top nodes, and the bounds of each level
-    above the boxes, lowest first: level k's node i holds nodes (or boxes) i x group ...
-    i x group + group - 1 of the level below (module doc)."""
-    depth = tree_depth(params.shape[1], group)
-    padded = -(-params.shape[1] // group**depth) * group**depth
+def _groups(params, group):
+    """`params` padded with dead boxes to whole groups, and each group's bounds (6, n /
+    group): low corner (3), high corner (3). A dead box's corners (low +_DEAD, high
+    -_DEAD) drop out of the min and max; a group of dead boxes is dead."""
+    padded = -(-params.shape[1] // group) * group
     dead = jnp.zeros((22, padded - params.shape[1]), params.dtype)
     dead = dead.at[16:19].set(_DEAD).at[19:22].set(-_DEAD)
     params = jnp.concatenate([params, dead], axis=1)
-    levels = [_enclose(params[16:22], group)]
-    for _ in range(depth - 1):
-        levels.append(_enclose(levels[-1], group))
-    return params, levels
+    low, high = params[16:19].reshape(3, -1, group), params[19:22].reshape(3, -1, group)
+    return params, jnp.concatenate([jnp.min(low, -1), jnp.max(high, -1)])
+
+
+def _cast_inputs(pos, live, bounds, origin, group):
+    """The cast's own kernel input (4 + groups,): its origin (3); the group of the live box
+    whose centre is nearest it, where the walk starts; then per group the nearest any
+    group's bounds come to the origin, over it and the groups beyond it on its side of the
+    start (ahead: at or after; behind: at or before), shrunk by `_REACH_SLACK` so that
+    rounding never puts a hit nearer than it. The walk each way stops at the first group
+    whose value is beyond every ray's best hit (module doc)."""
+    home = jnp.argmin(jnp.where(live, jnp.sum((pos - origin) ** 2, -1), jnp.inf)) // group
+    gap = jnp.maximum(jnp.maximum(bounds[:3] - origin[:, None], origin[:, None] - bounds[3:]),
+                      0.0)
+    dist = jnp.sqrt(jnp.sum(gap * gap, 0))
+    dist = dist * (1 - _REACH_SLACK[0]) - _REACH_SLACK[1]
+    dist = jnp.where(jnp.all(bounds[:3] <= bounds[3:], 0), dist, jnp.inf)  # dead: never
+    ahead = jnp.arange(dist.shape[0]) >= home
+    reach = jnp.where(ahead, lax.cummin(dist, reverse=True), lax.cummin(dist))
+    # the start is exact as a float32 below 2**24 groups
+    return jnp.concatenate([origin, home.astype(jnp.float32)[None], reach])
 
 
 def safe_divisor(v):
@@ -165,12 +147,14 @@ def safe_divisor(v):
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
-def _kernel(o_ref, dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_bounds, outward):
-    *level_refs, t_ref, c_ref = refs
-    o = [o_ref[a] for a in range(3)]  # the cast's origin, shared by the block
-    home = o_ref[3].astype(jnp.int32)
+def _kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *, group, skip,
+            box_bounds):
+    o = [c_ref[a] for a in range(3)]  # the cast's origin, shared by the block
+    start = c_ref[3].astype(jnp.int32)
+    n_groups = g_ref.shape[1]
     dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
     inv = [1.0 / safe_divisor(d) for d in (dx, dy, dz)]  # for every bounds test
+    o_inv = [o[a] * inv[a] for a in range(3)]  # a bound's entry: bound * inv - o_inv
 
     def slab(i, best, col):
         p = lambda r: p_ref[r, i]
@@ -195,92 +179,99 @@ def _kernel(o_ref, dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_bounds
     def met(ref, row, col, best):
         """Might any ray of the block meet something inside the world-axis box of corners
         ref[row:row + 3, col] and ref[row + 3:row + 6, col] ahead, no farther than its best
-        hit so far? The slab test on the world axes, its span widened by `_SPAN_SLACK`; a
-        dead box's low corner is above its high one."""
+        hit so far? The slab test on the world axes; a dead box's low corner is above its
+        high one."""
         near = far = None
         for a in range(3):
-            t1 = (ref[row + a, col] - o[a]) * inv[a]
-            t2 = (ref[row + 3 + a, col] - o[a]) * inv[a]
+            t1 = ref[row + a, col] * inv[a] - o_inv[a]
+            t2 = ref[row + 3 + a, col] * inv[a] - o_inv[a]
             lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
             near = lo if near is None else jnp.maximum(near, lo)
             far = hi if far is None else jnp.minimum(far, hi)
         ahead = jnp.maximum(near, 0.0)
-        meets = (far * (1 + _SPAN_SLACK) >= ahead) & (ahead <= best * (1 + _SPAN_SLACK))
+        meets = (far >= ahead) & (ahead <= best)
         live = ref[row, col] <= ref[row + 3, col]
         return (jnp.max(meets.astype(jnp.int32)) > 0) & live  # Triton lowers no reduce_or
 
     def box(i, carry):
-        if not (skip and box_bounds):
+        if not box_bounds:
             return slab(i, *carry)
         return lax.cond(met(p_ref, 16, i, carry[0]), lambda: slab(i, *carry),
                         lambda: carry)
 
-    def child(level, lo, n, k):
-        """The k-th node (or box, level 0) of lo ... lo + n - 1 of `level` to visit."""
-        return _outward(k, lo, n, home // group**level) if outward else lo + k
+    def group_of(g, carry):
+        """The boxes of group g, unless no ray of the block enters its bounds before its
+        best hit."""
+        if group == 1:
+            return box(g, carry)
+        boxes = lambda: lax.fori_loop(g * group, g * group + group, box, carry)
+        return lax.cond(met(g_ref, 0, g, carry[0]), boxes, lambda: carry)
 
-    def node(level, i, carry):
-        """Box i (level 0), or node i of a level of bounds: its children unless no ray
-        of the block enters its bounds before its best hit."""
-        if level == 0:
-            return box(i, carry)
-        children = lambda: lax.fori_loop(
-            0, group, lambda k, c: node(level - 1, child(level - 1, i * group, group, k), c),
-            carry)
-        return lax.cond(met(level_refs[level - 1], 0, i, carry[0]), children, lambda: carry)
+    def walk(first, step, end, carry):
+        """Groups first, first + step, ... short of end, until the nearest that group or
+        any beyond it can come is farther than the block's farthest best hit."""
+        def more(c):
+            g, (best, _) = c
+            reach = c_ref[4 + jnp.clip(g, 0, n_groups - 1)]
+            return (g != end) & (reach <= jnp.max(best))
+
+        return lax.while_loop(more, lambda c: (c[0] + step, group_of(c[0], c[1])),
+                              (first, carry))[1]
 
     init = (jnp.full(dx.shape, jnp.inf, jnp.float32), jnp.zeros(dx.shape, jnp.int32))
-    top = len(level_refs)
-    n_top = (level_refs[-1] if top else p_ref).shape[1]
-    best, col = lax.fori_loop(0, n_top, lambda k, c: node(top, child(top, 0, n_top, k), c),
-                              init)
+    if skip:
+        best, col = walk(start - 1, -1, -1, walk(start, 1, n_groups, init))
+    else:  # every box, in list order
+        best, col = lax.fori_loop(0, p_ref.shape[1], lambda i, c: slab(i, *c), init)
     t_ref[...] = best
-    c_ref[...] = col
+    col_ref[...] = col
 
 
-@functools.partial(jax.jit, static_argnames=("interpret", "block", "warps", "skip", "group",
-                                             "box_bounds", "outward"))
-def _run(params, origin, dirs, interpret, block=BLOCK, warps=WARPS, skip=True, group=GROUP,
-         box_bounds=True, outward=True):
-    params, levels = _tree(params, group) if skip and group > 1 else (params, [])
+@functools.partial(jax.jit, static_argnames=("precision", "interpret", "block", "warps", "skip",
+                                             "group", "box_bounds", "from_start"))
+def _run(pos, rot, half, live, origin, dirs, precision, interpret, block, warps, skip, group,
+         box_bounds, from_start):
+    params, bounds = _groups(_box_params(pos, rot, half, live, precision), group)
+    cast = _cast_inputs(pos, live, bounds, origin, group)
+    if from_start:  # the walk from the list's first group (benchmarks.raycast compares)
+        cast = cast.at[3].set(0.0)
     n = dirs.shape[0]
     padded = -(-n // block) * block
     d = jnp.pad(dirs, ((0, padded - n), (0, 0)), constant_values=1.0)
     ray = pl.BlockSpec((block,), lambda b: (b,))
     whole = lambda a: pl.BlockSpec(a.shape, lambda b: (0,) * a.ndim)
     t, c = pl.pallas_call(
-        functools.partial(_kernel, group=group, skip=skip, box_bounds=box_bounds,
-                          outward=outward and skip),
+        functools.partial(_kernel, group=group, skip=skip, box_bounds=box_bounds),
         grid=(padded // block,),
-        in_specs=[whole(origin), ray, ray, ray, whole(params), *map(whole, levels)],
+        in_specs=[whole(cast), whole(params), whole(bounds), ray, ray, ray],
         out_specs=[ray, ray],
         out_shape=[jax.ShapeDtypeStruct((padded,), jnp.float32),
                    jax.ShapeDtypeStruct((padded,), jnp.int32)],
         interpret=interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=warps),  # Triton, not Mosaic
-    )(origin, d[:, 0], d[:, 1], d[:, 2], params, *levels)
+    )(cast, params, bounds, d[:, 0], d[:, 1], d[:, 2])
     return t[:n], c[:n]
 
 
 def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
-               block=None, warps=WARPS, skip=True, group=None, box_bounds=True, outward=True):
+               block=None, warps=WARPS, skip=True, group=None, box_bounds=True,
+               from_start=False):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
-    all rays), walked in list order. `interpret` None: Pallas's interpreter unless the
-    default backend is a GPU (`nearest_box` decides per platform instead). `block` (None:
-    `BLOCK`, or `FRAME_BLOCK` for casts of `FRAME_RAYS` or more), `warps`, `skip` (the
-    bounds tests), `group` (None: `group_for` the list), `box_bounds` (the boxes' own
-    bounds tests, below the tree's) and `outward` (children visited outwards from the box
-    nearest the origin, else in list order) are there for `benchmarks.raycast` to
-    compare. The boxes' parameters do not depend on the origin: under vmap over casts
-    of one list they are one array that every cast reads."""
+    all rays). `interpret` None: Pallas's interpreter unless the default backend is a GPU
+    (`nearest_box` decides per platform instead). `block` (None: `BLOCK`, or
+    `FRAME_BLOCK` for casts of `FRAME_RAYS` or more), `warps`, `skip` (the bounds tests
+    and the walk's stops; without them every box in list order), `group` (None:
+    `group_for` the cast), `box_bounds` (the boxes' own bounds tests, below their
+    group's) and `from_start` (the walk from the list's first group, not the origin's)
+    are there for `benchmarks.raycast` to compare. The boxes' parameters do not depend on
+    the origin: under vmap over casts of one list they are one array that every cast
+    reads."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     if block is None:
         block = BLOCK if dirs.shape[0] < FRAME_RAYS else FRAME_BLOCK
     if group is None:
-        group = group_for(pos.shape[0])
-    params = _box_params(pos, rot, half, live, precision)
-    home = _home(pos, live, origin).astype(jnp.float32)  # exact below 2**24 boxes
-    origin = jnp.concatenate([origin.astype(jnp.float32), home[None]])
-    return _run(params, origin, dirs, interpret, block, warps, skip, group, box_bounds, outward)
+        group = group_for(pos.shape[0], dirs.shape[0])
+    return _run(pos, rot, half, live, origin.astype(jnp.float32), dirs, precision, interpret,
+                block, warps, skip, group, box_bounds, from_start)

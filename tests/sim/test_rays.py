@@ -201,13 +201,16 @@ def _camera_casts(world, scene, boxes, size, poses, seed):
     return box, origin, jnp.einsum("nj,bij->bni", body, rot, precision=rays.EXACT)
 
 
-def test_the_tree_walk_gives_the_flat_walks_bits(world):
-    """The kernel's walk down a tree of bounds (groups of boxes, groups of groups, each
-    skipped by one world-axis box) against the walk that tests every box's bounds (group
-    1), against the tree without the boxes' own bounds and against no skip at all: the
-    same distances and list positions to the bit, from poses all along the tunnel, for
-    camera frames and a list that is not a whole number of groups; every box's corners lie
-    inside its bounds by the margin, and every node's bounds hold its children's."""
+def test_the_walk_gives_the_flat_walks_bits(world):
+    """The kernel's walk over groups of boxes (each skipped by one world-axis box, walked
+    from the origin's group each way until no group left can hold a nearer hit) against
+    the walk that tests every box's bounds (groups of 1), against groups of 16, against
+    the groups without the boxes' own bounds, from the list's first group and against no
+    skip at all: the same distances and list positions to the bit, from poses all along
+    the tunnel, for camera frames and a list that is not a whole number of groups. Every
+    box's corners lie inside its bounds by the margin, every group's bounds hold its
+    boxes', and each cast's stopping distances are no farther than the float64 distance
+    to any group on their side."""
     from jaxheading.sim import ray_kernel
 
     scene = rays.scene_of(world)
@@ -215,44 +218,56 @@ def test_the_tree_walk_gives_the_flat_walks_bits(world):
     box, origin, dirs = _camera_casts(world, scene, boxes, (32, 24), 6, seed=1)
     run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
         lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
-    tree, flat, plain = run(group=ray_kernel.GROUP), run(group=1), run(skip=False)
-    bare = run(box_bounds=False)  # the tree's bounds alone
-    wide = run(group=ray_kernel.LONG_GROUP)  # as long lists walk
-    in_order = run(outward=False)  # children in list order, not outwards from the origin
+    walk, flat, plain = run(), run(group=1), run(skip=False)
+    bare = run(box_bounds=False)  # the groups' bounds alone
+    wide = run(group=ray_kernel.LONG_GROUP)
+    from_start = run(from_start=True)
     group = ray_kernel.GROUP
-    assert group > 1 and len(boxes) % group and ray_kernel.tree_depth(len(boxes), group) == 2
+    assert group > 1 and len(boxes) % group
     assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, *others in zip(tree, flat, plain, bare, wide, in_order, strict=True):
+    for a, *others in zip(walk, flat, plain, bare, wide, from_start, strict=True):
         for b in others:
             np.testing.assert_array_equal(a, b)
-    # two levels of GROUP at most, else LONG_GROUP: 600 m (1,202 boxes) walks in 16s
-    assert [ray_kernel.group_for(n) for n in (61, 512, 513, 1202)] == [8, 8, 16, 16]
-    params, levels = ray_kernel._tree(ray_kernel._box_params(*box, rays.EXACT), group)
-    assert params.shape[1] == group ** 2 * levels[-1].shape[1] and levels[-1].shape[1] <= group
+    # lidar-sized casts of long lists walk in 16s (a 600 m tunnel's scans), the rest in 8s
+    assert [ray_kernel.group_for(n, 360) for n in (61, 512, 1202)] == [8, 8, 16]
+    assert ray_kernel.group_for(1202, 19200) == 8
+    params, bounds = ray_kernel._groups(ray_kernel._box_params(*box, rays.EXACT), group)
+    assert params.shape[1] == group * bounds.shape[1] >= len(boxes)
     # each live box's eight corners (float64, world) inside its bounds, by 1 mm
     pos, rot, half, live = (np.asarray(a, np.float64) for a in box)
     signs = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
     corners = pos[:, None] + np.einsum("kij,ksj->ksi", rot, signs * half[:, None])
-    bounds = np.asarray(params[16:22], np.float64)[:, :len(pos)].T
+    box_bounds = np.asarray(params[16:22], np.float64)[:, :len(pos)].T
     live = live.astype(bool)
-    assert np.all(corners[live] - bounds[live, None, :3] >= 1e-3 - 1e-6)
-    assert np.all(bounds[live, None, 3:] - corners[live] >= 1e-3 - 1e-6)
-    for child, parent in zip([params[16:22], *levels], levels, strict=False):
-        child, parent = np.asarray(child), np.asarray(parent)
-        up = np.arange(child.shape[1]) // group
-        alive = np.all(child[:3] <= child[3:], axis=0)
-        assert np.all(child[:3, alive] >= parent[:3, up[alive]])
-        assert np.all(child[3:, alive] <= parent[3:, up[alive]])
-        dead_parent = ~np.all(parent[:3] <= parent[3:], axis=0)
-        assert np.array_equal(dead_parent, ~alive.reshape(-1, group).any(1))
+    assert np.all(corners[live] - box_bounds[live, None, :3] >= 1e-3 - 1e-6)
+    assert np.all(box_bounds[live, None, 3:] - corners[live] >= 1e-3 - 1e-6)
+    child, parent = np.asarray(params[16:22]), np.asarray(bounds)
+    up = np.arange(child.shape[1]) // group
+    alive = np.all(child[:3] <= child[3:], axis=0)
+    assert np.all(child[:3, alive] >= parent[:3, up[alive]])
+    assert np.all(child[3:, alive] <= parent[3:, up[alive]])
+    assert np.array_equal(~np.all(parent[:3] <= parent[3:], axis=0),
+                          ~alive.reshape(-1, group).any(1))
+    # the stopping distances: never beyond the float64 distance to a group on their side
+    low, high = (np.asarray(bounds, np.float64)[k:k + 3] for k in (0, 3))
+    for o in np.asarray(origin, np.float64):
+        cast = np.asarray(ray_kernel._cast_inputs(box[0], box[3], bounds, jnp.asarray(
+            o, jnp.float32), group), np.float64)
+        start, reach = int(cast[3]), cast[4:]
+        gap = np.maximum(np.maximum(low - o[:, None], o[:, None] - high), 0)
+        dist = np.where(np.all(low <= high, 0), np.linalg.norm(gap, axis=0), np.inf)
+        for i in range(len(dist)):
+            side = dist[i:] if i >= start else dist[:i + 1]
+            assert reach[i] <= side.min()
+        centre = np.where(live, np.linalg.norm(pos - o, axis=1), np.inf)
+        assert centre[start * group:(start + 1) * group].min() <= centre.min() + 1e-3
 
 
-def test_the_walk_outwards_reports_the_first_of_equal_hits():
-    """The walk starts at the box nearest the origin and goes outwards, yet of two boxes
-    at the same distance it reports the first in the list, as the flat walk does: a box
-    listed at 0 and again near the end, next to the box nearest the origin (the start),
-    so the outward walk meets the later copy first. Children visited in either order
-    give the same bits; the visiting order is a permutation of every node."""
+def test_the_walk_from_the_origin_reports_the_first_of_equal_hits():
+    """The walk starts at the group of the box nearest the origin, yet of two boxes at the
+    same distance it reports the first in the list, as the flat walk does: a box listed at
+    0 and again near the end, next to the box nearest the origin (the start), so the walk
+    meets the later copy first, and must go on back to the first."""
     from jaxheading.sim import ray_kernel
 
     n = 40
@@ -266,16 +281,14 @@ def test_the_walk_outwards_reports_the_first_of_equal_hits():
     angles = np.linspace(-0.05, 0.05, 2 * ray_kernel.BLOCK)
     dirs = jnp.asarray(np.stack([np.cos(angles), np.sin(angles), 0 * angles], -1), jnp.float32)
     origin = jnp.zeros(3, jnp.float32)
-    assert int(ray_kernel._home(box[0], box[3], origin)) == n - 1
-    for kw in ({}, {"outward": False}, {"group": 1}, {"skip": False}):
+    _, bounds = ray_kernel._groups(ray_kernel._box_params(*box, rays.EXACT), ray_kernel.GROUP)
+    start = ray_kernel._cast_inputs(box[0], box[3], bounds, origin, ray_kernel.GROUP)[3]
+    assert int(start) == (n - 1) // ray_kernel.GROUP
+    for kw in ({}, {"from_start": True}, {"group": 1}, {"skip": False}):
         t, c = (np.asarray(a) for a in ray_kernel.cast_boxes(*box, origin, dirs, rays.EXACT,
                                                              **kw))
         np.testing.assert_allclose(t, 4.5 / np.cos(angles), rtol=1e-6)
         assert np.all(c == 0), kw
-    for lo, size, start in ((0, 8, 3), (16, 8, 0), (16, 8, 40), (0, 5, 4), (0, 1, 0)):
-        seen = [int(ray_kernel._outward(jnp.int32(k), lo, size, start)) for k in range(size)]
-        assert sorted(seen) == list(range(lo, lo + size))
-        assert seen[0] == min(max(start, lo), lo + size - 1)
 
 
 @pytest.mark.skipif(jax.default_backend() != "gpu", reason="needs a GPU: the compiled "
