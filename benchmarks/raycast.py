@@ -82,6 +82,9 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
     "pallas, walked from the list's start": {"from_start": True},
+    "pallas, bounds from the origin per cast": {"relative": True},
+    "pallas, world bounds shared by all casts": {"relative": False},
+    "pallas, no stops (every group each way)": {"stops": False},
 }
 
 

@@ -148,13 +148,14 @@ def safe_divisor(v):
 
 
 def _kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *, group, skip,
-            box_bounds):
+            box_bounds, relative, stops):
     o = [c_ref[a] for a in range(3)]  # the cast's origin, shared by the block
     start = c_ref[3].astype(jnp.int32)
     n_groups = g_ref.shape[1]
     dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
     inv = [1.0 / safe_divisor(d) for d in (dx, dy, dz)]  # for every bounds test
-    o_inv = [o[a] * inv[a] for a in range(3)]  # a bound's entry: bound * inv - o_inv
+    # a world bound's entry: bound * inv - o_inv; relative bounds (from the origin) need none
+    o_inv = None if relative else [o[a] * inv[a] for a in range(3)]
 
     def slab(i, best, col):
         p = lambda r: p_ref[r, i]
@@ -183,8 +184,9 @@ def _kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *, grou
         high one."""
         near = far = None
         for a in range(3):
-            t1 = ref[row + a, col] * inv[a] - o_inv[a]
-            t2 = ref[row + 3 + a, col] * inv[a] - o_inv[a]
+            t1, t2 = ref[row + a, col] * inv[a], ref[row + 3 + a, col] * inv[a]
+            if o_inv is not None:
+                t1, t2 = t1 - o_inv[a], t2 - o_inv[a]
             lo, hi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
             near = lo if near is None else jnp.maximum(near, lo)
             far = hi if far is None else jnp.minimum(far, hi)
@@ -212,6 +214,8 @@ def _kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *, grou
         any beyond it can come is farther than the block's farthest best hit."""
         def more(c):
             g, (best, _) = c
+            if not stops:
+                return g != end
             reach = c_ref[4 + jnp.clip(g, 0, n_groups - 1)]
             return (g != end) & (reach <= jnp.max(best))
 
@@ -228,20 +232,26 @@ def _kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *, grou
 
 
 @functools.partial(jax.jit, static_argnames=("precision", "interpret", "block", "warps", "skip",
-                                             "group", "box_bounds", "from_start"))
+                                             "group", "box_bounds", "from_start", "relative",
+                                             "stops"))
 def _run(pos, rot, half, live, origin, dirs, precision, interpret, block, warps, skip, group,
-         box_bounds, from_start):
+         box_bounds, from_start, relative, stops):
     params, bounds = _groups(_box_params(pos, rot, half, live, precision), group)
     cast = _cast_inputs(pos, live, bounds, origin, group)
     if from_start:  # the walk from the list's first group (benchmarks.raycast compares)
         cast = cast.at[3].set(0.0)
+    if relative:  # the bounds from the origin, per cast (a dead box's stay apart)
+        o = origin[:, None]
+        params = params.at[16:19].add(-o).at[19:22].add(-o)
+        bounds = jnp.concatenate([bounds[:3] - o, bounds[3:] - o])
     n = dirs.shape[0]
     padded = -(-n // block) * block
     d = jnp.pad(dirs, ((0, padded - n), (0, 0)), constant_values=1.0)
     ray = pl.BlockSpec((block,), lambda b: (b,))
     whole = lambda a: pl.BlockSpec(a.shape, lambda b: (0,) * a.ndim)
     t, c = pl.pallas_call(
-        functools.partial(_kernel, group=group, skip=skip, box_bounds=box_bounds),
+        functools.partial(_kernel, group=group, skip=skip, box_bounds=box_bounds,
+                          relative=relative, stops=stops),
         grid=(padded // block,),
         in_specs=[whole(cast), whole(params), whole(bounds), ray, ray, ray],
         out_specs=[ray, ray],
@@ -255,7 +265,7 @@ def _run(pos, rot, half, live, origin, dirs, precision, interpret, block, warps,
 
 def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
                block=None, warps=WARPS, skip=True, group=None, box_bounds=True,
-               from_start=False):
+               from_start=False, relative=None, stops=True):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
     all rays). `interpret` None: Pallas's interpreter unless the default backend is a GPU
@@ -263,15 +273,19 @@ def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
     `FRAME_BLOCK` for casts of `FRAME_RAYS` or more), `warps`, `skip` (the bounds tests
     and the walk's stops; without them every box in list order), `group` (None:
     `group_for` the cast), `box_bounds` (the boxes' own bounds tests, below their
-    group's) and `from_start` (the walk from the list's first group, not the origin's)
-    are there for `benchmarks.raycast` to compare. The boxes' parameters do not depend on
-    the origin: under vmap over casts of one list they are one array that every cast
-    reads."""
+    group's), `from_start` (the walk from the list's first group, not the origin's),
+    `relative` (None: lists of at most `LONG_LIST` boxes; the bounds taken from the
+    origin per cast, so a bounds test is one multiply per corner) and `stops` (the walk's
+    stopping distances) are there for `benchmarks.raycast` to compare. Otherwise the
+    boxes' parameters do not depend on the origin: under vmap over casts of one list they
+    are one array that every cast reads."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     if block is None:
         block = BLOCK if dirs.shape[0] < FRAME_RAYS else FRAME_BLOCK
     if group is None:
         group = group_for(pos.shape[0], dirs.shape[0])
+    if relative is None:
+        relative = pos.shape[0] <= LONG_LIST
     return _run(pos, rot, half, live, origin.astype(jnp.float32), dirs, precision, interpret,
-                block, warps, skip, group, box_bounds, from_start)
+                block, warps, skip, group, box_bounds, from_start, relative, stops)

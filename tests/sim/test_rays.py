@@ -222,10 +222,12 @@ def test_the_walk_gives_the_flat_walks_bits(world):
     bare = run(box_bounds=False)  # the groups' bounds alone
     wide = run(group=ray_kernel.LONG_GROUP)
     from_start = run(from_start=True)
+    shared, relative = run(relative=False), run(relative=True)  # world or origin's bounds
     group = ray_kernel.GROUP
     assert group > 1 and len(boxes) % group
     assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, *others in zip(walk, flat, plain, bare, wide, from_start, strict=True):
+    for a, *others in zip(walk, flat, plain, bare, wide, from_start, shared, relative,
+                          strict=True):
         for b in others:
             np.testing.assert_array_equal(a, b)
     # lidar-sized casts of long lists walk in 16s (a 600 m tunnel's scans), the rest in 8s
@@ -284,7 +286,7 @@ def test_the_walk_from_the_origin_reports_the_first_of_equal_hits():
     _, bounds = ray_kernel._groups(ray_kernel._box_params(*box, rays.EXACT), ray_kernel.GROUP)
     start = ray_kernel._cast_inputs(box[0], box[3], bounds, origin, ray_kernel.GROUP)[3]
     assert int(start) == (n - 1) // ray_kernel.GROUP
-    for kw in ({}, {"from_start": True}, {"group": 1}, {"skip": False}):
+    for kw in ({}, {"from_start": True}, {"group": 1}, {"skip": False}, {"relative": False}):
         t, c = (np.asarray(a) for a in ray_kernel.cast_boxes(*box, origin, dirs, rays.EXACT,
                                                              **kw))
         np.testing.assert_allclose(t, 4.5 / np.cos(angles), rtol=1e-6)
