@@ -77,14 +77,14 @@ BOX_TEST_VARIANTS = {  # name -> cast_boxes keywords (None: XLA's fused test)
     "pallas, groups of 4": {"group": 4},
     "pallas, groups of 16": {"group": 16},
     "pallas, no bounds skip": {"skip": False},
-    "pallas, the groups' bounds alone (none per box)": {"box_bounds": False},
+    "pallas, the nodes' bounds alone (none per box)": {"box_bounds": False},
     "pallas, 64 rays / 1 warp": {"block": 64, "warps": 1},
     "pallas, 64 rays / 2 warps": {"block": 64, "warps": 2},
     "pallas, 128 rays / 4 warps": {"block": 128, "warps": 4},
-    "pallas, walked from the list's start": {"from_start": True},
-    "pallas, bounds from the origin per cast": {"relative": True},
-    "pallas, world bounds shared by all casts": {"relative": False},
-    "pallas, no stops (every group each way)": {"stops": False},
+    "pallas, the tree": {"walk": "tree"},
+    "pallas, the sweep": {"walk": "sweep"},
+    "pallas, the sweep from the list's start": {"walk": "sweep", "from_start": True},
+    "pallas, the sweep without stops (every group each way)": {"walk": "sweep", "stops": False},
 }
 
 

@@ -35,8 +35,10 @@ the nearest-cell search of each cast's origin is linear in the number of cells, 
 per sensor, not per ray. A scene no bigger than 1.25 lists (a short tunnel) is cast
 against every geom in one pass instead, which is as cheap and needs no sweep. Where the
 box test is the GPU kernel, a long scene with at most `TREE_CAPSULES` capsules is cast in
-one pass too: the kernel's tree of bounding boxes culls instead of the cells, without
-the sweep's rounds of compaction (8x the cells' rays/s in a 600 m tunnel: BENCHMARKS.md).
+one pass too: the kernel's own walk (a tree of bounding boxes, or for long lists groups
+swept outwards from the origin's until nothing nearer is left) culls instead of the
+cells, without the sweep's rounds of compaction (8x the cells' rays/s in a 600 m tunnel:
+BENCHMARKS.md).
 The result is exact from any origin (a far one just sweeps more); tests compare with
 MuJoCo's C `mj_ray`.
 
@@ -395,7 +397,7 @@ def cast_scene(s: Scene, origin, directions, max_distance=float("inf"), kernel=N
     are reported as none. `kernel` (static): the box test's implementation, one of
     `ray_kernel.KERNELS` (None: `ray_kernel.RAY_KERNEL`). `route` (static): "every" (one
     pass over every geom), "cells" (culled by cells, module doc) or None: every geom
-    where the box test is the kernel (whose tree of bounds culls) and the capsules are
+    where the box test is the kernel (whose walk of bounds culls) and the capsules are
     few (`TREE_CAPSULES`) or the scene is short, else cells. Unbatched; vmap over scenes
     and origins."""
     kernel = ray_kernel.RAY_KERNEL if kernel is None else kernel

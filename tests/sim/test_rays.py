@@ -201,16 +201,19 @@ def _camera_casts(world, scene, boxes, size, poses, seed):
     return box, origin, jnp.einsum("nj,bij->bni", body, rot, precision=rays.EXACT)
 
 
-def test_the_walk_gives_the_flat_walks_bits(world):
-    """The kernel's walk over groups of boxes (each skipped by one world-axis box, walked
-    from the origin's group each way until no group left can hold a nearer hit) against
-    the walk that tests every box's bounds (groups of 1), against groups of 16, against
-    the groups without the boxes' own bounds, from the list's first group and against no
-    skip at all: the same distances and list positions to the bit, from poses all along
-    the tunnel, for camera frames and a list that is not a whole number of groups. Every
-    box's corners lie inside its bounds by the margin, every group's bounds hold its
-    boxes', and each cast's stopping distances are no farther than the float64 distance
-    to any group on their side."""
+def test_both_walks_give_the_flat_walks_bits(world):
+    """The kernel's two walks against their flat walks (every box): the tree (groups of
+    boxes, groups of groups, each skipped by one world-axis box; also with every box's
+    bounds tested, groups of 16, and no bounds per box) against every box in list order,
+    and the sweep (groups walked from the origin's each way until no group left can hold
+    a nearer hit; also in groups of 16 and of 1, from the list's first group, without
+    stops and without bounds per box) against every box without stops. The same
+    distances and list positions to the bit, from poses all along the tunnel, for camera
+    frames and a list that is not a whole number of groups; the two flat walks agree to
+    float32 rounding.
+    Every box's corners lie inside its bounds by the margin, every node's bounds hold its
+    children's, and each cast's stopping distances are no farther than the float64
+    distance to any group on their side."""
     from jaxheading.sim import ray_kernel
 
     scene = rays.scene_of(world)
@@ -218,42 +221,59 @@ def test_the_walk_gives_the_flat_walks_bits(world):
     box, origin, dirs = _camera_casts(world, scene, boxes, (32, 24), 6, seed=1)
     run = lambda **kw: [np.asarray(a) for a in jax.jit(jax.vmap(
         lambda o, v: ray_kernel.cast_boxes(*box, o, v, rays.EXACT, **kw)))(origin, dirs)]
-    walk, flat, plain = run(), run(group=1), run(skip=False)
-    bare = run(box_bounds=False)  # the groups' bounds alone
-    wide = run(group=ray_kernel.LONG_GROUP)
-    from_start = run(from_start=True)
-    shared, relative = run(relative=False), run(relative=True)  # world or origin's bounds
     group = ray_kernel.GROUP
-    assert group > 1 and len(boxes) % group
-    assert np.isfinite(flat[0]).mean() > 0.05  # hits, from the poses near the list
-    for a, *others in zip(walk, flat, plain, bare, wide, from_start, shared, relative,
-                          strict=True):
-        for b in others:
-            np.testing.assert_array_equal(a, b)
-    # lidar-sized casts of long lists walk in 16s (a 600 m tunnel's scans), the rest in 8s
+    plain = run(skip=False)
+    walks = {"tree": run(), "tree, groups of 1": run(group=1),
+             "tree, no box bounds": run(box_bounds=False),
+             "tree, groups of 16": run(group=ray_kernel.LONG_GROUP)}
+    # the sweep's own flat walk: every box, no stops (its slab test computes the local
+    # origin in the kernel, so its distances round apart from the tree's)
+    sweep_plain = run(walk="sweep", group=1, box_bounds=False, stops=False)
+    sweeps = {f"sweep {kw}": run(walk="sweep", **kw) for kw in (
+        {}, {"group": ray_kernel.LONG_GROUP}, {"group": 1}, {"from_start": True},
+        {"stops": False}, {"box_bounds": False})}
+    assert len(boxes) <= ray_kernel.LONG_LIST and ray_kernel.tree_depth(len(boxes), group) == 2
+    assert len(boxes) % group and np.isfinite(plain[0]).mean() > 0.05  # hits near the list
+    for reference, family in ((plain, walks), (sweep_plain, sweeps)):
+        for name, got in family.items():
+            for a, b in zip(got, reference, strict=True):
+                np.testing.assert_array_equal(a, b, err_msg=name)
+    hit = np.isfinite(plain[0])
+    assert np.array_equal(np.isfinite(sweep_plain[0]), hit)
+    np.testing.assert_allclose(sweep_plain[0][hit], plain[0][hit], rtol=1e-6)
+    # lidar-sized casts of long lists sweep in 16s (a 600 m tunnel's scans), the rest in 8s
     assert [ray_kernel.group_for(n, 360) for n in (61, 512, 1202)] == [8, 8, 16]
     assert ray_kernel.group_for(1202, 19200) == 8
-    params, bounds = ray_kernel._groups(ray_kernel._box_params(*box, rays.EXACT), group)
-    assert params.shape[1] == group * bounds.shape[1] >= len(boxes)
-    # each live box's eight corners (float64, world) inside its bounds, by 1 mm
     pos, rot, half, live = (np.asarray(a, np.float64) for a in box)
+    live = live.astype(bool)
     signs = np.array(list(itertools.product([-1.0, 1.0], repeat=3)))
     corners = pos[:, None] + np.einsum("kij,ksj->ksi", rot, signs * half[:, None])
-    box_bounds = np.asarray(params[16:22], np.float64)[:, :len(pos)].T
-    live = live.astype(bool)
-    assert np.all(corners[live] - box_bounds[live, None, :3] >= 1e-3 - 1e-6)
-    assert np.all(box_bounds[live, None, 3:] - corners[live] >= 1e-3 - 1e-6)
-    child, parent = np.asarray(params[16:22]), np.asarray(bounds)
-    up = np.arange(child.shape[1]) // group
-    alive = np.all(child[:3] <= child[3:], axis=0)
-    assert np.all(child[:3, alive] >= parent[:3, up[alive]])
-    assert np.all(child[3:, alive] <= parent[3:, up[alive]])
-    assert np.array_equal(~np.all(parent[:3] <= parent[3:], axis=0),
-                          ~alive.reshape(-1, group).any(1))
-    # the stopping distances: never beyond the float64 distance to a group on their side
-    low, high = (np.asarray(bounds, np.float64)[k:k + 3] for k in (0, 3))
+    o = np.asarray(origin[0], np.float64)
+    tree_params, tree_levels = ray_kernel._tree(
+        ray_kernel._local_params(*box, origin[0], rays.EXACT), group)
+    assert tree_params.shape[1] == group ** 2 * tree_levels[-1].shape[1] <= group ** 3
+    world = ray_kernel._padded(ray_kernel._world_params(*box, rays.EXACT), group)
+    groups = ray_kernel._enclose(world[16:22], group)
+    # each live box's eight corners (float64) inside its bounds, by 1 mm: the tree's from
+    # the origin, the sweep's in world coordinates; each node's bounds hold its children's
+    for params, levels, shift in ((tree_params, tree_levels, o), (world, [groups], 0.0)):
+        bounds = np.asarray(params[16:22], np.float64)[:, :len(pos)].T
+        inside = corners[live] - shift
+        assert np.all(inside - bounds[live, None, :3] >= 1e-3 - 1e-6)
+        assert np.all(bounds[live, None, 3:] - inside >= 1e-3 - 1e-6)
+        for child, parent in zip([params[16:22], *levels], levels, strict=False):
+            child, parent = np.asarray(child), np.asarray(parent)
+            up = np.arange(child.shape[1]) // group
+            alive = np.all(child[:3] <= child[3:], axis=0)
+            assert np.all(child[:3, alive] >= parent[:3, up[alive]])
+            assert np.all(child[3:, alive] <= parent[3:, up[alive]])
+            assert np.array_equal(~np.all(parent[:3] <= parent[3:], axis=0),
+                                  ~alive.reshape(-1, group).any(1))
+    # the sweep's stopping distances: never beyond the float64 distance to a group on
+    # their side; it starts at the group of the box whose centre is nearest
+    low, high = (np.asarray(groups, np.float64)[k:k + 3] for k in (0, 3))
     for o in np.asarray(origin, np.float64):
-        cast = np.asarray(ray_kernel._cast_inputs(box[0], box[3], bounds, jnp.asarray(
+        cast = np.asarray(ray_kernel._cast_inputs(box[0], box[3], groups, jnp.asarray(
             o, jnp.float32), group), np.float64)
         start, reach = int(cast[3]), cast[4:]
         gap = np.maximum(np.maximum(low - o[:, None], o[:, None] - high), 0)
@@ -266,10 +286,10 @@ def test_the_walk_gives_the_flat_walks_bits(world):
 
 
 def test_the_walk_from_the_origin_reports_the_first_of_equal_hits():
-    """The walk starts at the group of the box nearest the origin, yet of two boxes at the
-    same distance it reports the first in the list, as the flat walk does: a box listed at
-    0 and again near the end, next to the box nearest the origin (the start), so the walk
-    meets the later copy first, and must go on back to the first."""
+    """The sweep starts at the group of the box nearest the origin, yet of two boxes at the
+    same distance it reports the first in the list, as the flat walk and the tree do: a
+    box listed at 0 and again near the end, next to the box nearest the origin (the
+    start), so the sweep meets the later copy first, and must go on back to the first."""
     from jaxheading.sim import ray_kernel
 
     n = 40
@@ -283,10 +303,13 @@ def test_the_walk_from_the_origin_reports_the_first_of_equal_hits():
     angles = np.linspace(-0.05, 0.05, 2 * ray_kernel.BLOCK)
     dirs = jnp.asarray(np.stack([np.cos(angles), np.sin(angles), 0 * angles], -1), jnp.float32)
     origin = jnp.zeros(3, jnp.float32)
-    _, bounds = ray_kernel._groups(ray_kernel._box_params(*box, rays.EXACT), ray_kernel.GROUP)
-    start = ray_kernel._cast_inputs(box[0], box[3], bounds, origin, ray_kernel.GROUP)[3]
-    assert int(start) == (n - 1) // ray_kernel.GROUP
-    for kw in ({}, {"from_start": True}, {"group": 1}, {"skip": False}, {"relative": False}):
+    group = ray_kernel.GROUP
+    groups = ray_kernel._enclose(ray_kernel._padded(ray_kernel._world_params(
+        *box, rays.EXACT), group)[16:22], group)
+    start = ray_kernel._cast_inputs(box[0], box[3], groups, origin, group)[3]
+    assert int(start) == (n - 1) // group
+    for kw in ({}, {"from_start": True}, {"group": 1}, {"skip": False}, {"walk": "tree"}):
+        kw = {"walk": "sweep", **kw}
         t, c = (np.asarray(a) for a in ray_kernel.cast_boxes(*box, origin, dirs, rays.EXACT,
                                                              **kw))
         np.testing.assert_allclose(t, 4.5 / np.cos(angles), rtol=1e-6)
