@@ -1,12 +1,13 @@
 """A count model of the ray kernel's tree walk (`sim.ray_kernel`), in NumPy: per block of
 rays, how many node tests, box pre-tests and slab tests the walk runs with bounding
 spheres (the kernel until 2026-12-25) or world-axis bounding boxes (the kernel now), for
-groups of G boxes, children visited in list order (the kernel until the evening of
-2026-12-25) or outwards from the list position nearest the origin (the kernel now). It
-predicts a change before a GPU measures it.
+groups of G boxes: the tree with its children in list order (the kernel's walk of short
+lists) or outwards from the box nearest the origin (tried on 2026-12-25, not kept), or
+the sweep of groups from the origin's (the kernel's walk of long lists). It predicts a
+change before a GPU measures it.
 
     python -m benchmarks.tree_counts [--lengths 30,600] [--poses 3] [--groups 4,8]
-                                     [--kinds sphere,box] [--orders list,outward]
+                                     [--kinds sphere,box] [--orders list,outward,sweep]
                                      [--sensor camera|lidar]
 
 The camera frames (160x120, in the camera's tile order, blocks of `FRAME_BLOCK`) or lidar
@@ -194,7 +195,7 @@ def main(argv=None):
     p.add_argument("--poses", type=int, default=3)
     p.add_argument("--groups", default="4,8", help="children per node")
     p.add_argument("--kinds", default="sphere,box", help="bounds: sphere, box")
-    p.add_argument("--orders", default="list", help="children's order: list, outward")
+    p.add_argument("--orders", default="list", help="walks: list, outward (trees), sweep")
     p.add_argument("--sensor", default="camera", choices=("camera", "lidar"))
     args = p.parse_args(argv)
     if args.sensor == "camera":
