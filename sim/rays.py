@@ -55,8 +55,9 @@ shading that reads them.
 `trace_scene` casts on stop-gradient rays and gives the range its gradient by the
 implicit-function theorem on the hit surface's tangent plane: D = n . (p - o) / (n . v)
 with the hit point p and normal n held fixed. It has exactly the cast value and the true
-first-order derivative in the ray origin o and direction v. Both the lidar and the
-camera use it. `cast_rays` / `trace_rays` are the same on a `World`.
+first-order derivative in the ray origin o and direction v, as a custom JVP, so a
+forward pass computes no normals for it. Both the lidar and the camera use it.
+`cast_rays` / `trace_rays` are the same on a `World`.
 """
 
 from __future__ import annotations
@@ -578,12 +579,29 @@ def trace_scene(s: Scene, origin, directions, max_distance=float("inf")):
     hit = col >= 0
     c = jnp.where(hit, col, 0)
     t_s = jnp.where(hit, dist, 1.0)
-    p_s = o_s + t_s[:, None] * v_s
-    n_s = lax.stop_gradient(scene_normals(s, c, p_s, v_s))
-    nv = dot3(columns(n_s), columns(directions))
-    nv = jnp.where(jnp.abs(nv) > 1e-6, nv, -1e-6)
-    t_lin = dot3(columns(n_s), columns(p_s - origin)) / nv
-    return t_s + (t_lin - lax.stop_gradient(t_lin)), c, hit
+    # the normals only the derivative reads: a forward pass drops them (dead code)
+    n_s = lax.stop_gradient(scene_normals(s, c, o_s + t_s[:, None] * v_s, v_s))
+    return _implicit_range(t_s, n_s, origin, directions), c, hit
+
+
+@jax.custom_jvp
+def _implicit_range(t, normals, origin, directions):
+    """The cast's range `t` (N,), differentiable in the ray origin o (3,) and directions v
+    (N, 3) as D = n . (p - o) / (n . v) with the hit point p and normal n held fixed (the
+    module doc): its value is t itself."""
+    return t
+
+
+@_implicit_range.defjvp
+def _implicit_range_jvp(primals, tangents):
+    t, n, origin, directions = primals
+    _, _, d_origin, d_dirs = tangents
+    n = columns(n)
+    nv = dot3(n, columns(directions))
+    steep = jnp.abs(nv) > 1e-6  # a grazing ray's range is held, not blown up
+    nv = jnp.where(steep, nv, -1e-6)
+    dt = -(dot3(n, d_origin) + t * jnp.where(steep, dot3(n, columns(d_dirs)), 0.0)) / nv
+    return t, dt
 
 
 def cast_rays(world, d, origin, directions):
