@@ -9,6 +9,7 @@ JAX loads.
 from __future__ import annotations
 
 import math
+import numbers
 
 from jaxheading.runtime.schema import RUN_LIMITS
 
@@ -57,7 +58,13 @@ def check_number(name: str, value, limit=None):
           and (least < value if open_ else least <= value)
           and (most is None or value <= most))
     if not ok:
-        raise ValueError(f"{name} must be {what}, got {value!r}")
+        got = repr(value)
+        if isinstance(value, numbers.Real) and type(value).__module__ == "numpy":
+            # a number, but not one a settings file holds: say so, or the message reads
+            # "must be an integer in [1, 4096], got np.int64(4)"
+            got += (f" (a NumPy {type(value).__name__}: settings hold Python numbers; "
+                    "pass int(...) or float(...))")
+        raise ValueError(f"{name} must be {what}, got {got}")
     return value
 
 

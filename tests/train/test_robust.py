@@ -228,3 +228,22 @@ def test_report_json_is_strict(tmp_path):
         "cost": np.float32("nan"), "seeds": np.arange(2)})
     assert jsonio.loads(path.read_text()) == {
         "bins": [{"curvature_min": 0.2, "curvature_max": None}], "cost": None, "seeds": [0, 1]}
+
+
+def test_a_numpy_integer_is_refused_with_a_message_that_says_why():
+    """np.int64(4) is an integer in [1, 4096], but not one a settings file holds: the
+    refusal names the NumPy type and the fix instead of contradicting itself. Python
+    numbers in range pass; out of range they keep the plain message."""
+    import re
+
+    import numpy as np
+
+    from jaxheading.train.limits import check_number
+
+    assert check_number("episodes", 4) == 4
+    for value in (np.int64(4), np.float32(0.5)):
+        with pytest.raises(ValueError, match=re.escape(
+                f"got {value!r} (a NumPy {type(value).__name__}: settings hold Python numbers")):
+            check_number("episodes", value)
+    with pytest.raises(ValueError, match=r"episodes must be an integer in \[1, 4096\], got 5000$"):
+        check_number("episodes", 5000)
