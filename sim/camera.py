@@ -47,7 +47,8 @@ reads exposure * L = 0.75 of full scale (red channel, tint 1) before dust and ga
 (0.70 with dust 0.05), 225 DN after gamma: near walls bright, the far end black.
 
 Sensor (`expose`): I + shot_noise * sqrt(I) * N1 + read_noise * N2 (N1, N2 ~ N(0, 1) per
-pixel and channel, drawn from `key`), clip to [0, 1], gamma 1 / `gamma`, round to uint8.
+pixel and channel, drawn from `key` as the one normal sqrt(shot^2 I + read^2) N of the
+same distribution), clip to [0, 1], gamma 1 / `gamma`, round to uint8.
 
 Gradients: rays are cast on stop-gradient inputs; the range is given its gradient by
 the implicit-function theorem on the hit surface's tangent plane,
@@ -311,13 +312,16 @@ def render_linear(world, params: CameraParams, d, qpos):
 
 
 def expose(params: CameraParams, linear, key):
-    """The sensor: shot + read noise from `key`, clip, gamma, round -> uint8 `(H, W, 3)`."""
-    k_shot, k_read = jax.random.split(key)
+    """The sensor: shot + read noise from `key`, clip, gamma, round -> uint8 `(H, W, 3)`.
+
+    The two noises are independent Gaussians, so their sum is one Gaussian of variance
+    shot^2 I + read^2: one normal per value instead of two, the same distribution (the
+    draws, and so the noise bits, are not those of two normals)."""
     signal = jnp.maximum(linear, 0.0)
-    noisy = (signal
-             + params.shot_noise * jnp.sqrt(signal + _EPS)
-             * jax.random.normal(k_shot, signal.shape)
-             + params.read_noise * jax.random.normal(k_read, signal.shape))
+    var = params.shot_noise**2 * signal + params.read_noise**2
+    # no noise at all where var is 0, with a finite derivative there
+    std = jnp.where(var > 0, jnp.sqrt(jnp.maximum(var, _EPS)), 0.0)
+    noisy = signal + std * jax.random.normal(key, signal.shape)
     level = jnp.clip(noisy, 0.0, 1.0)
     encoded = jnp.power(jnp.maximum(level, 1e-8), 1.0 / params.gamma)
     return jnp.round(255.0 * encoded).astype(jnp.uint8)

@@ -310,3 +310,29 @@ def test_frames_are_cast_in_tiles_and_come_back_in_rows(worlds):
     for a, b in zip(tiled, flat, strict=True):
         np.testing.assert_array_equal(a, b)
     assert np.isfinite(tiled[1]).mean() > 0.5
+
+
+@pytest.mark.parametrize("level", [0.15, 0.5])
+def test_sensor_noise_has_the_shot_and_read_variance(level):
+    """`expose` at gamma 1 on a flat frame: mean the level, variance shot^2 I + read^2 (+ the
+    rounding's 1/12 DN^2), independent between channels. Either noise alone is off by
+    far more than the tolerance: 0.019 (shot) or 0.020 (read) against 0.028 at I = 0.15."""
+    params = CameraParams(gamma=1.0, shot_noise=0.05, read_noise=0.02)
+    frame = expose(params, jnp.full((256, 256, 3), level), jax.random.key(7))
+    values = np.asarray(frame, np.float64).reshape(-1, 3) / 255
+    std = math.sqrt(0.05**2 * level + 0.02**2 + 1 / 12 / 255**2)
+    assert (values == 0).mean() < 1e-4  # 0 is 5 sigma or more below: clipping cannot bias
+    np.testing.assert_allclose(values.mean(0), level, atol=4 * std / math.sqrt(len(values)))
+    np.testing.assert_allclose(values.std(0), std, rtol=0.02)
+    correlation = np.corrcoef(values.T)[np.triu_indices(3, 1)]
+    assert np.abs(correlation).max() < 0.02
+
+
+def test_no_sensor_noise_gives_the_rounded_gamma_levels():
+    linear = jnp.linspace(0.0, 1.0, 64 * 3).reshape(8, 8, 3)
+    params = QUIET.replace(gamma=2.2)
+    frame = expose(params, linear, jax.random.key(0))
+    want = np.round(255 * np.maximum(np.asarray(linear, np.float64), 1e-8) ** (1 / 2.2))
+    np.testing.assert_array_equal(np.asarray(frame), want)
+    grad = jax.grad(lambda x: expose(params, x, jax.random.key(0)).astype(jnp.float32).sum())
+    assert np.isfinite(np.asarray(grad(linear))).all()
