@@ -1,17 +1,17 @@
 """Section 4 of benchmarks.gpu, CNN training: images/s of `train.cnn_train.make_step` in
 stream mode (frames rendered on the device at 640x480 from `train.cnn_data.tunnel_set`,
-labelled and resized there) and of the train step alone on a fixed batch, in float32 and
-in bfloat16 (`TrainSettings.precision`: float32 weights and optimizer, bf16 convs and
-matmuls) on the same inputs at the same batch; the paper's architecture, batch 256 (a step
-that does not fit is recompiled at the batch its planned bytes say fits, and the bf16 step
-then at the float32 one's).
+labelled and resized there) and of the train step alone on a fixed batch, each in float32
+and in bfloat16 (`TrainSettings.precision`: float32 weights and optimizer, bf16 convs and
+matmuls) on the same inputs (the same keys, so the same frames) at the same batch; the
+paper's architecture, batch 256 (a step that does not fit is recompiled at the batch its
+planned bytes say fits, and a bf16 step then at its float32 twin's).
 
 Baseline: the same steps on the host CPU (JAX CPU backend), compiled beside the device
-ones; both fixed-batch rows divide by the float32 CPU step (a CPU emulates bf16), and the
-bf16 row records its speed-up over the float32 device row (`vs_float32`). Floors: the
+ones; the rows of a mode divide by its float32 CPU step (a CPU emulates bf16), and a bf16
+row records its speed-up over its float32 device twin (`vs_float32`). Floors: the
 training FLOPs (cnn_forward_macs) at the default-precision matmul rate; rendering (ray
 tests and shading), labels and resizes at the float32 rate (harness.py). The bf16 row's
-floor counts its bytes alone: section 1 measures no bf16 matmul rate, and the float32 one
+training counts its bytes alone: section 1 measures no bf16 matmul rate, and the float32 one
 is no bound on bf16 (its peak is higher).
 """
 
@@ -33,10 +33,10 @@ from jaxheading.cnn import HeadingCNN
 from jaxheading.train.cnn_data import DataSettings, TunnelSet, tunnel_set
 from jaxheading.train.cnn_train import TrainSettings, make_optimizer, make_step
 
-# The device steps: name -> (data mode, precision). "fixed bf16" is the fixed step at
-# bfloat16, on the float32 one's inputs and batch, so that the two rows compare.
-STEPS = {"stream": ("stream", "float32"), "fixed": ("fixed", "float32"),
-         "fixed bf16": ("fixed", "bfloat16")}
+# The device steps: name -> (data mode, precision). A bf16 step is its float32 twin at
+# bfloat16, on the same inputs (or the same rendered frames) and batch, so the rows compare.
+STEPS = {"stream": ("stream", "float32"), "stream bf16": ("stream", "bfloat16"),
+         "fixed": ("fixed", "float32"), "fixed bf16": ("fixed", "bfloat16")}
 
 
 def _train_stepper(exe, params, opt_state, keys, xy_sets=None):
@@ -122,15 +122,16 @@ def measure(run: Run) -> None:
 
     # The device steps at the planned batch (and the CPU ones beside them); a step that
     # does not fit is recompiled once at the largest power of two that its planned
-    # bytes per image say harness.fits; the bf16 step then at the float32 step's batch.
+    # bytes per image say harness.fits; a bf16 step then at its float32 twin's batch.
     batches = {name: p.cnn_batch for name in STEPS}
     jobs, xy_sets = {}, {}
     for name in batches:
         jobs[name], xy_sets[name] = device_step(name, p.cnn_batch)
     compiled = harness.compile_all(run, {**jobs, **cpu_jobs})
-    for name in batches:  # in STEPS' order: "fixed" has its batch before "fixed bf16"
-        if name == "fixed bf16" and batches[name] > batches["fixed"]:
-            batches[name] = batches["fixed"]
+    for name in batches:  # in STEPS' order: a float32 step has its batch before its twin
+        twin = name.removesuffix(" bf16")
+        if twin != name and batches[name] > batches[twin]:
+            batches[name] = batches[twin]
             job, xy_sets[name] = device_step(name, batches[name])
             compiled.update(harness.compile_all(run, {name: job}))
         while not isinstance(compiled[name], Exception) and run.section_left() > 30:
@@ -174,10 +175,11 @@ def measure(run: Run) -> None:
                      and r.extra.get("precision") == "float32"), None)
         if precision != "float32" and twin and twin.value:
             row.extra["vs_float32"] = row.value / twin.value
-        if mode == "stream":  # rendering and the HIGHEST-precision resizes: float32 rate
+        if mode == "stream":  # rendering and the HIGHEST-precision resizes: float32 rate;
+            # the bf16 step's training counted by its bytes alone (the module docstring)
+            train = ((batch * train_flops, run.ceil["default"]),) if precision == "float32" else ()
             row.set_floor(batch * (render_ops + label_ops + pre_ops), run.ceil["f32"],
-                          2 * param_bytes, run.ceil["bandwidth"],
-                          more_ops=((batch * train_flops, run.ceil["default"]),))
+                          2 * param_bytes, run.ceil["bandwidth"], more_ops=train)
         else:  # the bf16 step: bytes alone (the module docstring)
             xb, yb, wb = xy_sets[name][0]  # (w is the frame width)
             row.set_floor(batch * train_flops if precision == "float32" else 0.0,
