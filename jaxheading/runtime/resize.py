@@ -15,6 +15,7 @@ for a 2 x 4e6 px frame would be gigabytes, and no GEMM over mostly zeros.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -74,10 +75,52 @@ def area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
     return _area_taps(n_in, n_out)
 
 
+# outputs per period up to which a resize is written as static slices (`_period`)
+MAX_PERIOD = 32
+
+
+@lru_cache(maxsize=64)
+def _period(n_in: int, n_out: int):
+    """The bands as one repeating pattern, or None: (p_in, p_out, first (p_out, K), tap
+    (p_out, K)) such that output g p_out + m takes input g p_in + first[m, k] with weight
+    tap[m, k], for every group g. Area weights repeat every n_out / gcd outputs (640 -> 512:
+    4 outputs from each 5 inputs; 480 -> 512: 16 from 15); None where that period is over
+    MAX_PERIOD. A zero weight's index is moved into its group: it adds x * 0 either way."""
+    groups = math.gcd(n_in, n_out)
+    p_in, p_out = n_in // groups, n_out // groups
+    if p_out > MAX_PERIOD:
+        return None
+    index, tap = _area_taps(n_in, n_out)
+    first = np.where(tap != 0, index - (np.arange(n_out) // p_out * p_in)[:, None], 0)
+    first, tap_g = first.reshape(groups, p_out, -1), tap.reshape(groups, p_out, -1)
+    if not ((first == first[0]).all() and (tap_g == tap_g[0]).all()
+            and (0 <= first).all() and (first < p_in).all()):
+        return None
+    return p_in, p_out, first[0], tap_g[0]
+
+
 def apply_taps(x, axis: int, size: int, xp=np):
     """Axis `axis` of `x` area-resized to `size`: its bands' few multiply-adds, in the one
-    order both sides add them (`xp`: numpy here, jax.numpy on a device)."""
-    index, tap = area_taps(x.shape[axis], size)
+    order both sides add them (`xp`: numpy here, jax.numpy on a device). Where the bands
+    repeat (`_period`) each tap is a static slice of the axis split into its groups, not
+    a gather by an index array: on a GPU the gathers of a 640x480 frame's resize to
+    512x512 ran at a small fraction of memory bandwidth (BENCHMARKS.md)."""
+    n_in = x.shape[axis]
+    period = _period(n_in, size)
+    if period is not None:
+        p_in, p_out, first, tap = period
+        split = x.reshape(x.shape[:axis] + (n_in // p_in, p_in) + x.shape[axis + 1:])
+        at = lambda i: split[(slice(None),) * (axis + 1) + (slice(i, i + 1),)]
+        outs = []
+        for m in range(p_out):
+            out = None
+            for k in range(first.shape[1]):
+                term = at(int(first[m, k])) * tap[m, k]
+                out = term if out is None else out + term
+            outs.append(out)
+        joined = xp.concatenate(outs, axis=axis + 1) if p_out > 1 else outs[0]
+        return joined.reshape(x.shape[:axis] + (size,) + x.shape[axis + 1:])
+    index, tap = area_taps(n_in, size)
     shape = (size,) + (1,) * (x.ndim - 1 - axis)  # broadcast over the later axes
     out = None
     for k in range(index.shape[1]):

@@ -66,11 +66,13 @@ def test_preprocess_equals_opencv_grey_and_area_resize():
 
 @pytest.mark.parametrize("before, after", [((480, 640), (512, 512)), ((480, 640), (128, 128)),
                                            ((120, 160), (128, 128)), ((7, 3), (3, 7)),
-                                           ((1, 5), (4, 1)), ((5, 5), (5, 5))])
+                                           ((1, 5), (4, 1)), ((5, 5), (5, 5)),
+                                           ((479, 641), (512, 512))])  # no short period
 def test_area_resize_by_bands_equals_the_dense_weights(before, after):
     """`_image.area_resize` (the weights' bands as multiply-adds) against the dense
     `area_weights` products in float64, shrinking, enlarging and both at once, with a
-    channel axis; against OpenCV's INTER_AREA where it shrinks; and its gradient against
+    channel axis, by static slices where the bands repeat and by gathers where they do not
+    (479 -> 512); against OpenCV's INTER_AREA where it shrinks; and its gradient against
     the dense transpose A^T G B."""
     from jaxheading._image import area_resize
     from jaxheading.runtime.resize import area_weights
