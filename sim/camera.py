@@ -211,19 +211,29 @@ def _albedo_texture(params: CameraParams, points):
     return jnp.maximum(1.0 + params.texture * waves, 0.05)
 
 
+def _none(strength) -> bool:
+    """A strength that is a plain 0 (not traced): its factor is 1 without computing it."""
+    return isinstance(strength, numbers.Real) and strength == 0
+
+
 def _wall_albedo(params: CameraParams, points):
     """Relative albedo (N,) at world points (N, 3): texture x strata x wet x albedo_scale,
-    each factor exactly 1 when its strength is 0."""
-    strata = 1.0 + params.strata * jnp.sin(
-        2 * jnp.pi * points[:, 2] / jnp.maximum(params.strata_period, 1e-3)
-        + params.strata_phase)
-    vecs, amp, phase = _WET
-    k = 2 * jnp.pi / jnp.maximum(params.wet_size, 1e-3)
-    shifted = points + jnp.asarray(params.wet_offset, jnp.float32)
-    phases = k * narrow_matmul(shifted, vecs.T) + phase
-    blotch = jnp.sum(jnp.sin(phases) * amp, axis=-1)
-    wet = 1.0 - params.wet * _smoothstep(blotch - 0.5)
-    return _albedo_texture(params, points) * strata * wet * params.albedo_scale
+    each factor exactly 1 when its strength is 0. A plain 0 (the defaults) skips its
+    sines: 7 of the 27 per pixel, which take most of a GPU's shading time; the product is
+    the same bits, as x * 1 = x."""
+    albedo = _albedo_texture(params, points)
+    if not _none(params.strata):
+        albedo = albedo * (1.0 + params.strata * jnp.sin(
+            2 * jnp.pi * points[:, 2] / jnp.maximum(params.strata_period, 1e-3)
+            + params.strata_phase))
+    if not _none(params.wet):
+        vecs, amp, phase = _WET
+        k = 2 * jnp.pi / jnp.maximum(params.wet_size, 1e-3)
+        shifted = points + jnp.asarray(params.wet_offset, jnp.float32)
+        phases = k * narrow_matmul(shifted, vecs.T) + phase
+        blotch = jnp.sum(jnp.sin(phases) * amp, axis=-1)
+        albedo = albedo * (1.0 - params.wet * _smoothstep(blotch - 0.5))
+    return albedo * params.albedo_scale
 
 
 def _smoothstep(x):
