@@ -347,6 +347,24 @@ def _nearest(t):
     return jnp.min(t, -1), jnp.min(key, -1) & low
 
 
+def _nearest_capsule(cap, origin, dirs):
+    """`_nearest(_capsule_hits(*cap, origin, dirs))` for a short list shared by all rays,
+    one capsule after the other (of equal distances the first wins): elementwise, so a GPU
+    fuses the whole test into the pass that uses it, where the row-wise form wrote the
+    (N, C) distances and read them back (3.3 ms of an H100's 32 for 256 frames of
+    640x480 with 5 capsules). A CPU keeps the row-wise form: there the chain ran as one
+    fusion per capsule and made a 640x480 frame's shading 1.75x slower."""
+    best, col = None, jnp.zeros(dirs.shape[0], jnp.int32)
+    for j in range(cap[0].shape[0]):
+        t = _capsule_hits(*(a[j:j + 1] for a in cap), origin, dirs)[:, 0]
+        if best is None:
+            best = t
+            continue
+        closer = t < best
+        best, col = jnp.where(closer, t, best), jnp.where(closer, j, col)
+    return best, col
+
+
 def _listed_hits(s: Scene, boxes, caps, origin, dirs, kernel=None):
     """(distance, scene column) of the first hit among listed geoms: index arrays (L,)
     shared by all rays, or (N, L) per ray. Shared box lists go through the Pallas kernel
@@ -360,9 +378,14 @@ def _listed_hits(s: Scene, boxes, caps, origin, dirs, kernel=None):
                if boxes.ndim == 1 else xla())
     col = boxes[c] if boxes.ndim == 1 else jnp.take_along_axis(boxes, c[:, None], 1)[:, 0]
     if caps.shape[-1]:
-        t = _capsule_hits(pick(s.cap_pos, caps), pick(s.cap_rot, caps), pick(s.cap_size, caps),
-                          pick(s.live, caps + n_box), origin, dirs)
-        tc, c = _nearest(t)
+        cap = (pick(s.cap_pos, caps), pick(s.cap_rot, caps), pick(s.cap_size, caps),
+               pick(s.live, caps + n_box))
+        rows = lambda: _nearest(_capsule_hits(*cap, origin, dirs))
+        if caps.ndim == 1 and caps.shape[0] <= TREE_CAPSULES:
+            tc, c = lax.platform_dependent(cuda=lambda: _nearest_capsule(cap, origin, dirs),
+                                           default=rows)
+        else:
+            tc, c = rows()
         cc = caps[c] if caps.ndim == 1 else jnp.take_along_axis(caps, c[:, None], 1)[:, 0]
         col = jnp.where(tc < best, cc + n_box, col)
         best = jnp.minimum(tc, best)

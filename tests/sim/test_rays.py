@@ -357,6 +357,33 @@ def test_the_kernel_is_chosen_per_platform_when_lowered():
         ray_kernel.nearest_box(None, None, None, None, None, kernel="cuda")
 
 
+def test_capsules_one_after_the_other_equal_the_row_wise_test(world):
+    """A GPU's capsule test (`_nearest_capsule`, elementwise) against the row-wise one the
+    CPU runs and the mj_ray tests check: the same distances to float32 rounding (XLA fuses
+    the two forms differently), the same capsule (no ray here meets two at nearly one
+    distance), and of two copies of a capsule, the first."""
+    scene = rays.scene_of(world)
+    n_box, n_cap = scene.box_pos.shape[0], scene.cap_pos.shape[0]
+    if not n_cap:
+        pytest.skip("no capsules in this tunnel")
+    live = scene.live[n_box:]
+    cap = (scene.cap_pos, scene.cap_rot, scene.cap_size, live)
+    origins, dirs = _rays(world, np.random.default_rng(5), per=300)
+    o = jnp.asarray(origins[::300], jnp.float32)
+    v = jnp.asarray(dirs.reshape(-1, 300, 3), jnp.float32)
+    each = jax.jit(jax.vmap(lambda o, v: rays._nearest_capsule(cap, o, v)))
+    rows = jax.jit(jax.vmap(lambda o, v: rays._nearest(rays._capsule_hits(*cap, o, v))))
+    (t, c), (t_rows, c_rows) = each(o, v), rows(o, v)
+    assert np.isfinite(np.asarray(t)).sum() >= 5  # some rays meet a capsule
+    np.testing.assert_allclose(np.asarray(t), np.asarray(t_rows), rtol=3e-7, atol=0)
+    hit = np.isfinite(np.asarray(t))
+    assert np.array_equal(np.asarray(c)[hit], np.asarray(c_rows)[hit])
+    twice = tuple(jnp.concatenate([a, a]) for a in cap)  # every capsule tied with a copy
+    t2, c2 = jax.jit(jax.vmap(lambda o, v: rays._nearest_capsule(twice, o, v)))(o, v)
+    np.testing.assert_array_equal(np.asarray(t2), np.asarray(t))
+    assert np.array_equal(np.asarray(c2)[hit], np.asarray(c)[hit])  # the first copy
+
+
 def test_max_distance_reports_farther_hits_as_none():
     world = make_world(LONG)
     scene = rays.scene_of(world)
