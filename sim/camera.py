@@ -218,10 +218,11 @@ def _none(strength) -> bool:
 
 def _wall_albedo(params: CameraParams, points):
     """Relative albedo (N,) at world points (N, 3): texture x strata x wet x albedo_scale,
-    each factor exactly 1 when its strength is 0. A plain 0 (the defaults) skips its
-    sines: 7 of the 27 per pixel, which take most of a GPU's shading time; the product is
-    the same bits, as x * 1 = x."""
-    albedo = _albedo_texture(params, points)
+    each factor exactly 1 when its strength is 0. A plain 0 (the strata's and wet's
+    defaults) skips its sines (7 of the 27 per pixel; the texture's are 20); the product
+    is the same value, as x * 1 = x (the same bits but where XLA folds the constant 1)."""
+    albedo = (jnp.ones(points.shape[:1], jnp.float32) if _none(params.texture)
+              else _albedo_texture(params, points))  # max(1 + 0 x waves, 0.05) = 1
     if not _none(params.strata):
         albedo = albedo * (1.0 + params.strata * jnp.sin(
             2 * jnp.pi * points[:, 2] / jnp.maximum(params.strata_period, 1e-3)

@@ -338,13 +338,18 @@ def test_no_sensor_noise_gives_the_rounded_gamma_levels():
     assert np.isfinite(np.asarray(grad(linear))).all()
 
 
-def test_plain_zero_strata_and_wet_skip_their_sines_with_the_same_bits(worlds):
-    """Strengths that are plain 0 skip the strata and wet factors; traced (as domain
-    randomisation passes them) they are computed, and are exactly 1."""
+@pytest.mark.parametrize("texture", [0.15, 0.0])
+def test_plain_zero_strata_and_wet_skip_their_sines_with_the_same_bits(worlds, texture):
+    """Strengths that are plain 0 skip the strata, wet (and texture) factors; traced (as
+    domain randomisation passes them) they are computed, and are exactly 1. Without the
+    texture XLA folds a constant 1 into the shading's products, which may round the
+    last bit otherwise."""
     world, d = worlds["mjolkudd"]
     qpos = _qpos(d, [3.0, 0.3, 1.1], yaw=0.2)
-    plain = jax.jit(lambda q: render_linear(world, SMALL, d, q)[0])(qpos)
-    traced = lin_jit(world, SMALL, d, qpos)[0]
-    np.testing.assert_array_equal(np.asarray(plain), np.asarray(traced))
+    params = SMALL.replace(texture=texture)
+    plain = jax.jit(lambda q: render_linear(world, params, d, q)[0])(qpos)
+    traced = lin_jit(world, params, d, qpos)[0]
+    np.testing.assert_allclose(np.asarray(plain), np.asarray(traced), rtol=0 if texture
+                               else 3e-7, atol=0)
     wet = lin_jit(world, SMALL.replace(wet=0.8, strata=0.3), d, qpos)[0]
     assert np.abs(np.asarray(wet) - np.asarray(plain)).max() > 1e-3  # and they do act
