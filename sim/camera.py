@@ -202,12 +202,32 @@ def _wet_waves():
 _WET = _wet_waves()
 
 
+# Taylor coefficients of sin x to x^11: under 6e-8 from sin on [-pi/2, pi/2]
+_SIN_TAYLOR = tuple((-1.0) ** i / math.factorial(2 * i + 1) for i in range(6))
+
+
+def _sin_turns(u):
+    """sin(2 pi u) for u in turns: the nearest whole turn taken off, the rest folded into
+    a quarter turn either side of 0 (sin(pi - x) = sin x), then an odd polynomial. About
+    a dozen multiply-adds, where a GPU's sin spends ~3 ms on the texture's 20 per pixel
+    of 256 frames at 640x480 (BENCHMARKS.md). Within 2e-7 of float64 sin; the turn
+    carries the argument's own float32 rounding, as sin of the angle would."""
+    r = u - jnp.round(u)
+    r = jnp.where(r > 0.25, 0.5 - r, jnp.where(r < -0.25, -0.5 - r, r))
+    x = (2 * math.pi) * r
+    x2 = x * x
+    poly = _SIN_TAYLOR[-1]
+    for c in _SIN_TAYLOR[-2::-1]:
+        poly = poly * x2 + c
+    return x * poly
+
+
 def _albedo_texture(params: CameraParams, points):
     """Relative albedo (N,) at world points (N, 3): mean 1, std `texture`, >= 0.05."""
     vecs, amp, phase = _WAVES
-    k = 2 * jnp.pi / jnp.maximum(params.texture_size, 1e-3)
-    phases = k * narrow_matmul(points, vecs.T) + phase
-    waves = jnp.sum(jnp.sin(phases) * amp, axis=-1)
+    turns = (narrow_matmul(points, vecs.T) / jnp.maximum(params.texture_size, 1e-3)
+             + phase / (2 * np.pi))
+    waves = jnp.sum(_sin_turns(turns) * amp, axis=-1)
     return jnp.maximum(1.0 + params.texture * waves, 0.05)
 
 

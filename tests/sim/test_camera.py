@@ -353,3 +353,18 @@ def test_plain_zero_strata_and_wet_skip_their_sines_with_the_same_bits(worlds, t
                                else 3e-7, atol=0)
     wet = lin_jit(world, SMALL.replace(wet=0.8, strata=0.3), d, qpos)[0]
     assert np.abs(np.asarray(wet) - np.asarray(plain)).max() > 1e-3  # and they do act
+
+
+def test_the_textures_sine_in_turns_equals_float64_sin():
+    """`_sin_turns` (range reduction and a polynomial) against NumPy's float64 sin, near 0
+    and at the turns of points kilometres away, with its derivative 2 pi cos."""
+    from jaxheading.sim.camera import _sin_turns
+
+    rng = np.random.default_rng(3)
+    u = np.concatenate([np.linspace(-2, 2, 40001), rng.uniform(-5e4, 5e4, 40000)])
+    u = u.astype(np.float32)
+    got = np.asarray(jax.jit(_sin_turns)(jnp.asarray(u)), np.float64)
+    np.testing.assert_allclose(got, np.sin(2 * np.pi * u.astype(np.float64)), rtol=0, atol=2e-7)
+    slope = np.asarray(jax.vmap(jax.grad(_sin_turns))(jnp.asarray(u[:40001])), np.float64)
+    want = 2 * np.pi * np.cos(2 * np.pi * u[:40001].astype(np.float64))
+    np.testing.assert_allclose(slope, want, rtol=0, atol=1e-5)
