@@ -244,15 +244,15 @@ def _wall_albedo(params: CameraParams, points):
     albedo = (jnp.ones(points.shape[:1], jnp.float32) if _none(params.texture)
               else _albedo_texture(params, points))  # max(1 + 0 x waves, 0.05) = 1
     if not _none(params.strata):
-        albedo = albedo * (1.0 + params.strata * jnp.sin(
-            2 * jnp.pi * points[:, 2] / jnp.maximum(params.strata_period, 1e-3)
-            + params.strata_phase))
+        albedo = albedo * (1.0 + params.strata * _sin_turns(
+            points[:, 2] / jnp.maximum(params.strata_period, 1e-3)
+            + params.strata_phase / (2 * np.pi)))
     if not _none(params.wet):
         vecs, amp, phase = _WET
-        k = 2 * jnp.pi / jnp.maximum(params.wet_size, 1e-3)
         shifted = points + jnp.asarray(params.wet_offset, jnp.float32)
-        phases = k * narrow_matmul(shifted, vecs.T) + phase
-        blotch = jnp.sum(jnp.sin(phases) * amp, axis=-1)
+        turns = (narrow_matmul(shifted, vecs.T) / jnp.maximum(params.wet_size, 1e-3)
+                 + phase / (2 * np.pi))
+        blotch = jnp.sum(_sin_turns(turns) * amp, axis=-1)
         albedo = albedo * (1.0 - params.wet * _smoothstep(blotch - 0.5))
     return albedo * params.albedo_scale
 
