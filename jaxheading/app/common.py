@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from jaxheading.runtime import schema
+from jaxheading.runtime.bundle import bundle_target_problem
 from jaxheading.train.files import REPORTS
 
 __all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
@@ -163,6 +164,8 @@ def check_report_out(path, command: str, inputs: dict | None = None) -> str | No
         for entry in found:
             if name.endswith("/") and entry.exists() and not entry.is_dir():
                 return f"{entry} is a file where {command} writes a folder; give another --out"
+            if name == "bundle/" and bundle_target_problem(entry):
+                return f"{bundle_target_problem(entry)}; give another --out"
             if not name.endswith("/") and entry.is_dir():
                 return f"{entry} is a folder where {command} writes a file; give another --out"
         entries += found

@@ -84,7 +84,8 @@ except ImportError:  # pragma: no cover
 
 __all__ = ["SCHEMA_VERSION", "METHODS", "ESTIMATOR_KEYS", "Bundle", "BundleError",
            "default_estimator", "cnn_weight_shapes", "check_estimator", "check_weights",
-           "read_bundle", "read_npz", "write_bundle", "MAX_MANIFEST_BYTES", "MAX_DEPTH",
+           "read_bundle", "read_npz", "write_bundle", "bundle_target_problem",
+           "MAX_MANIFEST_BYTES", "MAX_DEPTH",
            "MAX_ARRAYS", "MAX_ARRAY_BYTES", "MAX_BUNDLE_BYTES"]
 
 SCHEMA_VERSION = 1
@@ -354,6 +355,16 @@ def _replaceable(path: Path) -> bool:
     return path.is_dir() and (not any(path.iterdir()) or (path / MANIFEST).is_file())
 
 
+def bundle_target_problem(path) -> str | None:
+    """Why `write_bundle` would refuse to write at `path`, or None: something is there that
+    is neither an empty folder nor an earlier bundle. A command that ends by writing a
+    bundle asks this first, so it refuses before its work, not after."""
+    path = Path(path)
+    if path.exists() and not _replaceable(path):
+        return f"bundle {path}: exists and is not a bundle; not overwriting it"
+    return None
+
+
 def write_bundle(path, method: str, estimator: dict, weights: dict | None = None,
                  provenance: dict | None = None) -> Path:
     """Check, then write a bundle directory atomically; returns its path.
@@ -395,8 +406,9 @@ def write_bundle(path, method: str, estimator: dict, weights: dict | None = None
         raise BundleError(f"{where}: the manifest would be {size} bytes or nested deeper "
                           f"than MAX_DEPTH ({MAX_DEPTH}); at most MAX_MANIFEST_BYTES "
                           f"({MAX_MANIFEST_BYTES}) are read")
-    if path.exists() and not _replaceable(path):
-        raise BundleError(f"{where}: exists and is not a bundle; not overwriting it")
+    problem = bundle_target_problem(path)
+    if problem:
+        raise BundleError(problem)
     try:
         if path.is_dir():
             _write_version(path, manifest, weights)

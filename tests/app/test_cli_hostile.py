@@ -251,7 +251,8 @@ BLOCKED = {"sweep_report": ({"config.json": '{"command": "sweep"}', "sweep.json"
            "chunks_file": ({"chunks": ""}, ()), "sweep_json_folder": ({}, ("sweep.json",)),
            "checkpoints_file": ({"checkpoints": ""}, ()),
            "eval_json_folder": ({}, ("evaluation.json",)),
-           "paper_report": ({"paper.json": "{}"}, ())}
+           "paper_report": ({"paper.json": "{}"}, ()),
+           "bundle_foreign": ({"bundle/notes.txt": "mine"}, ("bundle",))}
 _SWEEP = ["sweep", "--tunnels", "straight", "--cells", "1x1", "--episodes", "1", "--duration",
           "1", "--out"]
 _TUNE = ["tune", "--tunnels", "straight", "--budget", "4", "--population", "4", "--episodes",
@@ -273,6 +274,10 @@ OUT_CASES = [
     (["paper", "--methods", "d", "--duration", "0.1", "--out"], "tune_report",
      "holds tune's report"),
     (_SWEEP, "paper_report", "holds paper's report"),
+    # a bundle/ that is not a bundle: write_bundle would refuse it only after the work
+    (_SWEEP, "bundle_foreign", "exists and is not a bundle"),
+    (_TUNE, "bundle_foreign", "exists and is not a bundle"),
+    (["train-cnn", "--out"], "bundle_foreign", "exists and is not a bundle"),
 ]
 
 
@@ -283,10 +288,10 @@ def test_an_out_holding_another_run_is_refused_before_any_work(argv, folder, mes
     out = tmp_path / folder
     files, folders = BLOCKED[folder]
     out.mkdir()
-    for name, text in files.items():
-        (out / name).write_text(text)
     for name in folders:
         (out / name).mkdir()
+    for name, text in files.items():
+        (out / name).write_text(text)
     before = sorted((p.relative_to(out), p.is_dir() or p.read_bytes()) for p in out.rglob("*"))
     try:
         rc = cli.main(_expand(argv, d) + [str(out)])
