@@ -349,11 +349,12 @@ def _nearest(t):
 
 def _nearest_capsule(cap, origin, dirs):
     """`_nearest(_capsule_hits(*cap, origin, dirs))` for a short list shared by all rays,
-    one capsule after the other (of equal distances the first wins): elementwise, so a GPU
-    fuses the whole test into the pass that uses it, where the row-wise form wrote the
-    (N, C) distances and read them back (3.3 ms of an H100's 32 for 256 frames of
-    640x480 with 5 capsules). A CPU keeps the row-wise form: there the chain ran as one
-    fusion per capsule and made a 640x480 frame's shading 1.75x slower."""
+    one capsule after the other (of equal distances the first wins): elementwise, where
+    the row-wise form wrote the (N, C) distances and read them back. On an H100 that took
+    256 frames of 640x480 with 5 capsules from 3.3 to 2.8 ms (XLA still splits the chain
+    in two passes; testing the capsules in the ray kernel would remove them). A CPU keeps
+    the row-wise form: there the chain ran as one fusion per capsule and made a 640x480
+    frame's shading 1.75x slower (BENCHMARKS.md)."""
     best, col = None, jnp.zeros(dirs.shape[0], jnp.int32)
     for j in range(cap[0].shape[0]):
         t = _capsule_hits(*(a[j:j + 1] for a in cap), origin, dirs)[:, 0]
