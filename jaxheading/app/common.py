@@ -164,8 +164,8 @@ def check_report_out(path, command: str, inputs: dict | None = None) -> str | No
         for entry in found:
             if name.endswith("/") and entry.exists() and not entry.is_dir():
                 return f"{entry} is a file where {command} writes a folder; give another --out"
-            if name == "bundle/" and bundle_target_problem(entry):
-                return f"{bundle_target_problem(entry)}; give another --out"
+            if name == "bundle/" and (refusal := bundle_target_problem(entry)):
+                return f"{refusal}; give another --out"
             if not name.endswith("/") and entry.is_dir():
                 return f"{entry} is a folder where {command} writes a file; give another --out"
         entries += found
