@@ -44,7 +44,7 @@ origin, by its index arithmetic.)
 The arithmetic is `rays._box_hits`' (the same slab test, the same local frame), so the
 distances agree with the XLA path to float32 rounding. Tests run the kernel in Pallas's
 interpreter on the CPU against the XLA path; on a GPU `sim.rays` uses it by default
-(`RAY_KERNEL`, `nearest_box`).
+(`RAY_KERNEL`, `nearest_listed`).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ from jax.experimental.pallas import triton as pl_triton
 
 from jaxheading._kernels import KERNELS, dispatch, kernel_setting
 
-__all__ = ["RAY_KERNEL", "KERNELS", "nearest_box", "cast_boxes", "BLOCK", "WARPS", "GROUP",
+__all__ = ["RAY_KERNEL", "KERNELS", "nearest_listed", "cast_boxes", "BLOCK", "WARPS", "GROUP",
            "LONG_GROUP", "LONG_LIST", "FRAME_BLOCK", "FRAME_RAYS", "WALKS", "group_for",
            "tree_depth"]
 
@@ -89,12 +89,13 @@ _REACH_SLACK = (1e-5, 1e-3)
 _DEAD = 1e30
 
 
-def nearest_box(box, origin, dirs, precision, xla, kernel: str | None = None):
-    """(distance, list position) (N,) of the nearest listed box, by the kernel or by
-    `xla()` (the fused XLA test, same outputs), as `kernel` says (`jaxheading._kernels`;
-    None: `RAY_KERNEL`)."""
+def nearest_listed(box, cap, origin, dirs, precision, xla, kernel: str | None = None):
+    """(distance, list position) (N,) of the nearest listed geom, the boxes at positions
+    0 ... L - 1 and then the capsules `cap` (or None) at L ..., by the kernel or by `xla()`
+    (the fused XLA test, same outputs), as `kernel` says (`jaxheading._kernels`; None:
+    `RAY_KERNEL`)."""
     kernel = RAY_KERNEL if kernel is None else kernel
-    run = lambda interpret: cast_boxes(*box, origin, dirs, precision, interpret)
+    run = lambda interpret: cast_boxes(*box, origin, dirs, precision, interpret, caps=cap)
     return dispatch("ray", kernel, run, xla)
 
 
@@ -109,15 +110,26 @@ def _params(first, rot, half, live, low, high):
         axis=-1).T
 
 
-def _local_params(pos, rot, half, live, origin, precision):
-    """The tree's `_params`, in the cast's frame: local origins, and bounds from the origin,
-    each corner grown by `_LOCAL_SLACK` of its distance."""
+def _local_params(pos, rot, half, live, origin, precision, reach=None):
+    """The tree's `_params`, in the cast's frame: local origins, and bounds from the origin
+    (`reach` (K, 3) either way of the centre; None: the box's), each corner grown by
+    `_LOCAL_SLACK` of its distance."""
     rel = pos - origin
     local_o = jnp.einsum("kji,kj->ki", rot, -rel, precision=precision)
-    reach = jnp.einsum("kij,kj->ki", jnp.abs(rot), half, precision=precision)
+    if reach is None:
+        reach = jnp.einsum("kij,kj->ki", jnp.abs(rot), half, precision=precision)
     grow = lambda corner, side: corner + side * (jnp.abs(corner) * _LOCAL_SLACK[0]
                                                  + _LOCAL_SLACK[1])
     return _params(local_o, rot, half, live, grow(rel - reach, -1.0), grow(rel + reach, 1.0))
+
+
+def _capsule_params(pos, rot, size, live, origin, precision):
+    """`_local_params` for capsules (radius, half length) (C, 2), rows as the boxes'
+    (the sizes in place of the half sizes, a 0 third) so one bounds test serves both: a
+    capsule reaches |axis| x half length + radius either way of its centre."""
+    reach = jnp.abs(rot[:, :, 2]) * size[:, 1:2] + size[:, 0:1]
+    return _local_params(pos, rot, jnp.pad(size, ((0, 0), (0, 1))), live, origin, precision,
+                         reach)
 
 
 def _world_params(pos, rot, half, live, precision):
@@ -196,6 +208,38 @@ def safe_divisor(v):
     return jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
 
+def closest_root(tc, miss2, radius, a=1.0):
+    """First t >= 0 where a ray meets a circle/sphere (inf if none), from the closest
+    approach: parameter tc and squared miss distance miss2, a = |v|^2 in the plane.
+
+    Working from the closest-approach point, not from b^2 - a c, keeps a far thin pipe
+    exact in float32: at 40 m the textbook discriminant cancels to ~1e-4 and invents hits.
+    """
+    h2 = radius * radius - miss2
+    half_chord = jnp.sqrt(jnp.maximum(h2, 0.0) / a)
+    t = jnp.where(tc - half_chord >= 0, tc - half_chord, tc + half_chord)
+    return jnp.where((h2 >= 0) & (t >= 0), t, jnp.inf)
+
+
+def capsule_distance(o, v, radius, half):
+    """Distance to a capsule of axis z (cylinder side or end spheres; inf: miss) along
+    rays from o (3 components) in its frame, local directions v (3): MuJoCo's test, on
+    whatever shapes broadcast (here per block, in `rays._capsule_hits` rays x capsules)."""
+    (ox, oy, oz), (vx, vy, vz) = o, v
+    # side: the ray's xy projection against the circle of radius r, |z| <= half at the hit
+    a_xy = jnp.maximum(vx * vx + vy * vy, 1e-12)
+    tc = -(ox * vx + oy * vy) / a_xy
+    mx, my = ox + tc * vx, oy + tc * vy
+    t_side = closest_root(tc, mx * mx + my * my, radius, a_xy)
+    hits = jnp.where(jnp.abs(oz + t_side * vz) <= half, t_side, jnp.inf)
+    for end in (-1.0, 1.0):  # the end spheres, centred at z = end * half
+        ez = oz - end * half
+        tc = -(ox * vx + oy * vy + ez * vz)
+        mx, my, mz = ox + tc * vx, oy + tc * vy, ez + tc * vz
+        hits = jnp.minimum(hits, closest_root(tc, mx * mx + my * my + mz * mz, radius))
+    return hits
+
+
 def _slab_span(p, dx, dy, dz, local_o):
     """(near, far) of the rays through the box whose parameters p(row) gives, with the
     rays' origin local_o(axis) in its frame: the slab test of `rays._box_hits`."""
@@ -229,9 +273,38 @@ def _any(mask):
     return jnp.max(mask.astype(jnp.int32)) > 0  # Triton lowers no reduce_or
 
 
-def _tree_kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_bounds):
-    """The tree walk (module doc), in list order, on `_local_params`."""
+def _enters(ref, row, col, inv, best):
+    """Does any ray of the block enter the bounds ref[row:row + 6, col] (from the origin)
+    ahead, before its best hit so far? A dead box's low corner is above its high one."""
+    near, far = _bounds_span(ref, row, col, inv)
+    meets = (far >= jnp.maximum(near, 0.0)) & (near < best)
+    live = ref[row, col] <= ref[row + 3, col]
+    return _any(meets) & live
+
+
+def _capsule_walk(q_ref, dx, dy, dz, inv, carry, first):
+    """After the boxes: each capsule of `_capsule_params` q_ref whose bounds a ray of the
+    block enters before its best hit, at list position first + j. A hit replaces only a
+    strictly nearer one, so of equal distances a box, then the first capsule, wins: the
+    flat walk's answer."""
+    def test(j, carry):
+        best, col = carry
+        q = lambda r: q_ref[r, j]
+        v = [dx * q(3 + a) + dy * q(6 + a) + dz * q(9 + a) for a in range(3)]
+        t = capsule_distance([q(a) for a in range(3)], v, q(12), q(13))
+        better = (q(15) > 0) & (t < best)
+        return jnp.where(better, t, best), jnp.where(better, first + j, col)
+
+    visit = lambda j, c: lax.cond(_enters(q_ref, 16, j, inv, c[0]), lambda: test(j, c),
+                                  lambda: c)
+    return lax.fori_loop(0, q_ref.shape[1], visit, carry)
+
+
+def _tree_kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_bounds, caps):
+    """The tree walk (module doc), in list order, on `_local_params`; then the capsules
+    (the last input) from list position `caps` (None: none)."""
     *level_refs, t_ref, c_ref = refs
+    q_ref = level_refs.pop() if caps is not None else None
     dx, dy, dz = dx_ref[...], dy_ref[...], dz_ref[...]
     inv = [1.0 / safe_divisor(d) for d in (dx, dy, dz)]  # for every bounds test
 
@@ -242,13 +315,7 @@ def _tree_kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_bounds):
         better = (far >= jnp.maximum(near, 0.0)) & (p(15) > 0) & (t < best)
         return jnp.where(better, t, best), jnp.where(better, i, col)
 
-    def met(ref, row, col, best):
-        """Does any ray of the block enter the bounds ref[row:row + 6, col] ahead, before
-        its best hit so far? A dead box's low corner is above its high one."""
-        near, far = _bounds_span(ref, row, col, inv)
-        meets = (far >= jnp.maximum(near, 0.0)) & (near < best)
-        live = ref[row, col] <= ref[row + 3, col]
-        return _any(meets) & live
+    met = lambda ref, row, col, best: _enters(ref, row, col, inv, best)
 
     def box(i, carry):
         if not (skip and box_bounds):
@@ -269,13 +336,17 @@ def _tree_kernel(dx_ref, dy_ref, dz_ref, p_ref, *refs, group, skip, box_bounds):
     top = len(level_refs)
     n_top = (level_refs[-1] if top else p_ref).shape[1]
     best, col = lax.fori_loop(0, n_top, lambda i, c: node(top, i, c), init)
+    if caps is not None:
+        best, col = _capsule_walk(q_ref, dx, dy, dz, inv, (best, col), caps)
     t_ref[...] = best
     c_ref[...] = col
 
 
-def _sweep_kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *, group,
-                  box_bounds, stops):
-    """The sweep (module doc), from the origin's group each way, on `_world_params`."""
+def _sweep_kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, *refs, group, box_bounds,
+                  stops, caps):
+    """The sweep (module doc), from the origin's group each way, on `_world_params`; then
+    the capsules (the last input) from list position `caps` (None: none)."""
+    *q_ref, t_ref, col_ref = refs
     o = [c_ref[a] for a in range(3)]  # the cast's origin, shared by the block
     start = c_ref[3].astype(jnp.int32)
     n_groups = g_ref.shape[1]
@@ -333,6 +404,8 @@ def _sweep_kernel(c_ref, p_ref, g_ref, dx_ref, dy_ref, dz_ref, t_ref, col_ref, *
 
     init = (jnp.full(dx.shape, jnp.inf, jnp.float32), jnp.zeros(dx.shape, jnp.int32))
     best, col = walk(start - 1, -1, -1, walk(start, 1, n_groups, init))
+    if caps is not None:
+        best, col = _capsule_walk(q_ref[0], dx, dy, dz, inv, (best, col), caps)
     t_ref[...] = best
     col_ref[...] = col
 
@@ -361,29 +434,35 @@ def _call(kernel, before, after, dirs, block, warps, interpret):
 @functools.partial(jax.jit, static_argnames=("precision", "interpret", "block", "warps", "skip",
                                              "group", "box_bounds", "walk", "from_start",
                                              "stops"))
-def _run(pos, rot, half, live, origin, dirs, precision, interpret, block, warps, skip, group,
-         box_bounds, walk, from_start, stops):
+def _run(pos, rot, half, live, origin, dirs, caps, precision, interpret, block, warps, skip,
+         group, box_bounds, walk, from_start, stops):
+    # the capsules' parameters are the last input, from list position `first` (None: none)
+    q = [] if caps is None else [_capsule_params(*caps, origin, precision)]
+    first = pos.shape[0] if q else None
     if walk == "tree" or not skip:
         params = _local_params(pos, rot, half, live, origin, precision)
         params, levels = _tree(params, group) if skip and group > 1 else (params, [])
         kernel = functools.partial(_tree_kernel, group=group, skip=skip,
-                                   box_bounds=box_bounds)
-        return _call(kernel, [], [params, *levels], dirs, block, warps, interpret)
+                                   box_bounds=box_bounds, caps=first)
+        return _call(kernel, [], [params, *levels, *q], dirs, block, warps, interpret)
     params = _padded(_world_params(pos, rot, half, live, precision), group)
     bounds = _enclose(params[16:22], group)
     cast = _cast_inputs(pos, live, bounds, origin, group)
     if from_start:  # the walk from the list's first group (benchmarks.raycast compares)
         cast = cast.at[3].set(0.0)
-    kernel = functools.partial(_sweep_kernel, group=group, box_bounds=box_bounds, stops=stops)
-    return _call(kernel, [cast, params, bounds], [], dirs, block, warps, interpret)
+    kernel = functools.partial(_sweep_kernel, group=group, box_bounds=box_bounds, stops=stops,
+                               caps=first)
+    return _call(kernel, [cast, params, bounds], q, dirs, block, warps, interpret)
 
 
-def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
+def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *, caps=None,
                block=None, warps=WARPS, skip=True, group=None, box_bounds=True, walk=None,
                from_start=False, stops=True):
     """(N,) distance to the nearest of L boxes (inf: none) and its position in the list,
     for unit rays `dirs` (N, 3) from `origin` (3,); boxes as `rays._box_hits` (shared by
-    all rays). `walk` (`WALKS`; None: the tree for lists of at most `LONG_LIST` boxes,
+    all rays). `caps` (pos, rot, size, live) of C capsules as `rays._capsule_hits`, or
+    None: after the walk each capsule is tested (skipped by its bounds like a box) at list
+    position L + its index. `walk` (`WALKS`; None: the tree for lists of at most `LONG_LIST` boxes,
     else the sweep). `interpret` None: Pallas's interpreter unless the default backend is
     a GPU (`nearest_box` decides per platform instead). `block` (None: `BLOCK`, or
     `FRAME_BLOCK` for casts of `FRAME_RAYS` or more), `warps`, `skip` (the bounds tests;
@@ -401,5 +480,7 @@ def cast_boxes(pos, rot, half, live, origin, dirs, precision, interpret=None, *,
         raise ValueError(f"walk {walk!r}: expected one of {WALKS}")
     if group is None:
         group = GROUP if walk == "tree" else group_for(pos.shape[0], dirs.shape[0])
-    return _run(pos, rot, half, live, origin.astype(jnp.float32), dirs, precision, interpret,
-                block, warps, skip, group, box_bounds, walk, from_start, stops)
+    if caps is not None and caps[0].shape[0] == 0:
+        caps = None
+    return _run(pos, rot, half, live, origin.astype(jnp.float32), dirs, caps, precision,
+                interpret, block, warps, skip, group, box_bounds, walk, from_start, stops)

@@ -101,7 +101,7 @@ REACH = 12.0  # m cleared per hop: the lidar's range, so a scan is usually one h
 COVER_MARGIN = 1.0  # m outside the walls still inside a cell's radius (a sensor by a wall)
 _FAR = 1e6  # m: the centre of a padding cell, never the nearest
 # capsules up to which a long scene is cast in one pass where the box test is the kernel:
-# they are tested in XLA, every one against every ray
+# the kernel tests them after the boxes, each skipped by its bounds, but walks them all
 TREE_CAPSULES = 32
 
 
@@ -298,37 +298,13 @@ def _box_hits(pos, rot, half, live, origin, dirs):
     return jnp.where((far >= jnp.maximum(near, 0.0)) & live, t, jnp.inf)
 
 
-def _closest_root(tc, miss2, radius, a=1.0):
-    """First t >= 0 where a ray meets a circle/sphere (inf if none), from the closest
-    approach: parameter tc and squared miss distance miss2, a = |v|^2 in the plane.
-
-    Working from the closest-approach point, not from b^2 - a c, keeps a far thin pipe
-    exact in float32: at 40 m the textbook discriminant cancels to ~1e-4 and invents hits.
-    """
-    h2 = radius * radius - miss2
-    half_chord = jnp.sqrt(jnp.maximum(h2, 0.0) / a)
-    t = jnp.where(tc - half_chord >= 0, tc - half_chord, tc + half_chord)
-    return jnp.where((h2 >= 0) & (t >= 0), t, jnp.inf)
-
-
 def _capsule_hits(pos, rot, size, live, origin, dirs):
     """(N, C) distance to each capsule (cylinder side or end spheres; inf: miss or dead),
     solved in each capsule's local frame (axis z) like MuJoCo. Arrays as `_box_hits`."""
     o = jnp.einsum("...ji,...j->...i", rot, origin - pos, precision=EXACT)
-    ox, oy, oz = o[..., 0], o[..., 1], o[..., 2]
-    radius, half = size[..., 0], size[..., 1]
-    vx, vy, vz = (_local_dir(dirs, rot[..., :, a]) for a in range(3))
-    # side: the ray's xy projection against the circle of radius r, |z| <= half at the hit
-    a_xy = jnp.maximum(vx * vx + vy * vy, 1e-12)
-    tc = -(ox * vx + oy * vy) / a_xy
-    mx, my = ox + tc * vx, oy + tc * vy
-    t_side = _closest_root(tc, mx * mx + my * my, radius, a_xy)
-    hits = jnp.where(jnp.abs(oz + t_side * vz) <= half, t_side, jnp.inf)
-    for end in (-1.0, 1.0):  # the end spheres, centred at z = end * half
-        ez = oz - end * half
-        tc = -(ox * vx + oy * vy + ez * vz)
-        mx, my, mz = ox + tc * vx, oy + tc * vy, ez + tc * vz
-        hits = jnp.minimum(hits, _closest_root(tc, mx * mx + my * my + mz * mz, radius))
+    v = [_local_dir(dirs, rot[..., :, a]) for a in range(3)]
+    hits = ray_kernel.capsule_distance([o[..., a] for a in range(3)], v, size[..., 0],
+                                       size[..., 1])
     return jnp.where(live, hits, jnp.inf)
 
 
@@ -347,49 +323,35 @@ def _nearest(t):
     return jnp.min(t, -1), jnp.min(key, -1) & low
 
 
-def _nearest_capsule(cap, origin, dirs):
-    """`_nearest(_capsule_hits(*cap, origin, dirs))` for a short list shared by all rays,
-    one capsule after the other (of equal distances the first wins): elementwise, where
-    the row-wise form wrote the (N, C) distances and read them back. On an H100 that took
-    256 frames of 640x480 with 5 capsules from 3.3 to 2.8 ms (XLA still splits the chain
-    in two passes; testing the capsules in the ray kernel would remove them). A CPU keeps
-    the row-wise form: there the chain ran as one fusion per capsule and made a 640x480
-    frame's shading 1.75x slower (BENCHMARKS.md)."""
-    best, col = None, jnp.zeros(dirs.shape[0], jnp.int32)
-    for j in range(cap[0].shape[0]):
-        t = _capsule_hits(*(a[j:j + 1] for a in cap), origin, dirs)[:, 0]
-        if best is None:
-            best = t
-            continue
-        closer = t < best
-        best, col = jnp.where(closer, t, best), jnp.where(closer, j, col)
-    return best, col
+def _then_capsules(hit, cap, first, origin, dirs):
+    """`hit` (distance, list position) of the boxes with the capsules `cap` after them at
+    positions first ...: of equal distances, the box."""
+    best, c = hit
+    tc, cc = _nearest(_capsule_hits(*cap, origin, dirs))
+    return jnp.minimum(tc, best), jnp.where(tc < best, cc + first, c)
 
 
 def _listed_hits(s: Scene, boxes, caps, origin, dirs, kernel=None):
     """(distance, scene column) of the first hit among listed geoms: index arrays (L,)
-    shared by all rays, or (N, L) per ray. Shared box lists go through the Pallas kernel
-    where `ray_kernel.nearest_box` says so (on a GPU, by default)."""
+    shared by all rays, or (N, L) per ray. Shared lists go through the Pallas kernel
+    where `ray_kernel.nearest_listed` says so (on a GPU, by default): the boxes, and the
+    capsules after them if there are at most `TREE_CAPSULES`."""
     n_box = s.box_pos.shape[0]
-    pick = (lambda a, i: a[i])
-    box = (pick(s.box_pos, boxes), pick(s.box_rot, boxes), pick(s.box_half, boxes),
-           pick(s.live, boxes))
-    xla = lambda: _nearest(_box_hits(*box, origin, dirs))
-    best, c = (ray_kernel.nearest_box(box, origin, dirs, EXACT, xla, kernel)
-               if boxes.ndim == 1 else xla())
-    col = boxes[c] if boxes.ndim == 1 else jnp.take_along_axis(boxes, c[:, None], 1)[:, 0]
-    if caps.shape[-1]:
-        cap = (pick(s.cap_pos, caps), pick(s.cap_rot, caps), pick(s.cap_size, caps),
-               pick(s.live, caps + n_box))
-        rows = lambda: _nearest(_capsule_hits(*cap, origin, dirs))
-        if caps.ndim == 1 and caps.shape[0] <= TREE_CAPSULES:
-            tc, c = lax.platform_dependent(cuda=lambda: _nearest_capsule(cap, origin, dirs),
-                                           default=rows)
-        else:
-            tc, c = rows()
-        cc = caps[c] if caps.ndim == 1 else jnp.take_along_axis(caps, c[:, None], 1)[:, 0]
-        col = jnp.where(tc < best, cc + n_box, col)
-        best = jnp.minimum(tc, best)
+    box = (s.box_pos[boxes], s.box_rot[boxes], s.box_half[boxes], s.live[boxes])
+    cap = (s.cap_pos[caps], s.cap_rot[caps], s.cap_size[caps], s.live[caps + n_box]
+           ) if caps.shape[-1] else None
+    boxes_only = lambda: _nearest(_box_hits(*box, origin, dirs))
+    then_capsules = lambda hit: _then_capsules(hit, cap, boxes.shape[-1], origin, dirs)
+    both = lambda: boxes_only() if cap is None else then_capsules(boxes_only())
+    if boxes.ndim == 2:
+        best, c = both()
+    elif cap is None or caps.shape[0] <= TREE_CAPSULES:
+        best, c = ray_kernel.nearest_listed(box, cap, origin, dirs, EXACT, both, kernel)
+    else:
+        best, c = then_capsules(ray_kernel.nearest_listed(box, None, origin, dirs, EXACT,
+                                                          boxes_only, kernel))
+    listed = jnp.concatenate([boxes, caps + n_box], -1)  # scene columns by list position
+    col = listed[c] if boxes.ndim == 1 else jnp.take_along_axis(listed, c[:, None], 1)[:, 0]
     return best, col
 
 

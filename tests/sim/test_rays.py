@@ -354,34 +354,57 @@ def test_the_kernel_is_chosen_per_platform_when_lowered():
     assert "triton" in text["cuda"] and "triton" not in text["cpu"]
     assert "stablehlo.while" in text["cpu"] and "stablehlo.while" not in text["cuda"]
     with pytest.raises(ValueError, match="ray kernel 'cuda'"):
-        ray_kernel.nearest_box(None, None, None, None, None, kernel="cuda")
+        ray_kernel.nearest_listed(None, None, None, None, None, None, kernel="cuda")
 
 
-def test_capsules_one_after_the_other_equal_the_row_wise_test(world):
-    """A GPU's capsule test (`_nearest_capsule`, elementwise) against the row-wise one the
-    CPU runs and the mj_ray tests check: the same distances to float32 rounding (XLA fuses
-    the two forms differently), the same capsule (no ray here meets two at nearly one
-    distance), and of two copies of a capsule, the first."""
+@pytest.mark.parametrize("walk", ray_kernel_walks := ("tree", "sweep"))
+def test_the_kernels_capsules_equal_the_row_wise_test(world, walk):
+    """The capsules tested in the ray kernel after its walk of the boxes (each skipped by
+    its bounds), against XLA's row-wise test that the mj_ray tests check: the same
+    distances to float32 rounding, the same geom, the capsules at list positions after
+    the boxes; of a box and a capsule at one distance the box, and of two copies of a
+    capsule the first."""
+    from jaxheading.sim import ray_kernel
+
+    assert ray_kernel.WALKS == ray_kernel_walks
     scene = rays.scene_of(world)
     n_box, n_cap = scene.box_pos.shape[0], scene.cap_pos.shape[0]
     if not n_cap:
         pytest.skip("no capsules in this tunnel")
-    live = scene.live[n_box:]
-    cap = (scene.cap_pos, scene.cap_rot, scene.cap_size, live)
+    box = (scene.box_pos, scene.box_rot, scene.box_half, scene.live[:n_box])
+    cap = (scene.cap_pos, scene.cap_rot, scene.cap_size, scene.live[n_box:])
     origins, dirs = _rays(world, np.random.default_rng(5), per=300)
     o = jnp.asarray(origins[::300], jnp.float32)
     v = jnp.asarray(dirs.reshape(-1, 300, 3), jnp.float32)
-    each = jax.jit(jax.vmap(lambda o, v: rays._nearest_capsule(cap, o, v)))
-    rows = jax.jit(jax.vmap(lambda o, v: rays._nearest(rays._capsule_hits(*cap, o, v))))
-    (t, c), (t_rows, c_rows) = each(o, v), rows(o, v)
-    assert np.isfinite(np.asarray(t)).sum() >= 5  # some rays meet a capsule
-    np.testing.assert_allclose(np.asarray(t), np.asarray(t_rows), rtol=3e-7, atol=0)
-    hit = np.isfinite(np.asarray(t))
-    assert np.array_equal(np.asarray(c)[hit], np.asarray(c_rows)[hit])
+    rows = lambda box, cap: jax.jit(jax.vmap(lambda o, v: rays._then_capsules(
+        rays._nearest(rays._box_hits(*box, o, v)), cap, box[0].shape[0], o, v)))(o, v)
+    kernel = lambda box, cap: jax.jit(jax.vmap(lambda o, v: ray_kernel.cast_boxes(
+        *box, o, v, rays.EXACT, caps=cap, walk=walk)))(o, v)
+    (t, c), (t_rows, c_rows) = (tuple(map(np.asarray, f(box, cap))) for f in (kernel, rows))
+    on_cap = np.isfinite(t) & (c >= n_box)
+    assert on_cap.sum() >= 5  # some rays meet a capsule first
+    hit = np.isfinite(t_rows)
+    assert np.array_equal(np.isfinite(t), hit)
+    np.testing.assert_allclose(t[hit], t_rows[hit], rtol=1e-6, atol=1e-5)
+    # XLA's row-wise min may swap boxes within float32 rounding (`rays._nearest`), at seams
+    swapped = hit & (c != c_rows)
+    assert swapped.mean() < 0.01 and np.all(c[swapped] < n_box) and np.all(c_rows[swapped] < n_box)
+    assert np.array_equal(c[on_cap], c_rows[on_cap])
     twice = tuple(jnp.concatenate([a, a]) for a in cap)  # every capsule tied with a copy
-    t2, c2 = jax.jit(jax.vmap(lambda o, v: rays._nearest_capsule(twice, o, v)))(o, v)
-    np.testing.assert_array_equal(np.asarray(t2), np.asarray(t))
-    assert np.array_equal(np.asarray(c2)[hit], np.asarray(c)[hit])  # the first copy
+    t2, c2 = map(np.asarray, kernel(box, twice))
+    np.testing.assert_array_equal(t2, t)
+    assert np.array_equal(c2[on_cap], c[on_cap])  # the first copy
+    # a box whose face and a capsule's side both lie 4.5 m down the rays: the box
+    ray_x = jnp.tile(jnp.asarray([[1.0, 0.0, 0.0]], jnp.float32), (ray_kernel.BLOCK, 1))
+    one = lambda centre, shape: (jnp.asarray([centre], jnp.float32), jnp.eye(3)[None],
+                                 jnp.asarray([shape], jnp.float32), jnp.ones(1, bool))
+    face, side = one((5.0, 0.0, 0.0), (0.5, 0.5, 0.5)), one((5.0, 0.0, 0.0), (0.5, 1.0))
+    far = one((50.0, 0.0, 0.0), (0.5, 0.5, 0.5))
+    for boxes, want in (((face,), 0), ((far,), 1)):
+        t, c = ray_kernel.cast_boxes(*boxes[0], jnp.zeros(3), ray_x, rays.EXACT, caps=side,
+                                     walk=walk)
+        np.testing.assert_array_equal(np.asarray(t), 4.5)
+        np.testing.assert_array_equal(np.asarray(c), want)
 
 
 def test_max_distance_reports_farther_hits_as_none():
