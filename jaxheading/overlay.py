@@ -5,10 +5,9 @@ Host-side NumPy + matplotlib (Agg); results come in as NumPy-converted estimator
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
+from jaxheading.output import save_figure
 from jaxheading.runtime.moore import moore_boundary
 
 __all__ = ["save_contour_overlay", "save_depth_overlay", "save_lidar_overlay"]
@@ -31,10 +30,8 @@ def _mark(ax, sx, sy, rate):
 
 
 def _save(plt, fig, path):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    path = save_figure(fig, path, 100)
     plt.close(fig)
     return path
 

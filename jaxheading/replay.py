@@ -16,10 +16,10 @@ No JAX: the runtime is NumPy; rosbags and matplotlib are imported when needed.
 
 from __future__ import annotations
 
-import csv
 from contextlib import closing
 from pathlib import Path
 
+from jaxheading.output import save_figure, write_csv
 from jaxheading.runtime import HeadingRuntime
 
 __all__ = ["ReplayError", "replay", "CSV_COLUMNS"]
@@ -133,19 +133,9 @@ def replay(bag, bundle, out, scan_topic: str = "/scan",
     if not rows:
         raise ReplayError(f"{bag}: topic {topic} has no messages")
     out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "yaw_rates.csv", rows)
+    write_csv(out / "yaw_rates.csv", rows, CSV_COLUMNS)  # None: an empty cell
     plot_yaw_rates(out / "yaw_rates.png", rows, runtime.method, f"{bag.name}, {topic}")
     return rows
-
-
-def write_csv(path: Path, rows: list[dict]) -> Path:
-    """The replay's rows as CSV (empty cells for None), columns CSV_COLUMNS."""
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=CSV_COLUMNS)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: "" if row[k] is None else row[k] for k in CSV_COLUMNS})
-    return path
 
 
 def plot_yaw_rates(path: Path, rows: list[dict], method: str, source: str) -> Path:
@@ -173,5 +163,4 @@ def plot_yaw_rates(path: Path, rows: list[dict], method: str, source: str) -> Pa
     ax.set_title(f"heading rate commands, method {method} ({source})", fontsize=11)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
-    fig.savefig(path, dpi=100)
-    return path
+    return save_figure(fig, path, 100)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxheading.output import save_figure, write_atomic
 from jaxheading.runtime.moore import moore_boundary
 from jaxheading.sim.frames import (
     MARK_TEXT,
@@ -53,11 +54,8 @@ def new_figure(width_in, height_in, **kwargs):
 def _save(fig, path, palette: bool = False) -> Path:
     """Write `fig` as PNG; `palette` quantises it to 256 colours (an octree: the marks keep
     their colours), which makes frames of a noisy sensor 5x smaller."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if not palette:
-        fig.savefig(path, dpi=100)
-        return path
+        return save_figure(fig, path, 100)
     import io
 
     from PIL import Image  # matplotlib's own dependency
@@ -65,8 +63,10 @@ def _save(fig, path, palette: bool = False) -> Path:
     buffer = io.BytesIO()
     fig.savefig(buffer, dpi=100, format="png")
     image = Image.open(buffer).convert("RGB")
-    image.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(path, optimize=True)
-    return path
+    quantised = io.BytesIO()
+    image.quantize(colors=256, method=Image.Quantize.FASTOCTREE).save(
+        quantised, format="png", optimize=True)
+    return write_atomic(path, quantised.getvalue())
 
 
 def _outcomes(metrics, n) -> list[str]:

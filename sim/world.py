@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from jaxheading.output import write_atomic
 from jaxheading.runtime.schema import PAPER
 from jaxheading.sim.tunnel import TunnelMeta, TunnelSpec, build_tunnel, tunnel_meta
 
@@ -152,7 +153,4 @@ def initial_data(world: World, pos, yaw) -> mjx.Data:
 def export_xml(spec: TunnelSpec, path, with_mav: bool = True) -> Path:
     """Write the tunnel (and the MAV at its start) as MJCF for MuJoCo's viewer."""
     mj = build_world_spec(spec) if with_mav else build_tunnel(spec)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(mj.to_xml())
-    return path
+    return write_atomic(path, mj.to_xml())

@@ -68,6 +68,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxheading import rate as _rate
 from jaxheading.cnn import Architecture, HeadingCNN, weights_dict
 from jaxheading.memory import free_bytes
+from jaxheading.output import save_figure
 from jaxheading.runtime.schema import CNN_LABELS, CNN_PRECISIONS, PAPER
 from jaxheading.sim import families as _families
 from jaxheading.sim.tunnel import read_json_object
@@ -413,8 +414,7 @@ def plot_history(out: Path, history: list[dict], label: str = "paper") -> Path |
                      label="held-out vs truth (ii)")
     axes[1].set(xlabel="epoch", ylabel="MAE of sx (fraction of width)")
     axes[1].legend(fontsize=8)
-    path = out / "curves.png"
-    fig.savefig(path, dpi=110)
+    path = save_figure(fig, out / "curves.png", 110)
     plt.close(fig)
     return path
 

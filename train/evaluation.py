@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from jaxheading.output import save_figure
 from jaxheading.sim.families import curvature_of
 from jaxheading.train.batch import BatchRunner
 from jaxheading.train.cost import DEFAULT_WEIGHTS, hard_cost, objective
@@ -145,6 +146,6 @@ def plot_robustness(path, named: dict, title: str):
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, 110)
     plt.close(fig)
     return path

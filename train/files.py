@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import uuid
-from pathlib import Path
+
+from jaxheading.output import write_atomic
 
 __all__ = ["write_atomic", "sealed", "unseal", "identity", "SEAL", "REPORTS"]
 
@@ -36,23 +35,6 @@ REPORTS = {
                  "robustness.png"),
     "paper": ("paper.json", "report.md", "yaw_rates.png"),  # and fig*.png (app/paper.py)
 }
-
-
-def write_atomic(path, data: bytes | str) -> Path:
-    """Write `data` to `path` so a reader (or a resume after a kill) sees all or nothing."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    raw = data.encode() if isinstance(data, str) else data
-    try:
-        with tmp.open("wb") as handle:
-            handle.write(raw)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
 
 
 def _digest(body: str, run: str) -> str:

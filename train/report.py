@@ -9,7 +9,6 @@ devices, date), CSV tables, PNG plots and `bundle/`, the tuned gains as a runtim
 
 from __future__ import annotations
 
-import csv
 import datetime
 import importlib.metadata
 import platform
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxheading.output import save_figure, write_atomic, write_csv
 from jaxheading.runtime import jsonio
 
 __all__ = ["provenance", "write_json", "write_csv", "write_bundle", "plot_heatmaps",
@@ -46,20 +46,7 @@ def provenance(tunnels: dict, seed: int) -> dict:
 
 def write_json(path, data) -> Path:
     """`data` as strict JSON (`runtime.jsonio.dumps`: NaN and inf as null, NumPy as Python)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(jsonio.dumps(data, indent=1))
-    return path
-
-
-def write_csv(path, rows: list[dict]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
+    return write_atomic(path, jsonio.dumps(data, indent=1))
 
 
 def write_bundle(out, params, metrics: dict, prov: dict, model=None) -> Path:
@@ -115,8 +102,7 @@ def plot_heatmaps(out, table: list[dict], axes, cells) -> list[Path]:
         ax.legend(loc="upper right", fontsize=8)
         ax.set_title(label)
         fig.tight_layout()
-        path = Path(out) / f"heatmap_{key}.png"
-        fig.savefig(path, dpi=100)
+        path = save_figure(fig, Path(out) / f"heatmap_{key}.png", 100)
         plt.close(fig)
         paths.append(path)
     return paths
@@ -140,8 +126,7 @@ def plot_convergence(out, history: list[dict], key: str, title: str, reference=N
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(out) / "convergence.png"
-    fig.savefig(path, dpi=100)
+    path = save_figure(fig, Path(out) / "convergence.png", 100)
     plt.close(fig)
     return path
 

@@ -346,10 +346,3 @@ def sweep_table(out, settings: SweepSettings) -> list[dict]:
             entry[key] = mean(key)
         table.append(entry)
     return table
-
-
-def write_table(path, table: list[dict]):
-    with Path(path).open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(table[0]))
-        writer.writeheader()
-        writer.writerows(table)

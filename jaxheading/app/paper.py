@@ -35,6 +35,7 @@ from jaxheading.app.common import (
     report_dir,
     seed,
 )
+from jaxheading.output import write_atomic
 from jaxheading.runtime import jsonio, schema
 from jaxheading.runtime.schema import PAPER
 
@@ -406,8 +407,8 @@ def cmd_paper(args) -> int:
                                 dt=f["dt"], metrics=f["metrics"], stats=f["stats"],
                                 per_drone=f["per_drone"]) for f in flights},
         seconds=round(time.perf_counter() - started, 1))
-    (out / "paper.json").write_text(json.dumps(_rounded(jsonio.plain(record)), indent=1))
-    (out / "report.md").write_text(_report_md(rows, cnn, notes, setup, flights))
+    write_atomic(out / "paper.json", json.dumps(_rounded(jsonio.plain(record)), indent=1))
+    write_atomic(out / "report.md", _report_md(rows, cnn, notes, setup, flights))
     print("\nThe paper's statements against the simulator (criteria fixed beforehand):\n")
     print(_table_text(rows))
     if cnn is not None:

@@ -155,6 +155,17 @@ def test_replay_lidar(kind, bags, bundles, tmp_path, capsys):
     assert png.stat().st_size > 5000 and iio.imread(png).shape[2] in (3, 4)
 
 
+def test_replay_replaces_a_link_at_its_csv_not_what_it_points_to(bags, bundles, tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("VICTIM")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "yaw_rates.csv").symlink_to(victim)
+    assert _replay(bags["ros2"], bundles["lidar"], out) == 0
+    assert victim.read_text() == "VICTIM"
+    assert not (out / "yaw_rates.csv").is_symlink() and len(_rows(out)) == 6
+
+
 def test_ros1_and_ros2_agree(bags, bundles, tmp_path):
     for kind in bags:
         assert _replay(bags[kind], bundles["lidar"], tmp_path / kind) == 0
