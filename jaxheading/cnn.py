@@ -31,7 +31,7 @@ from flax import nnx
 
 from jaxheading import rate as _rate
 from jaxheading._image import area_resize, grey_levels, map_images, split_batch, usable_image
-from jaxheading.params import params_class
+from jaxheading.params import check_params, params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import jsonio, schema
 from jaxheading.runtime.schema import ARCH_DEFAULT
@@ -206,6 +206,9 @@ def _cnn_core(params: CnnParams, model: HeadingCNN, image) -> CnnResult:
 
 def cnn_heading(params: CnnParams, model: HeadingCNN, image) -> CnnResult:
     """Method c on `(H, W)`, `(..., H, W, 1)` or `(..., H, W, 3)` images (uint8 or float)."""
+    check_params(params, "cnn")
+    if not isinstance(model, HeadingCNN):
+        raise TypeError(f"method cnn takes a HeadingCNN model, got {type(model).__name__}")
     split_batch(image)
     if model.arch.size != params.size:
         raise ValueError(f"model takes {model.arch.size}px inputs, params say {params.size}")

@@ -37,7 +37,7 @@ from jaxheading._image import (
 )
 from jaxheading._image import level_histogram as _histogram
 from jaxheading._kernels import dispatch
-from jaxheading.params import params_class
+from jaxheading.params import check_params, params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import conventions
 from jaxheading.runtime.schema import CONTOUR_MODES
@@ -343,6 +343,7 @@ def contour_heading(params: ContourParams, image) -> ContourResult:
 
     Returns a `ContourResult` with the image's leading batch dims.
     """
+    check_params(params, "contour")
     _, (h, w, *_) = split_batch(image)
     if h * w > _MAX_PIXELS:
         raise ValueError(f"image of {h}x{w} pixels exceeds the {_MAX_PIXELS} supported")

@@ -37,7 +37,7 @@ from jaxheading._image import (
     split_batch,
     usable_image,
 )
-from jaxheading.params import params_class
+from jaxheading.params import check_params, params_class
 from jaxheading.pytree import pytree_dataclass
 
 __all__ = [
@@ -393,6 +393,7 @@ def depth_heading(params: DepthParams, image) -> DepthResult:
 
     Returns a `DepthResult` with the image's leading batch dims.
     """
+    check_params(params, "depth")
     _, (h, w, *_) = split_batch(image)
     if min(h, w) < max(params.patch, params.closing_size) // 2 + 1:
         raise ValueError(f"image of {h}x{w} is smaller than the filter radius "

@@ -36,7 +36,7 @@ import numpy as np
 
 from jaxheading import rate as _rate
 from jaxheading._image import as_float32
-from jaxheading.params import params_class
+from jaxheading.params import check_params, params_class
 from jaxheading.pytree import pytree_dataclass
 from jaxheading.runtime import conventions, ros
 
@@ -176,6 +176,7 @@ def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
     Returns:
       `LidarResult` whose fields carry the leading batch dims of `ranges`.
     """
+    check_params(params, "lidar")
     ranges, angles = as_float32(ranges), as_float32(angles)
     for name, values in (("ranges", ranges), ("angles", angles)):
         if not jnp.issubdtype(values.dtype, jnp.floating):  # bfloat16 is a float here

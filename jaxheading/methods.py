@@ -17,7 +17,7 @@ import functools
 import importlib
 from collections.abc import Callable
 
-from jaxheading.params import default_params, params_class
+from jaxheading.params import check_params, default_params, params_class
 from jaxheading.runtime import schema
 
 __all__ = ["Estimator", "get", "default_params", "names"]
@@ -39,9 +39,7 @@ class Estimator:
 
     def run(self, params, reading, model=None):
         """The result pytree (`yaw_rate`, `valid`, ...) of one reading or a batch."""
-        if not isinstance(params, self.params):
-            raise TypeError(f"method {self.name} takes {self.params.__name__}, got "
-                            f"{type(params).__name__}")
+        check_params(params, self.name)
         if self.sensor == "lidar":
             if not (isinstance(reading, (tuple, list)) and len(reading) == 2):
                 raise TypeError(f"method {self.name} reads a (ranges, angles) pair, got "

@@ -71,6 +71,14 @@ def params_class(method: str) -> type:
     return register(cls)
 
 
+def check_params(params, method: str) -> None:
+    """TypeError unless `params` is `method`'s params class: a wrong one (another method's,
+    a dict, None) failed deep inside with an AttributeError naming some setting."""
+    cls = params_class(method)
+    if not isinstance(params, cls):
+        raise TypeError(f"method {method} takes {cls.__name__}, got {type(params).__name__}")
+
+
 def settings_hold(params):
     """A boolean scalar: every traced setting of `params` is what the schema accepts (its
     range, and the method's order between settings), judged on the values themselves.

@@ -18,7 +18,11 @@ def _export_settings(args) -> dict:
             value = jsonio.loads(text)
         except ValueError:
             value = text  # a bare word such as --set mode=paper
-        settings[key.strip().replace("-", "_")] = value
+        name = key.strip().replace("-", "_")
+        if name in settings and settings[name] != value:  # the last one won without a word
+            raise ValueError(f"--set {name}={settings[name]!r} and --set {name}={value!r} "
+                             f"disagree; give one")
+        settings[name] = value
     return settings
 
 

@@ -175,7 +175,9 @@ def cmd_demo(args) -> int:
     for name, r in results.items():
         sx = "-" if name == "lidar" else f"{float(r.sx):.1f}"
         rate = float(r.yaw_rate)
-        print(f"{name:<8} {sx:>7} {rate:>+9.4f}  {'left' if rate > 0 else 'right'}")
+        turn = ("none: no valid reading" if not bool(r.valid) else
+                "left" if rate > 0 else "right" if rate < 0 else "straight")
+        print(f"{name:<8} {sx:>7} {rate:>+9.4f}  {turn}")
     out = Path(args.out)
     overlay.save_depth_overlay(out / "demo_depth.png", image, results["depth"])
     overlay.save_contour_overlay(out / "demo_contour.png", image, results["contour"])

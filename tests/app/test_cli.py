@@ -60,6 +60,18 @@ def test_estimate_images_json_and_errors(files, capsys, tmp_path):
     assert (tmp_path / "right_contour.png").exists() and (tmp_path / "left_contour.png").exists()
 
 
+def test_an_overlay_replaces_a_link_at_its_name_not_what_it_points_to(files, tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("VICTIM")
+    (tmp_path / "ov").mkdir()
+    (tmp_path / "ov" / "right_contour.png").symlink_to(victim)
+    assert cli.main(["estimate", "contour", str(files / "right.png"), "--overlay",
+                     str(tmp_path / "ov")]) == 0
+    assert victim.read_text() == "VICTIM"
+    written = tmp_path / "ov" / "right_contour.png"
+    assert not written.is_symlink() and iio.imread(written).ndim == 3
+
+
 def test_estimate_depth_overlay_and_beta(files, capsys, tmp_path):
     image = str(files / "right.png")
     assert cli.main(["estimate", "depth", image, "--json", "--overlay", str(tmp_path)]) == 0
@@ -124,6 +136,15 @@ def test_demo_agrees_on_the_turn(capsys, tmp_path):
     assert len(rows) == 3 and all(row[-1] == "right" for row in rows)
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "demo_contour.png", "demo_depth.png", "demo_lidar.png"]
+
+
+def test_demo_names_no_turn_for_an_invalid_reading(capsys, tmp_path):
+    """Yawed 89 degrees the camera sees a wall: a method with no valid reading says so,
+    not "right" (its rate is 0)."""
+    assert cli.main(["demo", "--yaw", "89", "--offset", "1.4", "--out", str(tmp_path)]) == 0
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()
+            if line.split()[:1] in (["depth"], ["contour"], ["lidar"])}
+    assert "none: no valid reading" in rows["depth"] and "+0.0000" in rows["depth"]
 
 
 def test_load_scan_rejects_mismatched_fields(tmp_path):

@@ -229,6 +229,8 @@ CASES = [
      "range_min 20.0 must be below"),
     (["export", "--method", "contour", "--beta", "2", "--set", "beta=3", "--out", "@new"],
      USAGE, "--beta 2.0 and --set beta=3 disagree"),
+    (["export", "--method", "lidar", "--set", "theta_geom=1", "--set", "theta_geom=2", "--out",
+      "@new"], USAGE, "--set theta_geom=1 and --set theta_geom=2 disagree"),
     (["paper", "--methods", "d", "--out", "@file"], USAGE, "--out: "),
     (["paper", "--methods", "d", "--duration", "1e9", "--out", "@new"], USAGE,
      "--duration: must be at most"),

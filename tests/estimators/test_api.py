@@ -170,3 +170,28 @@ def test_mismatched_scan_shapes_and_readings_are_refused_in_one_line():
             jh.lidar_heading(params, r, a)
     with pytest.raises(TypeError, match=r"reads a \(ranges, angles\) pair"):
         jh.methods.get("lidar").run(params, np.zeros((48, 64, 3), np.uint8))
+
+
+@pytest.mark.parametrize("method", ["depth", "contour", "lidar", "cnn"])
+@pytest.mark.parametrize("wrong", ["another method's", None, {"beta": 2.5}])
+def test_an_estimator_given_params_that_are_not_its_own_says_so(method, wrong):
+    """A wrong params object failed deep inside with an AttributeError naming a setting."""
+    from jaxheading import methods
+    from jaxheading.synthetic import tunnel_frame, tunnel_scan
+
+    if wrong == "another method's":
+        wrong = default_params("lidar" if method != "lidar" else "contour")
+    est = methods.get(method)
+    reading = tunnel_scan() if method == "lidar" else tunnel_frame(64, 48, seed=1)
+    args = (*reading,) if method == "lidar" else (reading,)
+    model = (None,) if method == "cnn" else ()  # the params are judged first
+    with pytest.raises(TypeError, match=f"method {method} takes {est.params.__name__}, got "
+                                        f"{type(wrong).__name__}"):
+        est.fn(wrong, *model, *args)
+
+
+def test_the_cnn_estimator_given_no_model_says_so():
+    from jaxheading.synthetic import tunnel_frame
+
+    with pytest.raises(TypeError, match="method cnn takes a HeadingCNN model, got dict"):
+        jh.cnn_heading(jh.CnnParams(), {"conv1.kernel": 0}, tunnel_frame(64, 48, seed=1))
