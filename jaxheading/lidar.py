@@ -16,7 +16,9 @@ Invalid-return policy (one rule for every input path):
     median. Subnormal ranges and limits (below 1.2e-38) count as 0.
 A scan with no usable beam in the three sectors, or whose beams cancel (|d| within
 `conventions.MIN_VECTOR` + `CANCEL` x the sum of their ranges: no direction, only
-rounding), gives yaw_rate 0 and valid=False.
+rounding), or whose finite angles are no 2D lidar's sweep (one beyond one turn of 0, or
+all spanning more than one turn: degrees, most often; `conventions.sweep_angles_ok`),
+gives yaw_rate 0 and valid=False.
 Limits that come with a message (`lidar_heading_laserscan`) pass through
 `conventions.scan_limits` first, as in the NumPy runtime: a limit that is not finite and in
 [0, 1e4] m is replaced by the params', and a pair that is not min < max by the params'.
@@ -146,7 +148,7 @@ def _lidar_core(params: LidarParams, ranges, angles) -> LidarResult:
     n_beams = counted.sum()
     noise = _MIN_VECTOR + conventions.CANCEL * jnp.where(counted, r, 0.0).sum()
     nonzero = (jnp.abs(d[0]) + jnp.abs(d[1])) > noise  # else d is rounding, not a direction
-    valid = (n_beams > 0) & nonzero
+    valid = (n_beams > 0) & nonzero & conventions.sweep_angles_ok(angles, aimed, jnp)
     # atan2 has no gradient at (0, 0): swap in (1, 0) before calling it, not after.
     heading = jnp.arctan2(jnp.where(nonzero, d[1], 0.0), jnp.where(nonzero, d[0], 1.0))
     theta_geom = jnp.maximum(jnp.asarray(params.theta_geom, jnp.float32), conventions.TINY)

@@ -42,13 +42,22 @@ def centroid_to_yaw_rate(sx, alpha=IMAGE_WIDTH, beta=BETA_CONTOUR, max_yaw_rate=
       beta: gain divisor, > 0; the command spans +-0.5 / beta before clipping.
       max_yaw_rate: symmetric clip, rad/s.
     Returns:
-      psi_dot with the broadcast shape of the inputs, float32.
+      psi_dot with the broadcast shape of the inputs, float32; 0 (no command) where `sx` is
+      not finite or a setting given as an array or tracer is out of its range (a NaN or
+      negative beta, a negative max_yaw_rate), which as plain numbers are a SettingError.
+      The map has no valid flag: the estimators' `valid` says whether a centroid was found.
     """
     schema.check_rate(alpha, beta, max_yaw_rate)
+    if isinstance(sx, (str, bytes, bool)) or jnp.asarray(sx).dtype == bool:
+        raise TypeError(f"sx must be a number or an array of numbers, got {sx!r}"[:200])
     sx = jnp.asarray(sx, jnp.float32)
+    rules = schema.METHODS["contour"]
+    holds = jnp.isfinite(sx)
+    for name, value in (("alpha", alpha), ("beta", beta), ("max_yaw_rate", max_yaw_rate)):
+        holds = holds & rules.setting(name).holds(value, jnp)
     s = sx / jnp.maximum(jnp.asarray(alpha, jnp.float32), _TINY)
     rate = -(s - 0.5) / jnp.maximum(jnp.asarray(beta, jnp.float32), _TINY)
-    return jnp.clip(rate, -max_yaw_rate, max_yaw_rate)
+    return jnp.where(holds, jnp.clip(rate, -max_yaw_rate, max_yaw_rate), 0.0)
 
 
 def gate(rate, valid, params):

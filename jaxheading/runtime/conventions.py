@@ -4,6 +4,8 @@ NumPy-free: imported by both sides (the JAX modules sit above the runtime); a ru
 its array namespace `xp` (numpy or jax.numpy).
 """
 
+import math
+
 GREY_WEIGHTS = (9798, 19235, 3735)  # BT.601 luma in 15-bit fixed point, as OpenCV >= 5
 GREY_SHIFT = 15
 TINY = 1e-12  # keeps divisors (alpha, beta, theta_geom) positive
@@ -37,6 +39,24 @@ def usable_pixels(image, xp):
     PIXEL_SLACK."""
     x = xp.asarray(image, xp.float32)  # no copy of a float32 frame
     return xp.isfinite(x) & (x >= -PIXEL_SLACK) & (x <= 1 + PIXEL_SLACK)
+
+
+# rad: a scan's beam angles lie within one turn of 0 and span at most one turn (its last beam
+# may repeat its first), as `ros.check_sweep` asks of a LaserScan's fields. Angles past that
+# are no 2D lidar's (degrees, most often: -180..180 read as radians wrap onto beams they are
+# not and still gave a valid, wrong rate).
+TURN = 2 * math.pi
+TURN_SLACK = 1e-5
+
+
+def sweep_angles_ok(angles, aimed, xp):
+    """Whether the `aimed` (finite) angles of a scan `(N,)` make a 2D lidar's sweep:
+    each within TURN of 0 and all within one TURN of each other (+ TURN_SLACK)."""
+    big = xp.asarray(1e30, angles.dtype)
+    lo = xp.min(xp.where(aimed, angles, big))
+    hi = xp.max(xp.where(aimed, angles, -big))
+    near = xp.all(xp.where(aimed, xp.abs(angles) <= TURN + TURN_SLACK, True))
+    return near & ((hi - lo <= TURN + TURN_SLACK) | ~xp.any(aimed))
 
 
 def flush_subnormal(x, xp):

@@ -136,14 +136,16 @@ def centroid_to_yaw_rate(sx, alpha, beta, max_yaw_rate):
     """Yaw rate (rad/s, REP-103: + turns left) from a centroid x, as `jaxheading.rate`.
 
     psi_dot = clip(-(sx / alpha - 0.5) / beta, +-max_yaw_rate), float32, any shape of sx;
-    sx in px with alpha the image width, or sx in [0, 1] with alpha = 1 (the CNN).
+    sx in px with alpha the image width, or sx in [0, 1] with alpha = 1 (the CNN); 0 (no
+    command) where sx is not finite.
     """
     schema.check_rate(alpha, beta, max_yaw_rate)
     sx = np.asarray(sx, _F32)
     s = sx / np.maximum(_F32(alpha), _F32(_TINY))
-    rate = -(s - _F32(0.5)) / np.maximum(_F32(beta), _F32(_TINY))
+    with np.errstate(invalid="ignore"):
+        rate = -(s - _F32(0.5)) / np.maximum(_F32(beta), _F32(_TINY))
     limit = _F32(max_yaw_rate)
-    return np.clip(rate, -limit, limit)
+    return np.where(np.isfinite(sx), np.clip(rate, -limit, limit), _F32(0))
 
 
 # --------------------------------------------------------------------------- method d
@@ -170,7 +172,9 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     Args:
       ranges: `(N,)` metres (inf / 0 / > range_max: no return; NaN, negative and
         0 < r < range_min: excluded; as `jaxheading.lidar`).
-      angles: `(N,)` body-frame CCW beam angles, radians; a NaN / inf angle excludes its beam.
+      angles: `(N,)` body-frame CCW beam angles, radians; a NaN / inf angle excludes its beam,
+        and finite ones that are no 2D lidar's sweep (`conventions.sweep_angles_ok`) make
+        the scan invalid.
       settings: the fields of `jaxheading.lidar.LidarParams`.
     Returns:
       (rate, diag): rate a float, 0.0 when no usable beam; diag holds valid, heading (rad),
@@ -194,7 +198,7 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     aimed = np.isfinite(angles)  # a beam with a NaN / inf angle has no direction: excluded
     usable = (no_return | ((ranges >= range_min) & (ranges <= range_max))) & aimed
     r = np.where(usable, np.where(no_return, range_max, ranges), _F32(0))
-    angles = np.where(aimed, angles, _F32(0))
+    raw_angles, angles = angles, np.where(aimed, angles, _F32(0))
     if window > 1:
         r, usable = _masked_median(r, usable, window)
         usable &= aimed  # the median fills a range, never a direction
@@ -217,7 +221,8 @@ def lidar_yaw_rate(ranges, angles, settings: dict):
     counted = (in_c | in_l | in_r) & usable
     n_beams = int(counted.sum())
     noise = _MIN_VECTOR + _CANCEL * float(r64[counted].sum())  # below it d is rounding
-    valid = n_beams > 0 and (abs(d[0]) + abs(d[1])) > noise
+    valid = (n_beams > 0 and (abs(d[0]) + abs(d[1])) > noise
+             and bool(conventions.sweep_angles_ok(raw_angles, aimed, np)))
     heading = math.atan2(d[1], d[0]) if valid else 0.0
     rate = float(np.clip(heading / max(float(theta_geom), _TINY), -max_rate, max_rate))
     diag = {"valid": valid, "heading": heading, "n_beams": n_beams, "d_centre": d_c,

@@ -258,3 +258,39 @@ def test_bad_input_raises():
                          np.zeros(5, np.float32))
     with pytest.raises(ValueError, match="angle_increment"):
         jh.lidar_heading_laserscan(PAPER, np.ones(5, np.float32), 0.0, 0.0)
+
+
+_TURN_OPEN_LEFT = np.linspace(-math.pi, math.pi, 360, endpoint=False).astype(np.float32)
+
+
+@pytest.mark.parametrize("angles, valid", [
+    (_TURN_OPEN_LEFT, True),
+    (_TURN_OPEN_LEFT + np.float32(math.pi), True),                       # [0, 2 pi)
+    (np.linspace(-math.pi, math.pi, 360).astype(np.float32), True),      # last beam on the first
+    (_TURN_OPEN_LEFT - np.float32(math.pi), True),                       # [-2 pi, 0)
+    (np.rad2deg(_TURN_OPEN_LEFT), False),                                # degrees
+    (_TURN_OPEN_LEFT + np.float32(1e6), False),                          # far from 0
+    (np.linspace(-2 * math.pi, 2 * math.pi, 360, endpoint=False).astype(np.float32), False),
+    (np.where(np.arange(360) == 7, np.float32(7.0), _TURN_OPEN_LEFT), False),  # one beam
+])
+def test_angles_that_are_no_2d_lidars_sweep_make_the_scan_invalid(angles, valid):
+    """A scan's finite angles within one turn of 0, spanning at most one turn, as a
+    LaserScan's fields must be; else rate 0 and valid=False in JAX and in the NumPy runtime
+    alike (degrees read as radians wrapped onto other beams and gave a valid, wrong rate)."""
+    from jaxheading.runtime import HeadingRuntime
+    from jaxheading.runtime.bundle import default_estimator
+
+    ranges = np.full(360, 3.0, np.float32)
+    ranges[(_TURN_OPEN_LEFT > 0.3) & (_TURN_OPEN_LEFT < 1.2)] = 10.0  # open on the left
+    jax_out = jh.lidar_heading(jh.LidarParams(), ranges, angles)
+    numpy_out = HeadingRuntime("lidar", default_estimator("lidar")).step_scan(ranges, angles)
+    assert bool(jax_out.valid) == numpy_out.valid == valid
+    if valid:
+        assert float(jax_out.yaw_rate) == pytest.approx(numpy_out.yaw_rate, abs=1e-6)
+    else:
+        assert float(jax_out.yaw_rate) == numpy_out.yaw_rate == 0.0
+    # per scan under vmap: a good scan beside the bad one keeps its command
+    both = jh.lidar_heading(jh.LidarParams(), np.stack([ranges, ranges]),
+                            np.stack([_TURN_OPEN_LEFT, angles]))
+    assert np.asarray(both.valid).tolist() == [True, valid]
+    assert float(both.yaw_rate[0]) > 0.3  # open on the left: turn left

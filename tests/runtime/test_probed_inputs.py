@@ -106,6 +106,26 @@ def test_the_rate_map_under_jit_leaves_traced_gains_to_the_gate():
     assert abs(float(rate(2.5)) - (-0.1)) < 1e-6  # -(0.75 - 0.5) / 2.5
 
 
+def test_the_rate_map_gives_no_command_for_a_nan_centroid_or_a_traced_bad_gain():
+    """The map has no valid flag: a NaN centroid, or a gain given as an array that is out of
+    its range, gives 0 (no command), never a NaN or a saturated turn; per element."""
+    for rate in (jh.centroid_to_yaw_rate, rt.centroid_to_yaw_rate):
+        out = np.asarray(rate(np.array([100.0, math.nan, math.inf], np.float32), 640.0, 2.5, 1.0))
+        assert out[1:].tolist() == [0.0, 0.0] and abs(out[0] - 0.1375) < 1e-6
+    gains = jnp.array([2.5, math.nan, -2.5, 0.0])
+    by_beta = jax.jit(jax.vmap(lambda b: jh.centroid_to_yaw_rate(100.0, 640.0, b, 1.0)))(gains)
+    assert np.allclose(by_beta, [0.1375, 0.0, 0.0, 0.0])
+    for alpha, limit in ((jnp.array(-640.0), 1.0), (640.0, jnp.array(-1.0)),
+                         (640.0, jnp.array(math.nan))):
+        assert float(jh.centroid_to_yaw_rate(100.0, alpha, 2.5, limit)) == 0.0
+
+
+@pytest.mark.parametrize("sx", ["320", b"320", True, np.array([True, False])])
+def test_the_rate_map_refuses_a_centroid_that_is_no_number(sx):
+    with pytest.raises(TypeError, match="sx must be a number"):
+        jh.centroid_to_yaw_rate(sx)
+
+
 @pytest.mark.parametrize("name", [["contour"], None, 3])
 def test_a_method_that_is_no_name_is_a_clear_error(name):
     with pytest.raises(ValueError, match="unknown method"):
