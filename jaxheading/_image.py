@@ -28,10 +28,11 @@ _GREY_WEIGHTS, _GREY_SHIFT = conventions.GREY_WEIGHTS, conventions.GREY_SHIFT
 
 def split_batch(image, name: str = "image"):
     """Validate an image array; return (leading batch shape, per-image shape)."""
+    conventions.refuse_masked(image, name)
     if not hasattr(image, "dtype"):
         image = np.asarray(image)
     shape, dtype = tuple(image.shape), np.dtype(image.dtype)
-    if not (dtype == np.uint8 or np.issubdtype(dtype, np.floating)):
+    if not (dtype == np.uint8 or conventions.is_float(dtype)):
         raise TypeError(f"{name} must be uint8 in [0, 255] or float in [0, 1], got dtype {dtype}")
     if len(shape) == 2:
         lead, core = (), shape

@@ -179,6 +179,10 @@ def lidar_heading(params: LidarParams, ranges, angles) -> LidarResult:
       `LidarResult` whose fields carry the leading batch dims of `ranges`.
     """
     check_params(params, "lidar")
+    for name, values in (("ranges", ranges), ("angles", angles)):
+        conventions.refuse_masked(values, name)
+        if isinstance(values, np.ndarray):  # before JAX's own conversion error
+            ros.check_numbers(values.dtype, name)
     ranges, angles = as_float32(ranges), as_float32(angles)
     for name, values in (("ranges", ranges), ("angles", angles)):
         if not jnp.issubdtype(values.dtype, jnp.floating):  # bfloat16 is a float here

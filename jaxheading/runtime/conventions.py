@@ -34,6 +34,20 @@ MAX_RANGE = 1e4
 PIXEL_SLACK = 0.5 / 255
 
 
+def is_float(dtype) -> bool:
+    """A float dtype, bfloat16 (ml_dtypes', which NumPy files under kind 'V') included:
+    both sides compute any float input in float32."""
+    return dtype.kind == "f" or dtype.name == "bfloat16"
+
+
+def refuse_masked(values, name: str) -> None:
+    """TypeError for a NumPy masked array: converted, its mask was dropped without a word
+    and the masked values were read as measurements."""
+    if type(values).__name__ == "MaskedArray":
+        raise TypeError(f"{name} is a masked array: fill it first (NaN for a beam or pixel "
+                        f"that is no measurement)")
+
+
 def usable_pixels(image, xp):
     """Per pixel of a float frame, judged in float32: finite and in [0, 1] up to
     PIXEL_SLACK."""

@@ -66,10 +66,13 @@ def _as_weight_sets(weights) -> dict:
 
 def _image_rgb(image, encoding: str | None) -> np.ndarray:
     """An image as the estimators take it: RGB `(H, W, 3)` or grey `(H, W)`."""
+    conventions.refuse_masked(image, "image")
     try:
         image = np.asarray(image)
     except (TypeError, ValueError) as err:  # a ragged nest of lists
         raise ValueError(f"image must be an array of pixels ({err})") from None
+    if image.dtype.name == "bfloat16":  # a float NumPy cannot compute in
+        image = image.astype(np.float32)
     if not (image.dtype == np.uint8 or np.issubdtype(image.dtype, np.floating)):
         raise TypeError(f"image must be uint8 in [0, 255] or float in [0, 1], got dtype "
                         f"{image.dtype}")

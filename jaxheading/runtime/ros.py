@@ -23,6 +23,7 @@ import struct
 
 import numpy as np
 
+from jaxheading.runtime import conventions
 from jaxheading.runtime.conventions import FLT_MIN, MAX_BEAMS, MAX_PIXELS
 
 __all__ = ["laserscan_arrays", "image_array", "compressed_image_array", "beam_array",
@@ -72,7 +73,7 @@ def check_numbers(dtype, name: str) -> None:
     and objects are refused: a cast to float32 would turn them into readings without a word
     (True as 1 m, the imaginary part dropped)."""
     dtype = np.dtype(dtype)
-    if dtype.kind not in "iuf":
+    if dtype.kind not in "iu" and not conventions.is_float(dtype):
         raise TypeError(f"{name} must be numbers, got dtype {dtype}")
 
 
@@ -106,6 +107,7 @@ def beam_array(values, name: str) -> np.ndarray:
     a sized sequence, and that its items are not sequences, are checked before anything is
     converted: a `range(10**9)` is refused, not allocated.
     """
+    conventions.refuse_masked(values, name)
     n = None if isinstance(values, np.ndarray) else _length(values)  # an array: no copy
     if n is not None and not 1 <= n <= MAX_BEAMS:
         raise ValueError(f"{name} must be (N,) with 1 <= N <= {MAX_BEAMS}, got {n} values")

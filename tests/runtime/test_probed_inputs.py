@@ -241,3 +241,51 @@ def test_the_export_command_refuses_a_size_the_network_does_not_take(tmp_path, c
     assert not (tmp_path / "b").exists()
     assert cli.main(argv) == 0
     assert read_bundle(tmp_path / "b").estimator["size"] == ARCH.size
+
+
+def _lidar_pair():
+    return HeadingRuntime("lidar", default_estimator("lidar")), tunnel_scan(yaw=0.3)
+
+
+def test_masked_arrays_are_refused_not_read_without_their_mask():
+    """np.asarray drops a mask: the masked values were read as measurements."""
+    runtime, (ranges, angles) = _lidar_pair()
+    masked = np.ma.masked_array(ranges, mask=ranges > 5)
+    frame = np.ma.masked_array(FRAME, mask=FRAME > 0)
+    contour = HeadingRuntime("contour", default_estimator("contour"))
+    for call in (lambda: jh.lidar_heading(jh.LidarParams(), masked, angles),
+                 lambda: runtime.step_scan(masked, angles),
+                 lambda: jh.contour_heading(jh.ContourParams(), frame),
+                 lambda: contour.step_image(frame)):
+        with pytest.raises(TypeError, match="is a masked array: fill it first"):
+            call()
+
+
+@pytest.mark.parametrize("dtype", [object, "<U8", "datetime64[s]", "timedelta64[ms]"])
+def test_a_scan_of_no_numbers_is_the_runtimes_type_error_in_jax_too(dtype):
+    runtime, (ranges, angles) = _lidar_pair()
+    for call in (lambda: jh.lidar_heading(jh.LidarParams(), ranges.astype(dtype), angles),
+                 lambda: runtime.step_scan(ranges.astype(dtype), angles)):
+        with pytest.raises(TypeError, match="ranges must be numbers, got dtype"):
+            call()
+
+
+def test_bfloat16_readings_are_floats_everywhere_computed_in_float32():
+    """bfloat16 (ml_dtypes', NumPy's kind 'V') is taken as a float by JAX and the runtime
+    alike, as its float32 values (it was a valid scan in JAX, a TypeError in the runtime
+    and for images 'must be ... float, got dtype bfloat16')."""
+    import ml_dtypes
+
+    runtime, (ranges, angles) = _lidar_pair()
+    low = ranges.astype(ml_dtypes.bfloat16)
+    want = runtime.step_scan(low.astype(np.float32), angles)
+    assert runtime.step_scan(low, angles).yaw_rate == want.yaw_rate
+    jax_rate = float(jh.lidar_heading(jh.LidarParams(), jnp.asarray(low), angles).yaw_rate)
+    assert abs(jax_rate - want.yaw_rate) < 1e-6
+    frame = (FRAME / 255).astype(ml_dtypes.bfloat16)
+    twin = frame.astype(np.float32)
+    contour = HeadingRuntime("contour", default_estimator("contour"))
+    assert contour.step_image(frame).yaw_rate == contour.step_image(twin).yaw_rate
+    for fn, params in ((jh.contour_heading, jh.ContourParams()),
+                       (jh.depth_heading, jh.DepthParams())):
+        assert float(fn(params, frame).yaw_rate) == float(fn(params, twin).yaw_rate)
