@@ -127,6 +127,9 @@ def _scan_from_mapping(data) -> dict:
                          f"{RUN_LIMITS['scan_beams']})")
     ranges = ros.beam_array(data["ranges"], "ranges")
     scan = {}
+    if "angles" in keys and keys & {"angle_min", "angle_increment"}:  # which one is meant?
+        raise InputError("scan holds both 'angles' and LaserScan fields ('angle_min', "
+                         "'angle_increment'): give one")
     if "angles" in keys:
         angles = ros.beam_array(data["angles"], "angles")
     elif {"angle_min", "angle_increment"} <= keys:
@@ -159,7 +162,7 @@ def _read_csv(path: Path) -> dict:
         raise InputError("empty CSV")
     header = [cell.strip().lower() for cell in rows[0]]
     try:
-        float(header[0])
+        jsonio.number(header[0])
         names = ["angle", "range"]
     except ValueError:
         names, rows = header, rows[1:]
@@ -171,7 +174,8 @@ def _read_csv(path: Path) -> dict:
         raise InputError("CSV has a header but no rows of angle, range")
     ia, ir = names.index("angle"), names.index("range")
     try:
-        values = np.array([[float(r[ia]), float(r[ir])] for r in rows], dtype=np.float32)
+        values = np.array([[jsonio.number(r[ia]), jsonio.number(r[ir])] for r in rows],
+                          dtype=np.float32)
     except (ValueError, IndexError) as err:
         raise InputError(f"bad CSV row: {err}") from None
     return _scan_from_mapping({"angles": values[:, 0], "ranges": values[:, 1]})

@@ -9,7 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-from jaxheading.runtime import schema
+from jaxheading.runtime import jsonio, schema
 from jaxheading.runtime.bundle import bundle_target_problem
 from jaxheading.train.files import REPORTS
 
@@ -52,7 +52,7 @@ class Parser(argparse.ArgumentParser):
 
 def positive(text: str) -> float:
     try:
-        value = float(text)
+        value = jsonio.number(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not (value > 0 and math.isfinite(value)):

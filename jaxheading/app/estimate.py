@@ -192,7 +192,7 @@ def _within(limit: float, unit: str):
 
     def parse(text: str) -> float:
         try:
-            value = float(text)
+            value = jsonio.number(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
         if not abs(value) <= limit:  # NaN too

@@ -24,12 +24,12 @@ def setting_type(setting: schema.Setting):
         except ValueError:  # not JSON, or not strict JSON (NaN, a duplicate key, too deep)
             value = text  # a bare word such as paper, or lo,hi for a sector
             try:
-                value = float(text)  # inf and nan, which JSON lacks, to be refused as such
+                value = jsonio.number(text)  # inf and nan, which JSON lacks, refused as such
             except ValueError:
                 pass
             if "," in text:
                 try:
-                    value = [float(v) for v in text.split(",")]
+                    value = [jsonio.number(v) for v in text.split(",")]
                 except ValueError:
                     pass
         try:

@@ -11,8 +11,9 @@ import json
 import math
 import numbers
 import os
+import re
 
-__all__ = ["MAX_DEPTH", "depth_ok", "loads", "plain", "dumps"]
+__all__ = ["MAX_DEPTH", "depth_ok", "loads", "plain", "dumps", "number"]
 
 MAX_DEPTH = 32  # nesting of lists and objects; a bundle's provenance is the deepest we write
 
@@ -111,3 +112,18 @@ def _plain(value, depth: int, limit: int):
 def dumps(value, **kwargs) -> str:
     """Strict JSON text of `plain(value)` (json.dumps' keywords: indent, ...)."""
     return json.dumps(plain(value), allow_nan=False, **kwargs)
+
+
+# A number as text: ASCII decimal as JSON writes it (a leading + or . allowed), or the words
+# inf, infinity and nan, which JSON lacks, for the caller to refuse as such. Python's
+# float() also reads "1_0" as 10 and full-width or Arabic-Indic digits: typos and
+# look-alikes that became settings without a word.
+_NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)",
+                     re.IGNORECASE | re.ASCII)
+
+
+def number(text: str) -> float:
+    """`text` (surrounding spaces allowed) as a float under `_NUMBER`; ValueError else."""
+    if not isinstance(text, str) or not _NUMBER.fullmatch(text.strip()):
+        raise ValueError(f"not a number: {text!r}")
+    return float(text)

@@ -67,6 +67,11 @@ def d(tmp_path_factory):
                                                     "seed": None, "weights": None}))
     (d / "big_field.csv").write_text("angle,range\n" + "1" * 200000 + ",2\n")
     angles = tunnel_scan(64)[1].tolist()
+    (d / "both_angles.json").write_text(json.dumps({"ranges": [2.0] * 64, "angles": angles,
+                                                    "angle_min": 0.0,
+                                                    "angle_increment": 0.1}))
+    (d / "underscore.csv").write_text("angle,range\n" + "".join(
+        f"{a},{'1_0' if i == 3 else 2.0}\n" for i, a in enumerate(angles)))
     (d / "text_angles.json").write_text(json.dumps({"ranges": [2.0] * 64,
                                                     "angles": [str(a) for a in angles]}))
     for name, text in {"deep": "[" * 100000 + "]" * 100000,
@@ -219,6 +224,12 @@ CASES = [
     # the third round of probes: each was a traceback, a silent choice or a valid answer
     (["estimate", "lidar", "@big_field.csv"], DATA, "field larger than field limit"),
     (["estimate", "lidar", "@text_angles.json"], DATA, "angles holds the text"),
+    (["estimate", "lidar", "@both_angles.json"], DATA,
+     "scan holds both 'angles' and LaserScan fields"),
+    (["estimate", "lidar", "@underscore.csv"], DATA, "not a number: '1_0'"),
+    (["estimate", "contour", "@random.bag", "--beta", "1_0"], USAGE, "beta"),
+    (["estimate", "contour", "@random.bag", "--beta", "\uff12.\uff15"], USAGE, "beta"),
+    (["demo", "--yaw", "1_0"], USAGE, "not a number: '1_0'"),
     (["estimate", "cnn", "@random.bag", "--weights", "@arch_deep"], DATA,
      "arch.json: not an architecture (nested more than 32"),
     (["estimate", "cnn", "@random.bag", "--weights", "@arch_twice"], DATA,
