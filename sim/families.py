@@ -348,7 +348,7 @@ def member_name(text: str, seed: int) -> str:
 def random_family(text: str) -> Family | None:
     """`random:A-B`: the seeded random tunnels A..B to train on, and the next B - A + 1
     seeds held out; None for any other text."""
-    match = re.fullmatch(r"random:(\d+)-(\d+)", text) if isinstance(text, str) else None
+    match = re.fullmatch(r"random:(\d+)-(\d+)", text, re.ASCII) if isinstance(text, str) else None
     if match is None:
         return None
     a, b = int(match[1]), int(match[2])
@@ -396,7 +396,7 @@ def is_family(text: str) -> bool:
     "ranges"), not one tunnel (`sim.tunnel.parse_tunnel`'s presets, random:SEED, files)."""
     if not isinstance(text, str):
         return False
-    if text in FAMILIES or re.fullmatch(r"random:\d+-\d+", text):
+    if text in FAMILIES or re.fullmatch(r"random:\d+-\d+", text, re.ASCII):
         return True
     path = Path(text)
     if path.suffix.lower() != ".json" or not path.is_file():
@@ -417,7 +417,7 @@ def parse_member(text: str) -> Draw | None:
     in_file = name.lower().endswith(".json")
     if name not in FAMILIES and not in_file:
         return None
-    if not (seed.isdigit() and int(seed) <= LIMITS["seed"]):
+    if not (seed.isascii() and seed.isdigit() and int(seed) <= LIMITS["seed"]):
         raise ValueError(f"bad tunnel {text!r}: use {name}:SEED with an integer seed in "
                          f"[0, 2**31 - 1]")
     return draw(load_family(name) if in_file else FAMILIES[name], int(seed))

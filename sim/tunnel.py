@@ -224,7 +224,7 @@ def parse_tunnel(text: str) -> TunnelSpec:
         raise ValueError(f"tunnel must be a name, random:SEED or a .json path, got {text!r}")
     if text.startswith("random:"):
         seed = text.split(":", 1)[1]
-        if not (seed.isdigit() and int(seed) <= LIMITS["seed"]):
+        if not (seed.isascii() and seed.isdigit() and int(seed) <= LIMITS["seed"]):
             raise ValueError(f"bad tunnel {text!r}: use random:SEED with an integer seed in "
                              f"[0, 2**31 - 1]")
         return random_tunnel(int(seed))

@@ -661,7 +661,9 @@ def train(settings: TrainSettings, out, progress=None, log=print, data_dir=None,
                                "finite (training diverged); nothing was exported: start "
                                "again in a new --out")
     model = nnx.merge(graphdef, params)
-    np.savez(out / "weights.npz", **weights_dict(model))
+    weights = io.BytesIO()
+    np.savez(weights, **weights_dict(model))
+    write_atomic(out / "weights.npz", weights.getvalue())
     write_json(out / "arch.json", settings.arch.to_dict())
     if history:
         plot_history(out, history, settings.label)

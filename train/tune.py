@@ -13,6 +13,7 @@ import numpy as np
 
 from jaxheading import methods
 from jaxheading.io import overwritten_input
+from jaxheading.output import drop_stale
 from jaxheading.params import params_from_settings, settings_of
 from jaxheading.sim import bank as _bank
 from jaxheading.sim import families
@@ -291,9 +292,8 @@ def run_tune(s: dict, say=print) -> dict:
                "provenance": prov}
     # the whole report at the end, config.json with it: a re-run into a tune's folder that
     # is interrupted leaves the old report as it was, not its config over the old results
-    stale = out / "robustness.png"
-    if family is None and stale.exists():
-        stale.unlink()  # an earlier run on a family made it; this one makes none
+    if family is None:  # an earlier run on a family made it; this one makes none
+        drop_stale(out, "robustness.png")
     report.write_json(out / "config.json", config_record)
     report.write_json(out / "summary.json", summary)
     report.write_csv(out / "history.csv", history)

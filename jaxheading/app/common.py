@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from jaxheading.runtime import jsonio, schema
-from jaxheading.runtime.bundle import bundle_target_problem
+from jaxheading.runtime.bundle import MANIFEST, bundle_target_problem
 from jaxheading.train.files import REPORTS
 
 __all__ = ["USAGE", "DATA", "CliError", "Parser", "positive", "count", "at_most", "seed",
@@ -107,6 +107,8 @@ def check_output(path, folder: bool = True) -> str | None:
     if not str(path).strip():
         return "an empty path; give a folder or file name"
     path = Path(path)
+    if path.is_symlink() and not path.exists():  # mkdir of it raised FileExistsError
+        return f"{path} is a link to {os.readlink(path)}, which does not exist"
     if folder and path.exists() and not path.is_dir():
         return f"{path} is an existing file; give a folder (new or existing)"
     if not folder and path.is_dir():
@@ -155,6 +157,8 @@ def check_report_out(path, command: str, inputs: dict | None = None) -> str | No
     path = Path(path)
     if problem or not path.is_dir():
         return problem
+    if (path / MANIFEST).is_file():  # the report's files would go in among its weights
+        return f"{path} is a bundle; give another folder for the {command}'s report"
     theirs = report_command(path)
     if theirs not in (None, command):
         return f"{path} holds {theirs}'s report; give another folder for the {command}"

@@ -114,7 +114,7 @@ def _distributed_spec(args) -> dict | None:
         raise ValueError(f"{', '.join(flags)} go together; got only {', '.join(given)}")
     address, count, index = flags.values()
     host, _, port = address.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not host or not (port.isascii() and port.isdigit()) or not 0 < int(port) < 65536:
         raise ValueError(f"--coordinator must look like HOST:PORT, got {address!r}")
     if count < 1:
         raise ValueError(f"--num-processes must be >= 1, got {count}")

@@ -23,6 +23,7 @@ from jaxheading.app.common import (
     seed,
 )
 from jaxheading.app.flags import add_setting_flags, settings_from_flags
+from jaxheading.output import drop_stale
 from jaxheading.runtime import jsonio, schema
 
 
@@ -297,6 +298,7 @@ def cmd_evaluate(args) -> int:
     if args.out:
         out = Path(args.out)
         report.write_json(out / "evaluation.json", record)
+        drop_stale(out, "tunnels_*.csv", [f"tunnels_{name}.csv" for name in named])
         for name, ev in named.items():
             report.write_csv(out / f"tunnels_{name}.csv", ev.tunnels)
         plot_robustness(out / "robustness.png", named,

@@ -35,7 +35,7 @@ from jaxheading.app.common import (
     report_dir,
     seed,
 )
-from jaxheading.output import write_atomic
+from jaxheading.output import drop_stale, write_atomic
 from jaxheading.runtime import jsonio, schema
 from jaxheading.runtime.schema import PAPER
 
@@ -398,6 +398,7 @@ def cmd_paper(args) -> int:
                                        for i, s in enumerate(f["per_drone"])])
     for name, (path, records) in frame_figs.items():
         figures[name.split("_")[0]] = dict(file=path.name, frames=records)
+    drop_stale(out, "fig*.png", [path.name for path, _ in frame_figs.values()])
     record = dict(
         settings=dict(camera=[w, h], camera_hz=PAPER.camera_hz, drones=sizes["drones"],
                       seed=args.seed, full=bool(args.full), contour_mode=args.contour_mode,

@@ -67,6 +67,7 @@ def d(tmp_path_factory):
                                                     "seed": None, "weights": None}))
     (d / "big_field.csv").write_text("angle,range\n" + "1" * 200000 + ",2\n")
     angles = tunnel_scan(64)[1].tolist()
+    (d / "dangling").symlink_to(d / "nowhere")
     (d / "both_angles.json").write_text(json.dumps({"ranges": [2.0] * 64, "angles": angles,
                                                     "angle_min": 0.0,
                                                     "angle_increment": 0.1}))
@@ -230,6 +231,10 @@ CASES = [
     (["estimate", "contour", "@random.bag", "--beta", "1_0"], USAGE, "beta"),
     (["estimate", "contour", "@random.bag", "--beta", "\uff12.\uff15"], USAGE, "beta"),
     (["demo", "--yaw", "1_0"], USAGE, "not a number: '1_0'"),
+    (["paper", "--methods", "d", "--out", "@dangling"], USAGE, "nowhere, which does not exist"),
+    (["evaluate", "@lidar_bundle", "--out", "@lidar_bundle"], USAGE, "is a bundle; give another"),
+    (["tunnel", "random:\u0663"], USAGE, "bad tunnel 'random:\u0663'"),
+    (["tune", "--tunnels", "random:\u0663-\u0665", "--out", "@new"], USAGE, "bad tunnel"),
     (["estimate", "cnn", "@random.bag", "--weights", "@arch_deep"], DATA,
      "arch.json: not an architecture (nested more than 32"),
     (["estimate", "cnn", "@random.bag", "--weights", "@arch_twice"], DATA,

@@ -8,7 +8,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from jaxheading.output import save_figure, write_atomic, write_csv
+from jaxheading.output import drop_stale, save_figure, write_atomic, write_csv
 
 
 @pytest.fixture
@@ -56,3 +56,22 @@ def test_write_csv_equals_the_csv_modules_dict_writer(tmp_path):
     assert list(csv.reader((tmp_path / "all.csv").open())) == [
         ["a", "b", "c"], ["1", "", "x,y"], ["2.5", "True", ""]]
     assert np.all([p.suffix == ".csv" for p in tmp_path.iterdir()])
+
+
+def test_write_atomic_writes_into_a_device_and_leaves_it_a_device():
+    """Renamed over, /dev/null itself would have become a file (a test run as root once
+    turned /dev/full into one)."""
+    import os
+    import stat
+
+    write_atomic("/dev/null", "discarded")
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+
+
+def test_drop_stale_keeps_this_runs_files_and_what_the_pattern_does_not_name(tmp_path):
+    for name in ("fig07_depth.png", "fig09_contour.png", "yaw_rates.png", "notes.txt"):
+        (tmp_path / name).write_text(name)
+    (tmp_path / "fig99_folder.png").mkdir()  # not a file: left alone
+    drop_stale(tmp_path, "fig*.png", ["fig07_depth.png"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fig07_depth.png", "fig99_folder.png", "notes.txt", "yaw_rates.png"]
